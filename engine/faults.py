@@ -1,0 +1,331 @@
+"""Sensor-fault injection as a reusable stream transform.
+
+Each fault acts on a set of sensors (indices, names, or an MPL group name such as
+``"elbow"``) from a given step on, and can be used two ways that give identical
+numbers, bit for bit:
+
+* on a whole ``steps x sensors`` array: ``fault.apply(values)`` returns a new array
+  (the input is never changed);
+* streaming, one reading at a time: ``fault(step, reading)`` returns a new reading.
+
+The random faults draw their noise from a counter-based generator keyed by
+``(seed, step, sensor index)``, so a value does not depend on how the stream is cut.
+
+===============  ================================================  =================
+fault            injected value from ``start`` on                   default (paper)
+===============  ================================================  =================
+:class:`Stuck`    ``N(mean, std)`` (a stuck sensor: near-constant)   ``N(1, 0.5)``
+:class:`Broken`   ``N(mean, std)`` (a broken sensor: pure noise)     ``N(0, 10)``
+:class:`Flatline` an exact constant (default: last healthy value)    last value
+:class:`Drift`    reading + ``rate * (step - start + 1)``             ``rate=1e-3``
+===============  ================================================  =================
+
+References
+----------
+Günther, Ady, Kearney, Dawson, Pilarski (2020). Examining the Use of Temporal-Difference
+Incremental Delta-Bar-Delta for Real-World Predictive Knowledge Architectures.
+Frontiers in Robotics and AI 7:34 (stuck: N(1, 0.5); broken: N(0, 10)).
+
+Examples
+--------
+>>> values = np.zeros((5, 3))
+>>> fault = Flatline([1], start=2, value=7.0)
+>>> fault.apply(values)[:, 1].tolist()
+[0.0, 0.0, 7.0, 7.0, 7.0]
+>>> stuck = Stuck([0, 2], start=1, seed=4)
+>>> streamed = np.array([stuck(step, row) for step, row in enumerate(values)])
+>>> bool(np.array_equal(streamed, stuck.apply(values)))
+True
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Sequence
+
+import numpy as np
+
+__all__ = ["Fault", "Stuck", "Broken", "Flatline", "Drift", "FaultChain", "apply_faults", "resolve_sensors"]
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """The SplitMix64 finaliser, elementwise on uint64 (wrapping arithmetic)."""
+    with np.errstate(over="ignore"):
+        z = np.asarray(x, dtype=np.uint64) + _GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+def _uniform(bits: np.ndarray) -> np.ndarray:
+    """Map uint64 to floats in (0, 1]."""
+    return ((bits >> np.uint64(11)).astype(np.float64) + 1.0) * 2.0**-53
+
+
+def counter_normal(seed: int, steps: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """Standard normal draws keyed by ``(seed, step, column)``; shape ``(len(steps), len(columns))``.
+
+    A Box-Muller transform of SplitMix64 hashes: the draw for one cell does not depend
+    on which other cells are drawn with it.
+
+    Examples
+    --------
+    >>> a = counter_normal(0, np.arange(4), np.array([2, 5]))
+    >>> b = counter_normal(0, np.array([3]), np.array([5]))
+    >>> bool(a[3, 1] == b[0, 0]), a.shape
+    (True, (4, 2))
+    """
+    steps = np.asarray(steps, dtype=np.uint64)[:, None]
+    columns = np.asarray(columns, dtype=np.uint64)[None, :]
+    keyed = _splitmix64(_splitmix64(_splitmix64(np.uint64(seed)) ^ steps) ^ columns)
+    radius = np.sqrt(-2.0 * np.log(_uniform(_splitmix64(keyed ^ np.uint64(1)))))
+    return radius * np.cos(2.0 * np.pi * _uniform(_splitmix64(keyed ^ np.uint64(2))))
+
+
+def resolve_sensors(sensors, sensor_names: Sequence[str] | None = None) -> np.ndarray:
+    """Sensor indices from indices, sensor names, or a group name of ``engine.mpl.SENSOR_GROUPS``.
+
+    Examples
+    --------
+    >>> resolve_sensors("elbow").tolist()
+    [12, 13, 14, 15]
+    >>> resolve_sensors(["b", 0], sensor_names=["a", "b"]).tolist()
+    [1, 0]
+    """
+    from engine.mpl import SENSOR_GROUPS, SENSOR_NAMES
+
+    names = list(sensor_names) if sensor_names is not None else list(SENSOR_NAMES)
+    if isinstance(sensors, (str, int, np.integer)):
+        if isinstance(sensors, str) and sensors not in names and sensors in SENSOR_GROUPS:
+            return np.array(SENSOR_GROUPS[sensors], dtype=np.intp)
+        sensors = [sensors]
+    lookup = {name: i for i, name in enumerate(names)}
+    indices = []
+    for sensor in sensors:
+        if isinstance(sensor, str):
+            if sensor not in lookup:
+                raise KeyError(f"unknown sensor {sensor!r}")
+            indices.append(lookup[sensor])
+        else:
+            indices.append(int(sensor))
+    return np.array(indices, dtype=np.intp)
+
+
+class Fault:
+    """Base class: replaces (or alters) the readings of ``sensors`` from step ``start`` on.
+
+    Subclasses implement :meth:`_faulty`, which maps the step indices and the healthy
+    readings of the faulty sensors ``(len(steps), k)`` to the faulty readings; both
+    :meth:`apply` and :meth:`__call__` go through it.
+
+    Parameters
+    ----------
+    sensors
+        Indices, names, or an MPL group name (e.g. ``"elbow"``).
+    start
+        First faulty step (0-based).
+    sensor_names
+        Names used to resolve ``sensors`` given by name (default: the MPL sensors).
+    """
+
+    def __init__(self, sensors, start: int = 0, sensor_names: Sequence[str] | None = None):
+        self.sensors = resolve_sensors(sensors, sensor_names)
+        self.start = int(start)
+        if self.start < 0:
+            raise ValueError("start must be >= 0")
+
+    def _faulty(self, steps: np.ndarray, healthy: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _prepare(self, values: np.ndarray) -> None:
+        """Hook run by :meth:`apply` before the faulty block is computed."""
+
+    def apply(self, values: np.ndarray) -> np.ndarray:
+        """A faulty copy of a whole ``(steps, sensors)`` array (the input is not changed)."""
+        out = np.array(values, dtype=np.float64, copy=True)
+        if out.ndim != 2:
+            raise ValueError(f"expected a 2-D array (steps x sensors), got shape {out.shape}")
+        self._prepare(out)
+        if self.start < out.shape[0]:
+            steps = np.arange(self.start, out.shape[0])
+            out[self.start :, self.sensors] = self._faulty(steps, out[self.start :, self.sensors])
+        return out
+
+    def __call__(self, step: int, reading: np.ndarray) -> np.ndarray:
+        """The faulty version of the reading at ``step`` (a new array)."""
+        out = np.array(reading, dtype=np.float64, copy=True)
+        if step >= self.start:
+            out[self.sensors] = self._faulty(np.array([step]), out[None, self.sensors])[0]
+        return out
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(sensors={self.sensors.tolist()}, start={self.start})"
+
+
+class _GaussianReplacement(Fault):
+    """Readings replaced by seeded Gaussian noise ``N(mean, std)``.
+
+    Parameters
+    ----------
+    sensors, start, sensor_names
+        See :class:`Fault`.
+    mean, std
+        Of the replacement noise (``None``: the subclass's default, the paper's).
+    seed
+        Seeds the noise (keyed by step and sensor index, see :func:`counter_normal`).
+    """
+
+    default_mean = 0.0
+    default_std = 1.0
+
+    def __init__(self, sensors, start=0, mean=None, std=None, seed=0, sensor_names=None):
+        super().__init__(sensors, start, sensor_names)
+        self.mean = self.default_mean if mean is None else float(mean)
+        self.std = self.default_std if std is None else float(std)
+        self.seed = int(seed)
+
+    def _faulty(self, steps, healthy):
+        return self.mean + self.std * counter_normal(self.seed, steps, self.sensors)
+
+
+class Stuck(_GaussianReplacement):
+    """A stuck sensor: readings replaced by low-variance noise ``N(mean, std)``, default ``N(1, 0.5)``.
+
+    Parameters as :class:`_GaussianReplacement`; the defaults are the paper's, mean 1 and std 0.5.
+
+    Examples
+    --------
+    >>> out = Stuck([0], start=10, seed=1).apply(np.zeros((20010, 2)))
+    >>> round(float(out[10:, 0].mean()), 1), round(float(out[10:, 0].std()), 1), float(abs(out[:, 1]).max())
+    (1.0, 0.5, 0.0)
+    """
+
+    default_mean = 1.0
+    default_std = 0.5
+
+
+class Broken(_GaussianReplacement):
+    """A broken sensor: readings replaced by high-variance noise, default ``N(0, 10)``.
+
+    Parameters as :class:`_GaussianReplacement`; the defaults are the paper's, mean 0 and std 10.
+
+    Examples
+    --------
+    >>> out = Broken("elbow", seed=2).apply(np.zeros((20000, 108)))
+    >>> round(float(out[:, 12].std()))
+    10
+    """
+
+    default_mean = 0.0
+    default_std = 10.0
+
+
+class Flatline(Fault):
+    """A flat-lined sensor: an exact constant from ``start`` on.
+
+    Parameters
+    ----------
+    sensors, start, sensor_names
+        See :class:`Fault`.
+    value
+        The constant (one for all, or one per sensor). ``None`` (default): each sensor's
+        last healthy reading, i.e. the reading at ``start - 1`` (at ``start == 0``, the
+        first reading). Streaming, the fault remembers the last reading it saw before
+        ``start`` (or the first faulty one if it saw none); :meth:`reset` forgets it.
+
+    Examples
+    --------
+    >>> values = np.arange(8.0).reshape(4, 2)
+    >>> Flatline([0], start=2).apply(values)[:, 0].tolist()
+    [0.0, 2.0, 2.0, 2.0]
+    """
+
+    def __init__(self, sensors, start=0, value=None, sensor_names=None):
+        super().__init__(sensors, start, sensor_names)
+        self.value = None if value is None else np.broadcast_to(np.asarray(value, dtype=np.float64), self.sensors.shape)
+        self._held = self.value
+
+    def reset(self) -> None:
+        """Forget the remembered last healthy reading (streaming use)."""
+        self._held = self.value
+
+    def _prepare(self, values):
+        if self.value is None:
+            self._held = values[max(self.start - 1, 0), self.sensors].copy()
+
+    def __call__(self, step, reading):
+        if self.value is None and (step < self.start or self._held is None):
+            self._held = np.asarray(reading, dtype=np.float64)[self.sensors].copy()
+        return super().__call__(step, reading)
+
+    def _faulty(self, steps, healthy):
+        return np.broadcast_to(self._held, healthy.shape).copy()
+
+
+class Drift(Fault):
+    """A drifting sensor: the reading plus a ramp ``rate * (step - start + 1)``.
+
+    Parameters
+    ----------
+    sensors, start, sensor_names
+        See :class:`Fault`.
+    rate
+        Added per step, in the sensor's units (one for all, or one per sensor).
+
+    Examples
+    --------
+    >>> Drift([0], start=1, rate=0.5).apply(np.zeros((4, 1)))[:, 0].tolist()
+    [0.0, 0.5, 1.0, 1.5]
+    """
+
+    def __init__(self, sensors, start=0, rate=1e-3, sensor_names=None):
+        super().__init__(sensors, start, sensor_names)
+        self.rate = np.broadcast_to(np.asarray(rate, dtype=np.float64), self.sensors.shape)
+
+    def _faulty(self, steps, healthy):
+        return healthy + self.rate * (steps - self.start + 1.0)[:, None]
+
+
+class FaultChain:
+    """Several faults applied one after the other (later faults see earlier ones' output).
+
+    Examples
+    --------
+    >>> chain = FaultChain([Flatline([0], value=2.0), Drift([0], start=1, rate=1.0)])
+    >>> chain.apply(np.zeros((3, 1)))[:, 0].tolist()
+    [2.0, 3.0, 4.0]
+    >>> [float(chain(step, np.zeros(1))[0]) for step in range(3)]
+    [2.0, 3.0, 4.0]
+    """
+
+    def __init__(self, faults: Iterable[Fault]):
+        self.faults = list(faults)
+
+    def apply(self, values: np.ndarray) -> np.ndarray:
+        out = np.array(values, dtype=np.float64, copy=True)
+        for fault in self.faults:
+            out = fault.apply(out)
+        return out
+
+    def __call__(self, step: int, reading: np.ndarray) -> np.ndarray:
+        out = np.array(reading, dtype=np.float64, copy=True)
+        for fault in self.faults:
+            out = fault(step, out)
+        return out
+
+
+def apply_faults(data, faults: Iterable[Fault]):
+    """Apply several faults to an array or a :class:`~engine.datasets.SensorStream` (a new one).
+
+    Examples
+    --------
+    >>> apply_faults(np.zeros((2, 2)), [Flatline([1], value=3.0)]).tolist()
+    [[0.0, 3.0], [0.0, 3.0]]
+    """
+    from engine.datasets import SensorStream
+
+    chain = FaultChain(faults)
+    if isinstance(data, SensorStream):
+        return data.with_values(chain.apply(data.values))
+    return chain.apply(data)
