@@ -1,62 +1,176 @@
-"""The ``hordewatch`` command."""
+"""The ``hordewatch`` command: serve, demo, migrate, reproduce."""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import json
+import os
 import sys
-import time
+from pathlib import Path
 
-import numpy as np
+# Before numpy loads: each learner thread runs small matrix products (the Kanerva coder's
+# 1 x n_sensors x n_prototypes), where a BLAS thread pool per call only oversubscribes the
+# cores and spins. Measured at the paper's size: 6 ms per reading with OpenBLAS's threads,
+# 1 ms without. A per-element dot product is the same either way, so results do not change.
+for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+from app.config import Settings, get_settings
 
 
-def engine_demo(args: argparse.Namespace) -> None:
-    """Learn a Horde on a synthetic moving/resting stream and print what it learned."""
-    from engine import Horde, SelectiveKanervaCoder
+def _ensure_admin_token(settings: Settings) -> None:
+    """Without HORDEWATCH_ADMIN_TOKEN, generate one into a file only the owner can read."""
+    if settings.admin_token is not None or settings.admin_token_file.is_file():
+        return
+    from app.security import new_token
 
-    rng = np.random.default_rng(args.seed)
-    n_sensors, n_steps = 16, args.steps
-    t = np.arange(n_steps) * 0.265
-    moving = (t // 30) % 2 == 1  # 30 s of rest, 30 s of movement, ...
-    phase = rng.random(n_sensors) * 2 * np.pi
-    frequency = 0.05 + 0.1 * rng.random(n_sensors)
-    motion = np.where(moving[:, None], np.sin(2 * np.pi * frequency * t[:, None] + phase), 0.0)
-    readings = 0.5 + 0.4 * motion + rng.normal(0, 0.002, (n_steps, n_sensors))
-    coder = SelectiveKanervaCoder(n_sensors, args.prototypes, max(1, round(args.prototypes * 0.032)), seed=args.seed)
-    horde = Horde(n_sensors, coder.n_features, alpha=1 / coder.n_active)
-    print(f"hordewatch engine demo: {n_sensors} sensors, {n_steps} steps, "
-          f"{coder.n_prototypes} prototypes ({coder.n_active} active), TIDBD, backend {horde.backend}")
-    started = time.perf_counter()
-    active = coder.encode(readings[0])
-    errors = np.empty((n_steps - 1, n_sensors))
-    for step in range(1, n_steps):
-        next_active = coder.encode(readings[step])
-        errors[step - 1] = horde.update(active, next_active, readings[step])
-        active = next_active
-    elapsed = time.perf_counter() - started
-    tenth = max(1, len(errors) // 10)
-    print(f"learned {n_steps - 1} transitions in {elapsed:.2f} s ({(n_steps - 1) / elapsed:.0f} steps/s)")
-    print(f"mean |TD error|: first tenth {np.abs(errors[:tenth]).mean():.4f}, "
-          f"last tenth {np.abs(errors[-tenth:]).mean():.4f}")
-    step_sizes = horde.step_sizes()[:, horde.updated_features()]
-    print(f"step sizes of features learned from: min {step_sizes.min():.2e}, "
-          f"median {np.median(step_sizes):.2e}, max {step_sizes.max():.2e} (initial {1 / coder.n_active:.2e})")
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    descriptor = os.open(settings.admin_token_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(descriptor, "w") as handle:
+        handle.write(new_token() + "\n")
+    print(f"hordewatch: generated an admin token in {settings.admin_token_file}", file=sys.stderr)
+
+
+def _uvicorn_config(settings: Settings):
+    import uvicorn
+
+    from app.main import create_app
+
+    return uvicorn.Config(create_app(settings), host=settings.host, port=settings.port,
+                          log_level=settings.log_level, ws_max_size=settings.ws_protocol_max_bytes,
+                          lifespan="on", timeout_graceful_shutdown=30)
+
+
+def _migrate(settings: Settings) -> None:
+    from app.migrations import upgrade
+
+    upgrade(settings.resolved_database_url)
+
+
+def cmd_serve(args: argparse.Namespace) -> None:
+    import uvicorn
+
+    overrides = {key: value for key, value in (("host", args.host), ("port", args.port)) if value is not None}
+    settings = Settings(**overrides) if overrides else get_settings()
+    _ensure_admin_token(settings)
+    _migrate(settings)
+    uvicorn.Server(_uvicorn_config(settings)).run()
+
+
+def cmd_migrate(args: argparse.Namespace) -> None:
+    from app.migrations import downgrade, upgrade
+
+    settings = get_settings()
+    if args.downgrade:
+        downgrade(settings.resolved_database_url, args.downgrade)
+    else:
+        upgrade(settings.resolved_database_url, args.revision)
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    settings = Settings(data_dir=Path(args.data_dir), database_url=None, port=args.port, host=args.host)
+    _ensure_admin_token(settings)
+    _migrate(settings)
+    try:
+        asyncio.run(_demo(settings, args))
+    except KeyboardInterrupt:
+        pass
+    print("hordewatch demo stopped; its data stays in", settings.data_dir.resolve())
+
+
+async def _demo(settings: Settings, args: argparse.Namespace) -> None:
+    import httpx
+    import uvicorn
+
+    from app.runtime import resolve_admin_token
+    from app.simulator import stream_simulated_mpl
+
+    server = uvicorn.Server(_uvicorn_config(settings))
+    serving = asyncio.create_task(server.serve())
+    while not server.started:
+        if serving.done():
+            return serving.result()
+        await asyncio.sleep(0.05)
+    base = f"http://{settings.host}:{settings.port}"
+    admin = {"Authorization": f"Bearer {resolve_admin_token(settings)}"}
+    device_file = settings.data_dir / "demo-device.json"
+    async with httpx.AsyncClient(base_url=base, headers=admin) as http:
+        device = json.loads(device_file.read_text()) if device_file.is_file() else None
+        if device is None or (await http.get(f"/api/devices/{device['id']}")).status_code != 200:
+            response = await http.post("/api/devices", json={"name": f"simulated-mpl-{os.getpid()}",
+                                                              "sensor_spec": "mpl-v3"})
+            response.raise_for_status()
+            created = response.json()
+            device = {"id": created["id"], "token": created["ingest_token"]}
+            descriptor = os.open(device_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(descriptor, "w") as handle:
+                json.dump(device, handle)
+    device_id = device["id"]
+    print(f"""
+hordewatch demo: a simulated Modular Prosthetic Limb (108 sensors) streams into device {device_id}
+  API docs         {base}/docs
+  device           {base}/api/devices/{device_id}
+  model            {base}/api/devices/{device_id}/model
+  predictions      {base}/api/devices/{device_id}/predictions?sensor=elbow_position
+  step sizes       {base}/api/devices/{device_id}/step-size-snapshots?newest_first=true&limit=1
+  ingest socket    ws://{settings.host}:{settings.port}/ws/devices/{device_id}/ingest
+The API wants 'Authorization: Bearer <admin token>'; the token is in {settings.admin_token_file.resolve()}
+(in /docs: Authorize). Data folder: {settings.data_dir.resolve()}. Ctrl-C stops.
+""", flush=True)
+    ws_url = f"ws://{settings.host}:{settings.port}/ws/devices/{device_id}/ingest"
+
+    def progress(seq, client) -> None:
+        if seq % 100 == 0:
+            print(f"  streamed seq {seq}, acknowledged up to {client.acked_seq}", flush=True)
+
+    streaming = asyncio.create_task(stream_simulated_mpl(ws_url, device["token"], seed=args.seed,
+                                                         speed=args.speed, on_progress=progress))
+    await asyncio.wait({serving, streaming}, return_when=asyncio.FIRST_COMPLETED)
+    streaming.cancel()
+    await asyncio.gather(streaming, return_exceptions=True)
+    if not serving.done():
+        server.should_exit = True
+    await serving
+
+
+def cmd_reproduce(args: argparse.Namespace, rest: list[str]) -> None:
+    from engine.experiments import main as reproduce_main
+
+    reproduce_main(rest)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hordewatch", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
-    demo = commands.add_parser("demo", help="run the engine on a synthetic stream and print what it learned")
-    demo.add_argument("--steps", type=int, default=2000)
-    demo.add_argument("--prototypes", type=int, default=2000)
-    demo.add_argument("--seed", type=int, default=0)
-    demo.set_defaults(run=engine_demo)
+
+    serve = commands.add_parser("serve", help="migrate the database to head, then run the server")
+    serve.add_argument("--host", default=None, help="default: HORDEWATCH_HOST or 127.0.0.1")
+    serve.add_argument("--port", type=int, default=None, help="default: HORDEWATCH_PORT or 8000")
+
+    demo = commands.add_parser("demo", help="the server on SQLite plus a simulated MPL device streaming into it")
+    demo.add_argument("--data-dir", default="hordewatch-demo", help="data folder (default ./hordewatch-demo)")
+    demo.add_argument("--host", default="127.0.0.1")
+    demo.add_argument("--port", type=int, default=8000)
+    demo.add_argument("--seed", type=int, default=0, help="seed of the simulated session")
+    demo.add_argument("--speed", type=float, default=1.0, help="times real time (1: one reading per 0.265 s)")
+
+    migrate = commands.add_parser("migrate", help="bring the database schema to a revision (default head)")
+    migrate.add_argument("--revision", default="head")
+    migrate.add_argument("--downgrade", metavar="REVISION", help="downgrade to REVISION instead (e.g. base)")
+
+    commands.add_parser("reproduce", help="reproduce the paper's experiments (engine.experiments)",
+                        add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "reproduce":
+        return cmd_reproduce(argparse.Namespace(), argv[1:])
     args = build_parser().parse_args(argv)
-    args.run(args)
+    {"serve": cmd_serve, "migrate": cmd_migrate, "demo": cmd_demo}[args.command](args)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

@@ -55,6 +55,9 @@ class SelectiveKanervaCoder:
     True
     >>> coder.encode_batch([[0.2, 0.7], [0.9, 0.1]]).shape
     (2, 3)
+    >>> same = SelectiveKanervaCoder.from_state_dict(coder.state_dict())
+    >>> bool(np.array_equal(same.prototypes, coder.prototypes))
+    True
 
     References
     ----------
@@ -95,6 +98,25 @@ class SelectiveKanervaCoder:
         # prototype, so the ranking needs only the first two: one matrix-vector product.
         self._half_squared_norms = 0.5 * np.einsum("ij,ij->i", self.prototypes, self.prototypes)
         self.n_features = self.n_prototypes + int(self.bias)
+
+    def state_dict(self) -> dict:
+        """The settings that rebuild this coder exactly (the prototypes come from the seed)."""
+        return {
+            "n_dims": self.n_dims,
+            "n_prototypes": self.n_prototypes,
+            "n_active": self.n_active,
+            "seed": self.seed,
+            "bias": self.bias,
+            "input_margin": self.input_margin,
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> "SelectiveKanervaCoder":
+        return cls(**state)
+
+    def __repr__(self) -> str:
+        settings = ", ".join(f"{key}={value!r}" for key, value in self.state_dict().items())
+        return f"{type(self).__name__}({settings})"
 
     def encode(self, observation) -> np.ndarray:
         """Sorted indices of the active features for one observation."""

@@ -1,0 +1,133 @@
+"""All of hordewatch's configuration: one pydantic-settings class, environment prefix HORDEWATCH_.
+
+Every setting can be given as an environment variable ``HORDEWATCH_<NAME>`` (or in a
+``.env`` file in the working directory). ``get_settings()`` reads them once per process.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HORDEWATCH_", env_file=".env", extra="ignore")
+
+    # --- where things live -------------------------------------------------------
+    data_dir: Path = Field(
+        Path("hordewatch-data"),
+        description="Folder for the default SQLite database and generated secrets.",
+    )
+    database_url: str | None = Field(
+        None,
+        description="SQLAlchemy URL; default: sqlite:///<data_dir>/hordewatch.db. "
+        "Postgres: postgresql+psycopg://user@host/db.",
+    )
+    sqlite_synchronous: Literal["OFF", "NORMAL", "FULL", "EXTRA"] = Field(
+        "FULL",
+        description="SQLite PRAGMA synchronous (WAL journal). FULL: an acknowledged reading "
+        "survives power loss, not only a process kill.",
+    )
+
+    # --- HTTP server ---------------------------------------------------------------
+    host: str = "127.0.0.1"
+    port: int = 8000
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+
+    # --- secrets ---------------------------------------------------------------------
+    admin_token: SecretStr | None = Field(
+        None,
+        description="Bearer token for the admin REST API. If unset, `hordewatch serve` "
+        "generates one into <data_dir>/admin-token (mode 0600).",
+    )
+    viewer_token: SecretStr | None = Field(
+        None, description="Optional read-only bearer token: may read, never change."
+    )
+
+    # --- the engine profile given to each new device ---------------------------------
+    # The paper uses 30,000 prototypes and an active ratio of 0.032 (960 active). Its
+    # TIDBD state is 4 float64 arrays of n_features x n_sensors: ~104 MB per MPL device,
+    # so every checkpoint writes ~104 MB. The default keeps the paper's active ratio with
+    # 4,000 prototypes (~14 MB per checkpoint, ~8x less learning time per reading).
+    engine_prototypes: int = Field(4000, ge=1, description="Kanerva prototypes (paper: 30000).")
+    engine_active_ratio: float = Field(
+        0.032, gt=0, le=1, description="Fraction of prototypes active per reading (paper: 0.032)."
+    )
+    engine_learner: Literal["tidbd", "td"] = "tidbd"
+    engine_gamma: float = Field(0.9, ge=0, le=1, description="Discount rate of every GVF.")
+    engine_lambda: float = Field(0.0, ge=0, le=1, description="Trace-decay rate.")
+    engine_alpha: float | None = Field(
+        None, gt=0, description="Initial (TIDBD) or fixed (TD) step size; default 1 / n_active."
+    )
+    engine_theta: float = Field(0.01, gt=0, description="TIDBD meta step size.")
+    engine_tau: float = Field(1e4, gt=0, description="AutoStep normaliser decay.")
+    engine_dtype: Literal["float64", "float32"] = "float64"
+    engine_seed: int = Field(0, description="Seed of the Kanerva prototypes of new devices.")
+
+    # --- cadences ----------------------------------------------------------------------
+    checkpoint_every_steps: int = Field(1000, ge=1)
+    checkpoint_every_seconds: float = Field(300.0, gt=0)
+    checkpoints_kept: int = Field(2, ge=1, description="Newest checkpoints kept per device.")
+    histogram_every_steps: int = Field(100, ge=1, description="Step-size histogram cadence K.")
+    histogram_bins: int = Field(50, ge=1)
+    histogram_log10_min: float = Field(-10.0, description="Lower edge of the first bin (log10 step size).")
+    histogram_log10_max: float = Field(0.0, description="Upper edge of the last bin (log10 step size).")
+    predictions_every_steps: int = Field(1, ge=1, description="Store predictions every N readings.")
+    learn_chunk_readings: int = Field(256, ge=1, description="Readings a learner reads from the log at once.")
+    learn_interval_seconds: float = Field(
+        0.5, ge=0, description="Pause of a caught-up learner before it reads the log again (batches "
+        "its database writes; predictions lag by up to this much, acks not at all).")
+
+    # --- retention ---------------------------------------------------------------------
+    retention_seconds: float = Field(
+        7 * 24 * 3600.0,
+        gt=0,
+        description="Readings and predictions older than this and covered by the oldest kept "
+        "checkpoint are pruned.",
+    )
+    prune_every_seconds: float = Field(600.0, gt=0)
+
+    gil_switch_interval_s: float = Field(
+        0.0005, gt=0, description="sys.setswitchinterval of the server (Python's default: 0.005).")
+
+    # --- input limits ------------------------------------------------------------------
+    max_message_bytes: int = Field(1 << 20, ge=64, description="Largest WebSocket message accepted.")
+    max_frames_per_message: int = Field(1000, ge=1)
+    max_consecutive_errors: int = Field(
+        10, ge=1, description="Invalid messages in a row before the socket is closed (1008)."
+    )
+    log_write_batch: int = Field(
+        2000, ge=1, description="Most readings in one group commit of the readings log."
+    )
+
+    @model_validator(mode="after")
+    def _check_ranges(self) -> "Settings":
+        if self.histogram_log10_min >= self.histogram_log10_max:
+            raise ValueError("histogram_log10_min must be below histogram_log10_max")
+        return self
+
+    @property
+    def resolved_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'hordewatch.db').resolve()}"
+
+    @property
+    def admin_token_file(self) -> Path:
+        return self.data_dir / "admin-token"
+
+    @property
+    def ws_protocol_max_bytes(self) -> int:
+        # The protocol-level limit is above the application's, so that a message a little
+        # too large gets an error frame naming the problem; only a far larger one is cut by
+        # the WebSocket layer itself (close 1009).
+        return 4 * self.max_message_bytes
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

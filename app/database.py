@@ -1,0 +1,88 @@
+"""The SQLAlchemy engine, the declarative base and the request-scoped session."""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+
+from sqlalchemy import DateTime, Engine, MetaData, create_engine, event
+from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+from sqlalchemy.types import TypeDecorator
+
+from app.config import Settings
+
+# Explicit constraint names: Alembic can then drop and alter them on both SQLite and
+# Postgres, and autogenerate compares like with like.
+NAMING_CONVENTION = {
+    "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+class UtcDateTime(TypeDecorator):
+    """A timezone-aware UTC datetime on every backend (SQLite stores it naive)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value, dialect):
+        if value is not None and value.tzinfo is None:
+            raise ValueError("naive datetime given to a UTC column")
+        return value.astimezone(timezone.utc) if value is not None else None
+
+    def process_result_value(self, value, dialect):
+        if value is not None and value.tzinfo is None:
+            value = value.replace(tzinfo=timezone.utc)
+        return value
+
+
+def utc_now() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+def make_engine(settings: Settings) -> Engine:
+    url = settings.resolved_database_url
+    if url.startswith("sqlite"):
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        # Many learner threads and one log writer share the file: WAL lets readers run
+        # beside the single writer, and the busy timeout makes writers queue, not fail.
+        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 60})
+        synchronous = settings.sqlite_synchronous
+
+        @event.listens_for(engine, "connect")
+        def _sqlite_pragmas(dbapi_connection, _record):
+            cursor = dbapi_connection.cursor()
+            cursor.execute("PRAGMA journal_mode=WAL")
+            cursor.execute(f"PRAGMA synchronous={synchronous}")
+            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.close()
+
+        return engine
+    # One connection per learner thread at most, plus the log writer and the requests.
+    return create_engine(url, pool_size=10, max_overflow=40, pool_pre_ping=True)
+
+
+def make_session_factory(engine: Engine) -> sessionmaker[Session]:
+    return sessionmaker(engine, expire_on_commit=False)
+
+
+def in_range(query, t_column, seq_column, start: float | None, end: float | None, after_seq: int | None):
+    """Restrict a query to device times in [start, end] and seqs after ``after_seq`` (paging)."""
+    if start is not None:
+        query = query.where(t_column >= start)
+    if end is not None:
+        query = query.where(t_column <= end)
+    if after_seq is not None:
+        query = query.where(seq_column > after_seq)
+    return query
+
+
+def one_page(rows: list, limit: int) -> tuple[list, bool]:
+    """The first ``limit`` of ``limit + 1`` fetched rows, and whether there are more."""
+    return rows[:limit], len(rows) > limit

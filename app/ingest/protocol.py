@@ -1,0 +1,193 @@
+"""The ingest wire protocol: parsing and checking a WebSocket message into frames.
+
+Text messages are JSON: one frame ``{"seq": int, "t": float, "values": [float, ...]}``, a
+batch ``{"frames": [frame, ...]}``, or a JSON list of frames. Binary messages are whole
+records of little-endian ``int64 seq, float64 t, float64 values[n_sensors]``.
+A message is accepted or refused whole; a refusal names the problem and the frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pydantic_core
+
+FRAME_FIELDS = ("seq", "t", "values")
+
+
+class ErrorCode:
+    MALFORMED_JSON = "malformed_json"
+    MALFORMED_BINARY = "malformed_binary"
+    MESSAGE_TOO_LARGE = "message_too_large"
+    TOO_MANY_FRAMES = "too_many_frames"
+    UNKNOWN_FIELD = "unknown_field"
+    MISSING_FIELD = "missing_field"
+    INVALID_FRAME = "invalid_frame"
+    WRONG_VALUE_COUNT = "wrong_value_count"
+    NON_FINITE_VALUE = "non_finite_value"
+    SEQ_NOT_INCREASING = "seq_not_increasing"
+    SEQ_CONFLICT = "seq_conflict"
+    STORAGE_UNAVAILABLE = "storage_unavailable"
+
+
+class FrameError(Exception):
+    """A refused message: ``code`` is stable for programs, ``detail`` is for people."""
+
+    def __init__(self, code: str, detail: str, seq: int | None = None):
+        super().__init__(detail)
+        self.code = code
+        self.detail = detail
+        self.seq = seq
+
+    def as_message(self) -> dict:
+        return {"type": "error", "seq": self.seq, "code": self.code, "detail": self.detail}
+
+
+@dataclass
+class Frames:
+    """The frames of one message, in message order."""
+
+    seqs: np.ndarray  # int64
+    times: np.ndarray  # float64
+    values: np.ndarray  # float64, n_frames x n_sensors
+
+
+def binary_record_dtype(n_sensors: int) -> np.dtype:
+    return np.dtype([("seq", "<i8"), ("t", "<f8"), ("values", "<f8", (n_sensors,))])
+
+
+def encode_binary(seqs, times, values) -> bytes:
+    """The binary form of frames (what a compact client sends)."""
+    values = np.asarray(values, dtype=np.float64)
+    records = np.empty(len(values), dtype=binary_record_dtype(values.shape[1]))
+    records["seq"], records["t"], records["values"] = seqs, times, values
+    return records.tobytes()
+
+
+def parse_message(message: str | bytes, sensor_names: list[str], max_bytes: int, max_frames: int) -> Frames:
+    size = len(message.encode() if isinstance(message, str) else message)
+    if size > max_bytes:
+        raise FrameError(ErrorCode.MESSAGE_TOO_LARGE,
+                         f"message of {size} bytes is larger than the limit of {max_bytes} bytes")
+    if isinstance(message, bytes):
+        frames = _parse_binary(message, len(sensor_names))
+    else:
+        frames = _parse_json(message, sensor_names, max_frames)
+    if len(frames.seqs) > max_frames:
+        raise FrameError(ErrorCode.TOO_MANY_FRAMES,
+                         f"message holds {len(frames.seqs)} frames, more than the limit of {max_frames}")
+    _check_finite(frames, sensor_names)
+    steps = np.diff(frames.seqs)
+    if steps.size and np.any(steps <= 0):
+        bad = int(np.argmax(steps <= 0)) + 1
+        raise FrameError(ErrorCode.SEQ_NOT_INCREASING,
+                         f"frame {bad} has seq {int(frames.seqs[bad])}, not above the previous frame's "
+                         f"seq {int(frames.seqs[bad - 1])}", int(frames.seqs[bad]))
+    return frames
+
+
+def _parse_binary(message: bytes, n_sensors: int) -> Frames:
+    dtype = binary_record_dtype(n_sensors)
+    if not message or len(message) % dtype.itemsize:
+        raise FrameError(ErrorCode.MALFORMED_BINARY,
+                         f"binary message of {len(message)} bytes is not a whole number of {dtype.itemsize}-byte "
+                         f"records (little-endian int64 seq, float64 t, {n_sensors} float64 values)")
+    records = np.frombuffer(message, dtype=dtype)
+    if np.any(records["seq"] < 0):
+        bad = int(np.argmax(records["seq"] < 0))
+        raise FrameError(ErrorCode.INVALID_FRAME, f"frame {bad}: seq must be a non-negative integer",
+                         int(records["seq"][bad]))
+    return Frames(records["seq"].astype(np.int64), records["t"].astype(np.float64),
+                  records["values"].astype(np.float64))
+
+
+def _parse_json(message: str, sensor_names: list[str], max_frames: int) -> Frames:
+    try:
+        document = pydantic_core.from_json(message)  # parses floats exactly, as Python's json does
+    except ValueError as error:
+        raise FrameError(ErrorCode.MALFORMED_JSON, f"message is not valid JSON: {error}") from None
+    if isinstance(document, dict) and "frames" in document:
+        extra = sorted(set(document) - {"frames"})
+        if extra:
+            raise FrameError(ErrorCode.UNKNOWN_FIELD,
+                             f"unknown field(s) {extra} in a batch; a batch is exactly {{\"frames\": [...]}}")
+        document = document["frames"]
+        if not isinstance(document, list):
+            raise FrameError(ErrorCode.INVALID_FRAME, "'frames' must be a list of frames")
+    if isinstance(document, dict):
+        document = [document]
+    elif not isinstance(document, list):
+        raise FrameError(ErrorCode.INVALID_FRAME,
+                         "a message must be a frame object, {\"frames\": [...]}, or a list of frames")
+    if not document:
+        raise FrameError(ErrorCode.INVALID_FRAME, "the batch holds no frames")
+    if len(document) > max_frames:
+        raise FrameError(ErrorCode.TOO_MANY_FRAMES,
+                         f"message holds {len(document)} frames, more than the limit of {max_frames}")
+    n_sensors = len(sensor_names)
+    seqs = np.empty(len(document), dtype=np.int64)
+    times = np.empty(len(document), dtype=np.float64)
+    values = np.empty((len(document), n_sensors), dtype=np.float64)
+    for index, frame in enumerate(document):
+        seqs[index], times[index], values[index] = _check_frame(index, frame, sensor_names)
+    return Frames(seqs, times, values)
+
+
+def _is_number(value) -> bool:
+    return type(value) is float or type(value) is int  # not bool, not str
+
+
+def _check_frame(index: int, frame, sensor_names: list[str]):
+    if not isinstance(frame, dict):
+        raise FrameError(ErrorCode.INVALID_FRAME, f"frame {index} is a {type(frame).__name__}, not an object")
+    seq = frame.get("seq")
+    seq = seq if type(seq) is int else None
+    extra = sorted(set(frame) - set(FRAME_FIELDS))
+    if extra:
+        raise FrameError(ErrorCode.UNKNOWN_FIELD,
+                         f"unknown field(s) {extra} in frame {index}; a frame has exactly {list(FRAME_FIELDS)}", seq)
+    missing = [name for name in FRAME_FIELDS if name not in frame]
+    if missing:
+        raise FrameError(ErrorCode.MISSING_FIELD, f"frame {index} lacks field(s) {missing}", seq)
+    if seq is None or seq < 0 or seq >= 2**63:
+        raise FrameError(ErrorCode.INVALID_FRAME,
+                         f"frame {index}: seq must be a non-negative 64-bit integer, got {frame['seq']!r}")
+    t = frame["t"]
+    if not _is_number(t):
+        raise FrameError(ErrorCode.INVALID_FRAME, f"frame {index}: t must be a number, got {t!r}", seq)
+    raw_values = frame["values"]
+    if not isinstance(raw_values, list):
+        raise FrameError(ErrorCode.INVALID_FRAME, f"frame {index}: values must be a list of numbers", seq)
+    if len(raw_values) != len(sensor_names):
+        raise FrameError(ErrorCode.WRONG_VALUE_COUNT,
+                         f"frame {index} (seq {seq}) has {len(raw_values)} values; this device has "
+                         f"{len(sensor_names)} sensors, one value each", seq)
+    for position, value in enumerate(raw_values):
+        if not _is_number(value):
+            raise FrameError(ErrorCode.INVALID_FRAME,
+                             f"frame {index} (seq {seq}): values[{position}] ({sensor_names[position]}) "
+                             f"must be a number, got {value!r}", seq)
+    try:
+        return seq, float(t), np.array(raw_values, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64: as unusable as an infinity
+        raise FrameError(ErrorCode.NON_FINITE_VALUE,
+                         f"frame {index} (seq {seq}) holds an integer too large for a float64", seq) from None
+
+
+def _check_finite(frames: Frames, sensor_names: list[str]) -> None:
+    bad_times = ~np.isfinite(frames.times)
+    if bad_times.any():
+        index = int(np.argmax(bad_times))
+        raise FrameError(ErrorCode.NON_FINITE_VALUE,
+                         f"frame {index} (seq {int(frames.seqs[index])}): t is {frames.times[index]!r}, not finite",
+                         int(frames.seqs[index]))
+    bad_values = ~np.isfinite(frames.values)
+    if bad_values.any():
+        index, position = (int(i) for i in np.argwhere(bad_values)[0])
+        value = frames.values[index, position]
+        raise FrameError(ErrorCode.NON_FINITE_VALUE,
+                         f"frame {index} (seq {int(frames.seqs[index])}): values[{position}] "
+                         f"({sensor_names[position]}) is {'NaN' if math.isnan(value) else repr(value)}, not finite",
+                         int(frames.seqs[index]))

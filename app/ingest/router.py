@@ -1,0 +1,136 @@
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from fastapi import APIRouter, HTTPException, WebSocket, status
+from fastapi.responses import JSONResponse
+from starlette.websockets import WebSocketDisconnect
+
+from app.deps import AdminDep, AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, RuntimeDep, SessionDep, StartQuery
+from app.devices.service import device_for_token, get_device
+from app.ingest import service
+from app.ingest.protocol import ErrorCode, FrameError, parse_message
+from app.ingest.schemas import CheckpointRead, ModelState, ReadingsPage
+from app.runtime import Runtime
+from app.security import bearer_token
+
+log = logging.getLogger("hordewatch.ingest")
+
+router = APIRouter(tags=["ingest"])
+
+INGEST_PATH = "/ws/devices/{device_id}/ingest"
+POLICY_VIOLATION = 1008
+
+
+@router.get(INGEST_PATH, status_code=status.HTTP_426_UPGRADE_REQUIRED,
+            responses={426: {"description": "This path is a WebSocket; connect with a WebSocket client."}})
+def ingest_websocket_protocol(device_id: int) -> JSONResponse:
+    """**WebSocket** (documented here because OpenAPI has no WebSockets): a device streams readings.
+
+    Authenticate with the device's ingest token: `Authorization: Bearer <token>` or `?token=<token>`.
+    A refused handshake is an HTTP 401 (missing or invalid token), 403 (another device's token) or
+    404 (no such device) with a JSON `detail`.
+
+    The server first sends `{"type": "hello", "device_id", "n_sensors", "sensors", "last_stored_seq",
+    "max_message_bytes", "max_frames_per_message"}`. Then each message from the device is either
+    - a text message: one frame `{"seq": int, "t": float, "values": [float, ...]}` (one value per sensor),
+      a batch `{"frames": [frame, ...]}`, or a JSON list of frames; or
+    - a binary message: whole records of little-endian `int64 seq, float64 t, float64 values[n_sensors]`.
+
+    `seq` must increase. Each message is answered, in order, by
+    - `{"type": "ack", "seq": <last seq of the message>, "new": <frames newly stored>}` once its
+      readings are committed to the readings log. Frames at or below the last stored seq that are exact
+      resends of stored readings are acknowledged again and not learned twice (`new` counts the others);
+    - or `{"type": "error", "seq": <offending seq or null>, "code": ..., "detail": ...}`: nothing of the
+      message is stored. Codes: malformed_json, malformed_binary, message_too_large, too_many_frames,
+      unknown_field, missing_field, invalid_frame, wrong_value_count, non_finite_value,
+      seq_not_increasing, seq_conflict, storage_unavailable.
+
+    After `max_consecutive_errors` refused messages in a row the server closes with 1008 (policy
+    violation) and a reason; a message beyond 4 x `max_message_bytes` is cut by the WebSocket layer (1009).
+    """
+    raise HTTPException(status.HTTP_426_UPGRADE_REQUIRED,
+                        detail=f"{INGEST_PATH.format(device_id=device_id)} is a WebSocket endpoint")
+
+
+@router.websocket(INGEST_PATH)
+async def ingest(websocket: WebSocket, device_id: int) -> None:
+    runtime: Runtime = websocket.app.state.runtime
+    token = bearer_token(websocket.headers.get("authorization")) or websocket.query_params.get("token")
+    device, refusal_status, detail = await asyncio.to_thread(_authenticate, runtime, device_id, token)
+    if device is None:
+        await websocket.send_denial_response(JSONResponse({"detail": detail}, status_code=refusal_status))
+        return
+    settings = runtime.settings
+    sensor_names = [sensor["name"] for sensor in device["sensors"]]
+    state = await runtime.ingest.device(device_id, sensor_names)
+    await websocket.accept()
+    state.connections.add(websocket)
+    try:
+        await websocket.send_json({
+            "type": "hello", "device_id": device_id, "n_sensors": len(sensor_names), "sensors": sensor_names,
+            "last_stored_seq": state.last_stored_seq, "max_message_bytes": settings.max_message_bytes,
+            "max_frames_per_message": settings.max_frames_per_message,
+        })
+        consecutive_errors = 0
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            data = message.get("text")
+            if data is None:
+                data = message.get("bytes") or b""
+            try:
+                frames = parse_message(data, sensor_names, settings.max_message_bytes,
+                                       settings.max_frames_per_message)
+                accepted = await runtime.ingest.store(state, frames)
+            except FrameError as error:
+                # The server's own trouble (storage) is not the device's abuse.
+                consecutive_errors += error.code != ErrorCode.STORAGE_UNAVAILABLE
+                await websocket.send_json(error.as_message())
+                if consecutive_errors >= settings.max_consecutive_errors:
+                    await websocket.close(POLICY_VIOLATION,
+                                          f"{consecutive_errors} invalid messages in a row; last: {error.code}")
+                    break
+                continue
+            consecutive_errors = 0
+            await websocket.send_json({"type": "ack", "seq": accepted.last_seq, "new": accepted.new_frames})
+    except (WebSocketDisconnect, RuntimeError):
+        # RuntimeError: the socket was closed under us (device deleted, server stopping).
+        pass
+    finally:
+        state.connections.discard(websocket)
+
+
+def _authenticate(runtime: Runtime, device_id: int, token: str | None):
+    with runtime.session_factory() as session:
+        device, refusal_status, detail = device_for_token(session, device_id, token)
+        if device is None:
+            return None, refusal_status, detail
+        return {"id": device.id, "sensors": device.sensors}, 200, ""
+
+
+@router.get("/api/devices/{device_id}/readings", dependencies=[ReaderDep])
+def list_readings(device_id: int, session: SessionDep, start: StartQuery = None, end: EndQuery = None,
+                  after_seq: AfterSeqQuery = None, limit: LimitQuery = 1000) -> ReadingsPage:
+    """The readings log of a device, in seq order."""
+    return service.readings_page(session, get_device(session, device_id), start, end, after_seq, limit)
+
+
+@router.get("/api/devices/{device_id}/model", dependencies=[ReaderDep])
+def get_model_state(device_id: int, session: SessionDep, runtime: RuntimeDep) -> ModelState:
+    """Where the device's Horde is, with a digest of its whole state (for bit-identity checks)."""
+    return service.model_state(session, runtime, get_device(session, device_id))
+
+
+@router.post("/api/devices/{device_id}/checkpoints", status_code=status.HTTP_201_CREATED, dependencies=[AdminDep])
+def create_checkpoint(device_id: int, session: SessionDep, runtime: RuntimeDep) -> CheckpointRead:
+    """Checkpoint the device's Horde now, at the last reading it has learned."""
+    return service.checkpoint_now(runtime, get_device(session, device_id))
+
+
+@router.get("/api/devices/{device_id}/checkpoints", dependencies=[ReaderDep])
+def list_checkpoints(device_id: int, session: SessionDep) -> list[CheckpointRead]:
+    """The device's kept checkpoints, newest first (metadata, not the state)."""
+    return service.list_checkpoints(session, get_device(session, device_id))

@@ -1,0 +1,295 @@
+"""Ingestion: the group-committing readings-log writer and each device's accept/dedup rules."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import queue
+import threading
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+from fastapi import HTTPException, status
+from sqlalchemy import func, insert, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.database import in_range, one_page, utc_now
+from app.devices.models import Device
+from app.devices.service import last_stored_seq
+from app.ingest.learner import DeviceLearner
+from app.ingest.models import VALUES_DTYPE, Checkpoint, Reading
+from app.ingest.protocol import ErrorCode, FrameError, Frames
+from app.ingest.schemas import CheckpointRead, ModelState, ReadingsPage
+
+if TYPE_CHECKING:  # the runtime imports this module
+    from app.runtime import Runtime
+
+log = logging.getLogger("hordewatch.ingest")
+
+
+@dataclass
+class _PendingAppend:
+    device_id: int
+    rows: list[dict]
+    loop: asyncio.AbstractEventLoop
+    done: asyncio.Future
+
+
+def _resolve(pending: _PendingAppend, error: BaseException | None) -> None:
+    def settle() -> None:
+        if pending.done.done():  # the connection went away meanwhile
+            return
+        if error is None:
+            pending.done.set_result(None)
+        else:
+            pending.done.set_exception(error)
+
+    pending.loop.call_soon_threadsafe(settle)
+
+
+class ReadingLogWriter:
+    """One thread that appends readings to the log in group commits.
+
+    Every append waiting when a commit starts goes into that one transaction, so many
+    devices share one fsync; each append's future resolves only after the commit.
+    """
+
+    def __init__(self, session_factory: sessionmaker[Session], max_batch_rows: int,
+                 on_committed: Callable[[set[int]], None]):
+        self.session_factory = session_factory
+        self.max_batch_rows = max_batch_rows
+        self.on_committed = on_committed
+        self._queue: queue.SimpleQueue[_PendingAppend | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="readings-log-writer", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._queue.put(None)
+        self._thread.join()
+
+    async def append(self, device_id: int, rows: list[dict]) -> None:
+        loop = asyncio.get_running_loop()
+        pending = _PendingAppend(device_id, rows, loop, loop.create_future())
+        self._queue.put(pending)
+        await pending.done
+
+    def _run(self) -> None:
+        stopping = False
+        while not stopping:
+            first = self._queue.get()
+            if first is None:
+                break
+            batch, n_rows = [first], len(first.rows)
+            while n_rows < self.max_batch_rows:
+                try:
+                    pending = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if pending is None:
+                    stopping = True
+                    break
+                batch.append(pending)
+                n_rows += len(pending.rows)
+            self._commit(batch)
+
+    def _commit(self, batch: list[_PendingAppend]) -> None:
+        try:
+            self._insert([row for pending in batch for row in pending.rows])
+            errors = {id(pending): None for pending in batch}
+        except Exception as error:
+            if len(batch) == 1:
+                errors = {id(batch[0]): error}
+            else:
+                # One bad append must not fail the others: retry each on its own.
+                errors = {}
+                for pending in batch:
+                    try:
+                        self._insert(pending.rows)
+                        errors[id(pending)] = None
+                    except Exception as single_error:
+                        errors[id(pending)] = single_error
+        committed = {pending.device_id for pending in batch if errors[id(pending)] is None}
+        if committed:
+            self.on_committed(committed)
+        for pending in batch:
+            if errors[id(pending)] is not None:
+                log.warning("readings of device %s not stored: %s", pending.device_id, errors[id(pending)])
+            _resolve(pending, errors[id(pending)])
+
+    def _insert(self, rows: list[dict]) -> None:
+        with self.session_factory() as session:
+            session.execute(insert(Reading), rows)
+            session.commit()
+
+
+@dataclass
+class DeviceIngest:
+    """What the ingest side knows of one device: its sensors and the top of its log."""
+
+    device_id: int
+    sensor_names: list[str]
+    last_stored_seq: int | None
+    # Serialises accept-check-store for one device across its connections, so that two
+    # sockets of one device can never both store the same seq.
+    lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    connections: set = field(default_factory=set)
+    deleted: bool = False
+
+
+@dataclass
+class Accepted:
+    last_seq: int
+    new_frames: int
+
+
+class IngestHub:
+    """The ingest state of every device that has connected since the server started."""
+
+    def __init__(self, session_factory: sessionmaker[Session], writer: ReadingLogWriter):
+        self.session_factory = session_factory
+        self.writer = writer
+        self._devices: dict[int, DeviceIngest] = {}
+        self._loading = asyncio.Lock()
+
+    async def device(self, device_id: int, sensor_names: list[str]) -> DeviceIngest:
+        async with self._loading:
+            state = self._devices.get(device_id)
+            if state is None:
+                last = await asyncio.to_thread(self._last_stored_seq, device_id)
+                state = DeviceIngest(device_id, sensor_names, last)
+                self._devices[device_id] = state
+            return state
+
+    def peek(self, device_id: int) -> DeviceIngest | None:
+        return self._devices.get(device_id)
+
+    def _last_stored_seq(self, device_id: int) -> int | None:
+        with self.session_factory() as session:
+            return session.scalar(select(func.max(Reading.seq)).where(Reading.device_id == device_id))
+
+    async def forget(self, device_id: int, reason: str) -> None:
+        """The device was deleted: close its sockets."""
+        state = self._devices.pop(device_id, None)
+        if state is None:
+            return
+        state.deleted = True
+        for websocket in list(state.connections):
+            try:
+                await websocket.close(code=1008, reason=reason)
+            except Exception:  # already closing
+                pass
+
+    async def store(self, state: DeviceIngest, frames: Frames) -> Accepted:
+        """Append the frames not yet in the log; acknowledge the resent ones again.
+
+        Frames at or below the log's top must be exact resends of stored readings (a device
+        resending what it did not see acknowledged); they are not stored or learned again.
+        """
+        async with state.lock:
+            if state.deleted:
+                raise FrameError(ErrorCode.STORAGE_UNAVAILABLE, "this device was deleted")
+            last = -1 if state.last_stored_seq is None else state.last_stored_seq
+            n_resent = int(np.searchsorted(frames.seqs, last, side="right"))
+            if n_resent:
+                try:
+                    await asyncio.to_thread(self._check_resent, state, frames, n_resent)
+                except FrameError:
+                    raise
+                except Exception:
+                    raise FrameError(ErrorCode.STORAGE_UNAVAILABLE,
+                                     "the readings log could not be read; nothing was acknowledged, send again",
+                                     int(frames.seqs[-1])) from None
+            new = slice(n_resent, len(frames.seqs))
+            if new.start < new.stop:
+                received_at = utc_now()
+                rows = [
+                    {"device_id": state.device_id, "seq": int(seq), "t": float(t),
+                     "values": values.astype(VALUES_DTYPE).tobytes(), "received_at": received_at}
+                    for seq, t, values in zip(frames.seqs[new], frames.times[new], frames.values[new])
+                ]
+                try:
+                    await self.writer.append(state.device_id, rows)
+                except Exception:
+                    await self._reload_last_stored_seq(state)
+                    raise FrameError(ErrorCode.STORAGE_UNAVAILABLE,
+                                     "the readings could not be stored; nothing was acknowledged, send them again",
+                                     int(frames.seqs[-1])) from None
+                state.last_stored_seq = int(frames.seqs[-1])
+            return Accepted(int(frames.seqs[-1]), new.stop - new.start)
+
+    async def _reload_last_stored_seq(self, state: DeviceIngest) -> None:
+        # A failed commit may still have landed (the connection died after COMMIT): read the
+        # top of the log again, so that the resend is recognised as one.
+        try:
+            state.last_stored_seq = await asyncio.to_thread(self._last_stored_seq, state.device_id)
+        except Exception:
+            pass
+
+    def _check_resent(self, state: DeviceIngest, frames: Frames, n_resent: int) -> None:
+        seqs = [int(seq) for seq in frames.seqs[:n_resent]]
+        with self.session_factory() as session:
+            stored = {
+                seq: (t, values) for seq, t, values in session.execute(
+                    select(Reading.seq, Reading.t, Reading.values)
+                    .where(Reading.device_id == state.device_id, Reading.seq.in_(seqs)))
+            }
+        for index, seq in enumerate(seqs):
+            if seq not in stored:
+                raise FrameError(ErrorCode.SEQ_NOT_INCREASING,
+                                 f"frame {index} has seq {seq}, not above the last stored seq "
+                                 f"{state.last_stored_seq} and not a stored reading", seq)
+            t, values = stored[seq]
+            if t != frames.times[index] or values != frames.values[index].astype(VALUES_DTYPE).tobytes():
+                raise FrameError(ErrorCode.SEQ_CONFLICT,
+                                 f"seq {seq} is already stored with other t or values", seq)
+
+
+# ------------------------------------------------------------------------ REST services
+def readings_page(session: Session, device: Device, start: float | None, end: float | None,
+                  after_seq: int | None, limit: int) -> ReadingsPage:
+    query = select(Reading.seq, Reading.t, Reading.values).where(Reading.device_id == device.id)
+    query = in_range(query, Reading.t, Reading.seq, start, end, after_seq)
+    rows, more = one_page(session.execute(query.order_by(Reading.seq).limit(limit + 1)).all(), limit)
+    return ReadingsPage(
+        device_id=device.id, sensors=[sensor["name"] for sensor in device.sensors],
+        seq=[row.seq for row in rows], t=[row._mapping["t"] for row in rows],
+        values=[np.frombuffer(row.values, dtype=VALUES_DTYPE).tolist() for row in rows],
+        next_after_seq=rows[-1].seq if more else None,
+    )
+
+
+def running_learner(runtime: Runtime, device: Device) -> DeviceLearner:
+    learner = runtime.learners.get(device.id)
+    if learner is None or learner.model is None:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"the learner of device {device.id} is not running yet")
+    return learner
+
+
+def model_state(session: Session, runtime: Runtime, device: Device) -> ModelState:
+    learner = running_learner(runtime, device)
+    snapshot = learner.snapshot()
+    return ModelState(device_id=device.id, learned_seq=snapshot.learned_seq,
+                      last_stored_seq=last_stored_seq(session, runtime, device.id),
+                      steps=snapshot.steps, state_sha256=snapshot.state_sha256, learner_state=learner.state)
+
+
+def checkpoint_now(runtime: Runtime, device: Device) -> CheckpointRead:
+    try:
+        info = running_learner(runtime, device).request_checkpoint().result(timeout=120)
+    except HTTPException:
+        raise
+    except Exception as error:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"checkpoint failed: {error}")
+    return CheckpointRead(**vars(info))
+
+
+def list_checkpoints(session: Session, device: Device) -> list[CheckpointRead]:
+    rows = session.execute(
+        select(Checkpoint.id, Checkpoint.seq, Checkpoint.steps, Checkpoint.state_sha256, Checkpoint.created_at,
+               func.length(Checkpoint.state).label("size_bytes"))
+        .where(Checkpoint.device_id == device.id).order_by(Checkpoint.seq.desc())
+    ).all()
+    return [CheckpointRead(**row._mapping) for row in rows]

@@ -1,0 +1,55 @@
+"""The FastAPI app factory."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from app.config import Settings, get_settings
+from app.devices.router import router as devices_router
+from app.ingest.router import router as ingest_router
+from app.monitoring.router import router as monitoring_router
+from app.runtime import Runtime
+
+DESCRIPTION = """Sensor-fault monitoring for sensor-rich robots. Devices stream readings over a
+WebSocket (`/ws/devices/{device_id}/ingest`, described below as a GET); per device a Horde of GVFs
+learns online with TIDBD, and its step sizes are kept as histograms. Send
+`Authorization: Bearer <admin token>` (or the viewer token, to read)."""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        runtime = Runtime(settings)
+        runtime.start()
+        app.state.runtime = runtime
+        try:
+            yield
+        finally:
+            runtime.stop()
+
+    app = FastAPI(title="hordewatch", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
+
+    @app.get("/health", tags=["health"])
+    def health() -> dict:
+        """The process is up and serving."""
+        return {"status": "ok"}
+
+    app.include_router(devices_router)
+    app.include_router(ingest_router)
+    app.include_router(monitoring_router)
+    return app
+
+
+def route_paths(routes) -> set[str]:
+    """Every path an app (or router) serves, HTTP and WebSocket, through included routers."""
+    paths: set[str] = set()
+    for route in routes:
+        if hasattr(route, "path"):
+            paths.add(route.path)
+        elif hasattr(route, "original_router"):  # FastAPI's included router, prefixes none here
+            paths |= route_paths(route.original_router.routes)
+    return paths

@@ -1,0 +1,37 @@
+from __future__ import annotations
+
+from fastapi import APIRouter, Query
+
+from app.deps import AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, SessionDep, StartQuery
+from app.devices.service import get_device
+from app.monitoring import service
+from app.monitoring.schemas import PredictionsPage, SnapshotDetail, SnapshotSummary
+
+router = APIRouter(tags=["monitoring"], dependencies=[ReaderDep])
+
+@router.get("/api/devices/{device_id}/predictions")
+def get_predictions(
+    device_id: int, session: SessionDep,
+    sensor: list[str] | None = Query(None, description="Sensor name(s); default: all."),
+    start: StartQuery = None, end: EndQuery = None, after_seq: AfterSeqQuery = None, limit: LimitQuery = 1000,
+) -> PredictionsPage:
+    """Readings and each GVF's prediction per sensor over a time range, in seq order."""
+    return service.predictions_page(session, get_device(session, device_id), sensor, start, end, after_seq, limit)
+
+
+@router.get("/api/devices/{device_id}/step-size-snapshots")
+def list_step_size_snapshots(
+    device_id: int, session: SessionDep, start: StartQuery = None, end: EndQuery = None, limit: LimitQuery = 1000,
+    newest_first: bool = Query(False, description="Newest first (limit=1: the latest snapshot)."),
+) -> list[SnapshotSummary]:
+    """The device's step-size snapshots (one every K learning steps) over a time range."""
+    return service.list_snapshots(session, get_device(session, device_id), start, end, limit, newest_first)
+
+
+@router.get("/api/devices/{device_id}/step-size-snapshots/{snapshot_id}")
+def get_step_size_snapshot(
+    device_id: int, snapshot_id: int, session: SessionDep,
+    sensor: str | None = Query(None, description="One sensor's GVF only; default: every GVF."),
+) -> SnapshotDetail:
+    """One snapshot's histograms of log10 step size, for every GVF or one sensor's."""
+    return service.snapshot_detail(session, get_device(session, device_id), snapshot_id, sensor)

@@ -1,0 +1,72 @@
+"""What a running server holds besides its routes: the database, the log writer, the learners."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from sqlalchemy import select
+
+from app.config import Settings
+from app.database import make_engine, make_session_factory
+from app.devices.models import Device
+from app.devices.schemas import EngineProfile
+from app.ingest.learner import LearnerPool
+from app.ingest.model import warm_up_engine
+from app.ingest.service import IngestHub, ReadingLogWriter
+from app.migrations import current_revision, head_revision
+
+log = logging.getLogger("hordewatch")
+
+
+class SchemaNotCurrent(RuntimeError):
+    pass
+
+
+def resolve_admin_token(settings: Settings) -> str | None:
+    if settings.admin_token is not None:
+        return settings.admin_token.get_secret_value()
+    if settings.admin_token_file.is_file():
+        return settings.admin_token_file.read_text().strip() or None
+    return None
+
+
+class Runtime:
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.admin_token = resolve_admin_token(settings)
+        self.viewer_token = settings.viewer_token.get_secret_value() if settings.viewer_token else None
+        self.engine = make_engine(settings)
+        self.session_factory = make_session_factory(self.engine)
+        self.learners = LearnerPool(settings, self.session_factory)
+        self.log_writer = ReadingLogWriter(self.session_factory, settings.log_write_batch,
+                                           on_committed=self.learners.notify)
+        self.ingest = IngestHub(self.session_factory, self.log_writer)
+
+    def start(self) -> None:
+        # Learner threads run numpy in many short GIL-releasing calls; with Python's default
+        # 5 ms switch interval the event loop and the log writer, which need the GIL back
+        # after every socket or database call, queue behind them and acks wait. A shorter
+        # interval hands the GIL back to them sooner.
+        sys.setswitchinterval(self.settings.gil_switch_interval_s)
+        found, head = current_revision(self.engine), head_revision()
+        if found != head:
+            raise SchemaNotCurrent(
+                f"database schema is at revision {found}, the code needs {head}: run `hordewatch migrate`"
+            )
+        warm_up_engine()
+        self.log_writer.start()
+        with self.session_factory() as session:
+            devices = session.scalars(select(Device).order_by(Device.id)).all()
+        for device in devices:
+            self.start_learner(device)
+        log.info("started: %d device learners", len(devices))
+
+    def start_learner(self, device: Device) -> None:
+        self.learners.start(device.id, device.sensors, EngineProfile.model_validate(device.engine_profile))
+
+    def stop(self) -> None:
+        # Learners last-learn and checkpoint after the writer has stored what was accepted.
+        self.log_writer.stop()
+        self.learners.stop_all()
+        self.engine.dispose()
