@@ -12,6 +12,11 @@ import numpy as np
 
 __all__ = ["SelectiveKanervaCoder"]
 
+# Candidates beyond n_active that the float32 stage keeps for the exact float64 ranking.
+_CANDIDATE_MARGIN = 64
+# Observations ranked together in the float64 stage (bounds its temporary array).
+_ROWS_PER_CHUNK = 16
+
 
 class SelectiveKanervaCoder:
     """Binary features from the ``n_active`` prototypes nearest to an observation.
@@ -97,6 +102,9 @@ class SelectiveKanervaCoder:
         # |p - x|^2 = |p|^2 - 2 p.x + |x|^2; the last term is the same for every
         # prototype, so the ranking needs only the first two: one matrix-vector product.
         self._half_squared_norms = 0.5 * np.einsum("ij,ij->i", self.prototypes, self.prototypes)
+        self._max_half_squared_norm = float(self._half_squared_norms.max())
+        self._prototypes32 = self.prototypes.astype(np.float32)
+        self._half_squared_norms32 = self._half_squared_norms.astype(np.float32)
         self.n_features = self.n_prototypes + int(self.bias)
 
     def state_dict(self) -> dict:
@@ -149,14 +157,54 @@ class SelectiveKanervaCoder:
         return values
 
     def _nearest(self, observations: np.ndarray) -> np.ndarray:
-        # Ranking key: 0.5 |p|^2 - p.x, the squared distance halved, less 0.5 |x|^2.
-        scores = self._half_squared_norms[None, :] - observations @ self.prototypes.T
-        if self.n_active < self.n_prototypes:
-            nearest = np.argpartition(scores, self.n_active - 1, axis=1)[:, : self.n_active]
+        if self.n_active + _CANDIDATE_MARGIN >= self.n_prototypes:
+            nearest = self._nearest_exact(observations)
         else:
-            nearest = np.broadcast_to(np.arange(self.n_prototypes), scores.shape)
+            nearest = np.vstack([
+                self._nearest_two_stage(observations[start:start + _ROWS_PER_CHUNK])
+                for start in range(0, len(observations), _ROWS_PER_CHUNK)
+            ])
         nearest = np.sort(nearest, axis=1).astype(np.int64, copy=False)
         if self.bias:
             bias_column = np.full((len(nearest), 1), self.n_prototypes, dtype=np.int64)
             nearest = np.hstack([nearest, bias_column])
+        return nearest
+
+    def _nearest_exact(self, observations: np.ndarray) -> np.ndarray:
+        # Ranking key: 0.5 |p|^2 - p.x, the squared distance halved, less 0.5 |x|^2.
+        scores = self._half_squared_norms[None, :] - observations @ self.prototypes.T
+        if self.n_active == self.n_prototypes:
+            return np.broadcast_to(np.arange(self.n_prototypes), scores.shape)
+        return np.argpartition(scores, self.n_active - 1, axis=1)[:, : self.n_active]
+
+    def _nearest_two_stage(self, observations: np.ndarray) -> np.ndarray:
+        """float32 scores pick candidates, float64 ranks them; proven exact or redone.
+
+        Reading the prototypes in float32 halves the memory traffic of the one large
+        product. The ``n_active + margin`` best float32 candidates are ranked again in
+        float64. Every other prototype's float32 score is at least the partition's
+        pivot, so its exact score is at least ``pivot - bound``, where ``bound`` bounds
+        the float32 rounding; when the chosen ones' exact scores are all below that,
+        no prototype left out can be nearer, and the answer is the exact one. Rows
+        where that cannot be shown (near-ties at the boundary) are ranked in float64.
+        """
+        n_candidates = self.n_active + _CANDIDATE_MARGIN
+        observations32 = observations.astype(np.float32)
+        scores32 = self._half_squared_norms32[None, :] - observations32 @ self._prototypes32.T
+        candidates = np.argpartition(scores32, n_candidates - 1, axis=1)[:, :n_candidates]
+        pivot = np.take_along_axis(scores32, candidates, axis=1).max(axis=1).astype(np.float64)
+        exact = self._half_squared_norms[candidates] - np.matmul(
+            self.prototypes[candidates], observations[:, :, None]
+        )[:, :, 0]
+        best = np.argpartition(exact, self.n_active - 1, axis=1)[:, : self.n_active]
+        worst_chosen = np.take_along_axis(exact, best, axis=1).max(axis=1)
+        # Rounding of the float32 score, bounded generously: (n + 2) roundings of terms
+        # no larger than |x|_1 * max|p| (prototypes lie in [0, 1)) plus the half norm.
+        bound = 4.0 * (self.n_dims + 2) * 2.0**-24 * (
+            np.abs(observations).sum(axis=1) + self._max_half_squared_norm
+        )
+        nearest = np.take_along_axis(candidates, best, axis=1)
+        unproven = np.flatnonzero(worst_chosen > pivot - bound)
+        if unproven.size:
+            nearest[unproven] = self._nearest_exact(observations[unproven])
         return nearest

@@ -63,3 +63,19 @@ def test_bad_settings_raise():
         SelectiveKanervaCoder(3, 10, 11)
     with pytest.raises(ValueError, match="n_active"):
         SelectiveKanervaCoder(3, 10, 0)
+
+
+def test_the_float32_stage_is_checked_and_redone_where_it_cannot_be_proven():
+    # Spoil the float32 copy the first stage ranks with: its candidates are then often
+    # wrong, and only the proof-or-redo step keeps the answer exact.
+    coder = SelectiveKanervaCoder(20, 2000, 30, seed=5)
+    exact = SelectiveKanervaCoder(20, 2000, 30, seed=5)
+    spoiled = np.random.default_rng(0).normal(0, 0.2, coder._prototypes32.shape)
+    coder._prototypes32 = (coder._prototypes32 + spoiled).astype(np.float32)
+    observations = np.random.default_rng(2).random((64, 20))
+    for observation in observations:
+        distances, _ = brute_force_nearest(coder.prototypes, observation, 30)
+        active = coder.encode(observation)
+        inactive = np.setdiff1d(np.arange(2000), active)
+        assert distances[active].max() <= distances[inactive].min() + 1e-12
+    np.testing.assert_array_equal(coder.encode_batch(observations), exact.encode_batch(observations))

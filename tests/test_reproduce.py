@@ -1,0 +1,109 @@
+"""`hordewatch reproduce --tiny`: every file is written and the numbers have the right shapes."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from engine.datasets import write_csv
+from engine.experiments import TINY, main
+from engine.mpl import MPLSession
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    assert main(["--tiny", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def results(tiny_run):
+    return json.loads((tiny_run / "results.json").read_text())
+
+
+def test_all_files_exist(tiny_run):
+    for name in ("report.html", "report.md", "results.json"):
+        assert (tiny_run / name).stat().st_size > 0
+    assert list((tiny_run / "runs").glob("*.npz"))
+
+
+def test_html_is_self_contained(tiny_run):
+    html = (tiny_run / "report.html").read_text()
+    assert re.findall(r"<script[^>]*>", html)[0] == '<script type="text/javascript">'  # plotly.js inline
+    assert not re.findall(r"<script[^>]*\bsrc=", html) and not re.findall(r"<link[^>]*\bhref=", html)
+    assert len(html) > 3_000_000  # plotly.js itself is in the page
+    assert "Plotly.newPlot" in html and html.count("class=\"plotly-graph-div\"") >= 4
+
+
+def test_sweep_shapes(results):
+    sweep = results["sweep"]
+    assert len(sweep["settings"]) == len(TINY.prototypes) * len(TINY.etas)
+    for setting in sweep["settings"]:
+        assert len(setting["td_paper"]) == len(setting["td_normalised"]) == len(TINY.alpha_factors)
+    assert len(sweep["td_alpha_factor_per_gvf"]) == 108
+    assert set(sweep["td_alpha_factor_per_gvf"]) <= set(TINY.alpha_factors)
+
+
+def test_trials_have_one_value_per_trial_and_period(results):
+    periods = [p["name"] for p in results["periods"]]
+    assert periods == ["rest 1", "movement 1", "rest 2", "movement 2", "rest 3", "movement 3"]
+    for learner in ("td", "tidbd"):
+        errors = results["experiment1"][learner]["all"]
+        assert len(errors["paper_mean"]) == TINY.n_trials
+        assert list(errors["paper_per_period"]) == periods
+        assert all(len(v) == TINY.n_trials for v in errors["normalised_per_period"].values())
+        for fault in ("experiment2", "experiment3"):
+            assert len(results[fault][learner]["working"]["paper_mean"]) == TINY.fault_trials
+
+
+def test_step_size_snapshots(results):
+    tidbd = results["experiment1"]["tidbd"]
+    assert len(tidbd["snapshots"]) == TINY.n_trials and len(tidbd["snapshots"][0]) == 4
+    bins = tidbd["bins"]
+    first, last = tidbd["snapshots"][0][0], tidbd["snapshots"][0][-1]
+    n_features = max(TINY.prototypes)
+    assert sum(first["all"]["hist_never"]) == 108 * n_features  # nothing updated at initialisation
+    assert sum(last["all"]["hist_updated"]) + sum(last["all"]["hist_never"]) == 108 * n_features
+    assert sum(last["elbow"]["hist_updated"]) + sum(last["elbow"]["hist_never"]) == 4 * n_features
+    assert len(last["all"]["hist_updated"]) == len(bins) - 1
+    assert first["all"]["min"] == pytest.approx(first["all"]["max"])  # one initial step size
+
+
+def test_sensitivity_curves(results):
+    curves = results["experiment4"]["curves"]
+    assert set(curves) == {"td"} | {f"tidbd theta={theta:g}" for theta in TINY.thetas}
+    for curve in curves.values():
+        assert len(curve["paper"]) == len(curve["normalised"]) == len(TINY.sensitivity_factors)
+        assert np.all(np.isfinite(curve["normalised"]))
+
+
+def test_findings_table(results, tiny_run):
+    rows = results["findings"]
+    assert len(rows) >= 20
+    assert all(set(row) == {"claim", "paper", "ours", "holds"} for row in rows)
+    assert all(row["holds"] in (True, False, "not tested") for row in rows)
+    markdown = (tiny_run / "report.md").read_text()
+    assert "| claim of the paper | paper | ours | holds |" in markdown
+
+
+def test_rerun_resumes_without_redoing_runs(tiny_run, results, capsys):
+    runs = sorted((tiny_run / "runs").glob("*.npz"))
+    stamps = [path.stat().st_mtime_ns for path in runs]
+    assert main(["--tiny", "--out", str(tiny_run)]) == 0
+    assert "0 already done" not in capsys.readouterr().err
+    assert [path.stat().st_mtime_ns for path in sorted((tiny_run / "runs").glob("*.npz"))] == stamps
+    again = json.loads((tiny_run / "results.json").read_text())
+    assert again["experiment1"]["tidbd"]["all"] == results["experiment1"]["tidbd"]["all"]
+
+
+def test_reproduce_on_a_csv_file(tmp_path):
+    stream = MPLSession(duration_s=1800.0, step_s=TINY.step_s, seed=0).generate()
+    data = tmp_path / "session.csv"
+    write_csv(data, stream)
+    out = tmp_path / "out"
+    assert main(["--tiny", "--data", str(data), "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["config"]["data"] == str(data)
+    assert [p["name"] for p in results["periods"]][0] == "rest 1"
