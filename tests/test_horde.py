@@ -249,3 +249,27 @@ def test_constructor_rejects_bad_settings():
         Horde(2, 10, gamma=1.5)
     with pytest.raises(ValueError, match="alpha"):
         Horde(2, 10, alpha=0.0)
+
+
+def test_the_engine_works_without_numba():
+    # A fresh interpreter where importing numba fails, as on a machine without it.
+    import subprocess
+    import sys
+
+    script = """
+import sys
+sys.modules["numba"] = None
+import numpy as np
+from engine import Horde, kernels
+assert not kernels.AVAILABLE
+horde = Horde(2, 6, alpha=0.2)
+assert horde.backend == "numpy"
+for _ in range(50):
+    horde.update(np.array([0, 2]), np.array([2, 4]), [1.0, 0.5])
+print(repr(horde.predict(np.array([0, 2])).tolist()))
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    reference = Horde(2, 6, alpha=0.2, backend="numpy")
+    for _ in range(50):
+        reference.update(np.array([0, 2]), np.array([2, 4]), [1.0, 0.5])
+    assert eval(result.stdout) == reference.predict(np.array([0, 2])).tolist()
