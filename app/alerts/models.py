@@ -1,0 +1,69 @@
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import JSON, CheckConstraint, Double, ForeignKey, Index, Integer, String, text
+from sqlalchemy.orm import Mapped, mapped_column
+
+from app.database import Base, UtcDateTime
+
+KINDS = ("rising", "falling", "no_data")
+SEVERITIES = ("warning", "critical")
+STATES = ("pending", "firing", "resolved")
+OPEN_STATES = ("pending", "firing")
+
+#: The partial unique index's predicate. The same text is the ON CONFLICT target's WHERE
+#: (app/alerts/service.py): both databases infer the arbiter index only from an identical
+#: predicate, and only from literals (a bound parameter cannot prove the implication).
+OPEN_PREDICATE = "state IN ('pending', 'firing')"
+
+#: Longest sensors_key stored as the plain joined names. Postgres refuses btree index
+#: entries above ~2700 bytes; a longer key (a device with very many or long sensor names)
+#: is stored as "sha256:<hex>" of the joined names, still one key per set of sensors.
+SENSORS_KEY_MAX_CHARS = 600
+
+
+def _one_of(column: str, values: tuple[str, ...]) -> str:
+    return f"{column} IN ({', '.join(repr(value) for value in values)})"
+
+
+class Alert(Base):
+    """One alert: a detector condition (or a device's silence) from when it started until it
+    cleared. At most one open (pending or firing) alert per (device, kind, sensors): repeats
+    of the condition update it."""
+
+    __tablename__ = "alerts"
+    __table_args__ = (
+        Index("uq_alerts_open_device_id_kind_sensors_key", "device_id", "kind", "sensors_key", unique=True,
+              sqlite_where=text(OPEN_PREDICATE), postgresql_where=text(OPEN_PREDICATE)),
+        Index("ix_alerts_device_id_started_at", "device_id", "started_at"),
+        Index("ix_alerts_state_started_at", "state", "started_at"),
+        CheckConstraint(_one_of("kind", KINDS), name="kind"),
+        CheckConstraint(_one_of("severity", SEVERITIES), name="severity"),
+        CheckConstraint(_one_of("state", STATES), name="state"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    device_id: Mapped[int] = mapped_column(Integer, ForeignKey("devices.id", ondelete="CASCADE"))
+    kind: Mapped[str] = mapped_column(String(16))
+    severity: Mapped[str] = mapped_column(String(16))
+    state: Mapped[str] = mapped_column(String(16))
+    # The implicated sensor names, sorted; empty for no_data (the whole device).
+    sensors: Mapped[list] = mapped_column(JSON)
+    sensors_key: Mapped[str] = mapped_column(String(SENSORS_KEY_MAX_CHARS))
+    statistic: Mapped[float] = mapped_column(Double)
+    threshold: Mapped[float] = mapped_column(Double)
+    p_value: Mapped[float | None] = mapped_column(Double, nullable=True)
+    baseline_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    # Device time (the readings' t): what the lifecycle is decided on, so that a replay
+    # after a crash decides the same way.
+    started_t: Mapped[float] = mapped_column(Double)
+    last_seen_t: Mapped[float] = mapped_column(Double)
+    resolved_t: Mapped[float | None] = mapped_column(Double, nullable=True)
+    # Wall-clock times, for people and for the webhook payload.
+    started_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    last_seen_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    fired_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
+    resolved_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
+    acknowledged_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
+    summary: Mapped[str] = mapped_column(String(500))

@@ -1,0 +1,60 @@
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+AlertKind = Literal["rising", "falling", "no_data"]
+AlertSeverity = Literal["warning", "critical"]
+AlertState = Literal["pending", "firing", "resolved"]
+AlertSort = Literal["started_at", "last_seen_at", "severity", "statistic", "id"]
+
+
+class Alert(BaseModel):
+    """One alert, from when its condition started until it cleared."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    device_id: int
+    kind: AlertKind = Field(description="rising: step sizes rising (stuck-like); falling: step sizes falling "
+                                        "(broken or noise-like); no_data: the device went silent.")
+    severity: AlertSeverity = Field(description="The highest severity seen while the alert was open.")
+    state: AlertState
+    sensors: list[str] = Field(description="The implicated sensors, sorted; empty for no_data.")
+    sensors_key: str
+    statistic: float = Field(description="The detector's statistic at the last observation "
+                                         "(no_data: seconds of silence when raised).")
+    threshold: float
+    p_value: float | None
+    baseline_version: int | None
+    started_t: float = Field(description="Device time the condition was first observed.")
+    last_seen_t: float = Field(description="Device time the condition was last observed.")
+    resolved_t: float | None = Field(description="Device time the alert resolved.")
+    started_at: datetime
+    last_seen_at: datetime
+    fired_at: datetime | None
+    resolved_at: datetime | None
+    acknowledged_at: datetime | None
+    summary: str
+
+
+class AlertsPage(BaseModel):
+    total: int = Field(description="Alerts matching the filters, over all pages.")
+    items: list[Alert]
+    limit: int
+    offset: int
+
+
+class SeverityCounts(BaseModel):
+    warning: int = 0
+    critical: int = 0
+
+
+class AlertCounts(BaseModel):
+    pending: int = 0
+    firing: int = 0
+    resolved: int = 0
+    acknowledged_open: int = Field(0, description="Open (pending or firing) alerts already acknowledged.")
+    by_severity: SeverityCounts = Field(default_factory=SeverityCounts, description="Open alerts by severity.")

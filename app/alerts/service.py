@@ -1,0 +1,409 @@
+"""Alerts: their lifecycle (detector conditions and device silence) and the REST services.
+
+Lifecycle. A detector condition that holds opens an alert (``pending``); it becomes
+``firing`` once it has held for ``pending_seconds`` of device time and ``resolved`` once it
+has been absent for ``resolve_seconds`` of device time (a pending alert that clears never
+fires). Device time, the readings' ``t``, decides, so that a learner replaying the log after
+a crash takes the same decisions again; an observation at or before the device time an alert
+already covers changes nothing (replay is idempotent).
+
+At most one open alert per (device, kind, sensors): a partial unique index enforces it, and
+an alert is opened with ``INSERT ... ON CONFLICT DO NOTHING`` on that index, so that of two
+transactions opening the same alert at once the second waits for the first and then updates
+its alert instead of failing or duplicating it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from typing import Iterable
+
+from fastapi import HTTPException, status
+from fastapi.exceptions import RequestValidationError
+from sqlalchemy import case, cast, column, exists, func, select, text
+from sqlalchemy.dialects.postgresql import JSONB
+from sqlalchemy.dialects.postgresql import insert as postgresql_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.orm import Session
+
+from app.alerts.models import (KINDS, OPEN_PREDICATE, OPEN_STATES, SENSORS_KEY_MAX_CHARS, SEVERITIES, Alert)
+from app.alerts.schemas import Alert as AlertRead
+from app.alerts.schemas import AlertCounts, AlertsPage, SeverityCounts
+from app.database import utc_now
+from app.devices.models import Device
+
+SEVERITY_RANK = {"warning": 1, "critical": 2}
+KIND_WORDS = {"rising": "step sizes rising (stuck-like)", "falling": "step sizes falling (broken or noisy)",
+              "no_data": "no readings"}
+#: no_data alerts concern the whole device, not some of its sensors.
+NO_DATA_SEVERITY = "warning"
+#: The kinds the step-size detector decides on (``kinds`` of its observe_conditions calls).
+DETECTOR_KINDS = frozenset({"rising", "falling"})
+#: Ids are 32-bit integer columns: a larger id in a URL names nothing (and must not reach
+#: Postgres, which would refuse to compare it).
+MAX_ID = 2**31 - 1
+
+
+@dataclass(frozen=True)
+class Condition:
+    """What the detector says holds now, for one (kind, sensors)."""
+
+    kind: str                 # "rising" | "falling" | "no_data"
+    sensors: tuple[str, ...]  # sensor names implicated (sorted by the service into sensors_key)
+    severity: str             # "warning" | "critical"
+    statistic: float
+    threshold: float
+    p_value: float | None = None
+    baseline_version: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown alert kind {self.kind!r}; kinds: {list(KINDS)}")
+        if self.severity not in SEVERITIES:
+            raise ValueError(f"unknown severity {self.severity!r}; severities: {list(SEVERITIES)}")
+
+
+@dataclass(frozen=True)
+class AlertTransition:
+    """One alert changing state, with what a webhook or a live feed needs to show it."""
+
+    alert_id: int
+    device_id: int
+    device_name: str
+    kind: str
+    sensors: tuple[str, ...]
+    severity: str
+    old_state: str | None     # None: the alert was just opened
+    new_state: str
+    summary: str
+    statistic: float
+    threshold: float
+    p_value: float | None
+    baseline_version: int | None
+    started_at: datetime
+    fired_at: datetime | None
+    resolved_at: datetime | None
+    at: datetime              # wall-clock time of the change
+    device_t: float           # device time of the change
+
+    @property
+    def fingerprint(self) -> str:
+        """Stable per alert: the firing and the resolved notification of one alert share it."""
+        key = f"{self.device_id}\x1f{self.kind}\x1f{','.join(self.sensors)}\x1f{self.alert_id}"
+        return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def sensors_key(sensors: Iterable[str]) -> str:
+    """The sorted, distinct names joined by ","; over SENSORS_KEY_MAX_CHARS, "sha256:" of that."""
+    joined = ",".join(sorted(set(sensors)))
+    if len(joined) > SENSORS_KEY_MAX_CHARS:
+        return "sha256:" + hashlib.sha256(joined.encode()).hexdigest()
+    return joined
+
+
+def _summary(kind: str, sensors: list[str], device_name: str) -> str:
+    if kind == "no_data":
+        return f"{device_name}: no readings"
+    shown = ", ".join(sensors[:5]) + (f" (+{len(sensors) - 5} more)" if len(sensors) > 5 else "")
+    return f"{device_name}: {KIND_WORDS[kind]} on {shown or 'no named sensor'}"[:500]
+
+
+def _transition(alert: Alert, device_name: str, old_state: str | None, at: datetime,
+                device_t: float) -> AlertTransition:
+    return AlertTransition(
+        alert_id=alert.id, device_id=alert.device_id, device_name=device_name, kind=alert.kind,
+        sensors=tuple(alert.sensors), severity=alert.severity, old_state=old_state, new_state=alert.state,
+        summary=alert.summary, statistic=alert.statistic, threshold=alert.threshold, p_value=alert.p_value,
+        baseline_version=alert.baseline_version, started_at=alert.started_at, fired_at=alert.fired_at,
+        resolved_at=alert.resolved_at, at=at, device_t=device_t,
+    )
+
+
+def _open_alerts(session: Session, device_id: int, kinds: Iterable[str]) -> list[Alert]:
+    # FOR UPDATE (Postgres; SQLite has one writer anyway): two evaluations of one device's
+    # alerts take turns instead of both updating from what they read before the other wrote.
+    return list(session.scalars(
+        select(Alert).where(Alert.device_id == device_id, Alert.kind.in_(list(kinds)),
+                            Alert.state.in_(OPEN_STATES))
+        .order_by(Alert.id).with_for_update()
+    ))
+
+
+def _insert_open_alert(session: Session, values: dict) -> tuple[Alert, bool]:
+    """Open an alert, or get the open one with the same key that another transaction opened.
+
+    Returns (alert, created). Never raises IntegrityError for the open-alert key: the insert
+    does nothing on that conflict (on Postgres it first waits for the other transaction's
+    outcome), and the then visible open alert is returned to be updated.
+    """
+    dialect = session.get_bind().dialect.name
+    if dialect == "postgresql":
+        make_insert = postgresql_insert
+    elif dialect == "sqlite":
+        make_insert = sqlite_insert
+    else:  # pragma: no cover - the app supports these two
+        raise RuntimeError(f"alerts need SQLite or Postgres, not {dialect}")
+    key = (Alert.device_id == values["device_id"], Alert.kind == values["kind"],
+           Alert.sensors_key == values["sensors_key"], Alert.state.in_(OPEN_STATES))
+    for _ in range(5):  # the winner's alert may resolve between our insert and our select
+        statement = (make_insert(Alert).values(**values)
+                     .on_conflict_do_nothing(index_elements=["device_id", "kind", "sensors_key"],
+                                             index_where=text(OPEN_PREDICATE))
+                     .returning(Alert.id))
+        new_id = session.execute(statement).scalar_one_or_none()
+        if new_id is not None:
+            return session.get(Alert, new_id), True
+        existing = session.scalars(select(Alert).where(*key).with_for_update()).first()
+        if existing is not None:
+            session.refresh(existing)  # another transaction wrote it: not what the identity map holds
+            return existing, False
+    raise RuntimeError(f"could not open or find the open {values['kind']} alert of device {values['device_id']}")
+
+
+def _covered_until(session: Session, device_id: int, kind: str, key: str) -> float | None:
+    """The latest device time the alerts of this key already account for (None: no alert yet)."""
+    return session.scalar(
+        select(func.max(func.coalesce(Alert.resolved_t, Alert.last_seen_t)))
+        .where(Alert.device_id == device_id, Alert.kind == kind, Alert.sensors_key == key)
+    )
+
+
+def _update_from(alert: Alert, condition: Condition, device_t: float, now: datetime) -> None:
+    alert.last_seen_t, alert.last_seen_at = device_t, now
+    alert.statistic, alert.threshold = float(condition.statistic), float(condition.threshold)
+    alert.p_value = None if condition.p_value is None else float(condition.p_value)
+    alert.baseline_version = condition.baseline_version
+    if SEVERITY_RANK[condition.severity] > SEVERITY_RANK[alert.severity]:
+        alert.severity = condition.severity
+
+
+def _check_now(now: datetime) -> None:
+    if now.tzinfo is None:
+        raise ValueError("now must be a timezone-aware datetime")
+
+
+def _device_name(session: Session, device_id: int) -> str:
+    name = session.scalar(select(Device.name).where(Device.id == device_id))
+    if name is None:
+        raise ValueError(f"no device with id {device_id}")
+    return name
+
+
+def observe_conditions(session: Session, device_id: int, conditions: list[Condition], kinds: set[str],
+                       device_t: float, now: datetime, pending_seconds: float,
+                       resolve_seconds: float) -> list[AlertTransition]:
+    """Apply one evaluation of the detector to the device's alerts; flush, do not commit.
+
+    Parameters
+    ----------
+    session
+        The caller's session; its transaction takes the changes (commit them with the
+        learner's other writes).
+    device_id
+        The device evaluated.
+    conditions
+        What holds now, at most one per (kind, sensors); duplicates keep the most severe.
+    kinds
+        The kinds this evaluation decided on: an open alert of one of these kinds whose
+        condition is not in ``conditions`` is absent now. Alerts of other kinds are untouched.
+    device_t
+        The device time of the evaluation (the t of the last reading it saw).
+    now
+        The wall-clock time, timezone-aware (recorded in started_at, last_seen_at, ...).
+    pending_seconds, resolve_seconds
+        Device time a condition must hold before its alert fires, and be absent before it
+        resolves.
+
+    Returns
+    -------
+    list[AlertTransition]
+        Every state change (opened, fired, resolved), for ``runtime.notifier.notify``.
+    """
+    _check_now(now)
+    unknown = set(kinds) - set(KINDS)
+    if unknown:
+        raise ValueError(f"unknown alert kinds {sorted(unknown)}; kinds: {list(KINDS)}")
+    wanted: dict[tuple[str, str], Condition] = {}
+    for condition in conditions:
+        if condition.kind not in kinds:
+            raise ValueError(f"a {condition.kind!r} condition was given, but kinds is {sorted(kinds)}")
+        key = (condition.kind, sensors_key(condition.sensors))
+        held = wanted.get(key)
+        if held is None or (SEVERITY_RANK[condition.severity], condition.statistic) > (
+                SEVERITY_RANK[held.severity], held.statistic):
+            wanted[key] = condition
+    if not wanted and not kinds:
+        return []
+    device_name = _device_name(session, device_id)
+    open_by_key = {(alert.kind, alert.sensors_key): alert for alert in _open_alerts(session, device_id, kinds)}
+    transitions: list[AlertTransition] = []
+
+    for (kind, key), condition in wanted.items():
+        alert = open_by_key.get((kind, key))
+        if alert is None:
+            covered = _covered_until(session, device_id, kind, key)
+            if covered is not None and device_t <= covered:
+                continue  # a replay of what an existing alert already accounts for
+            sensors = sorted(set(condition.sensors))
+            firing_now = pending_seconds <= 0
+            alert, created = _insert_open_alert(session, dict(
+                device_id=device_id, kind=kind, severity=condition.severity,
+                state="firing" if firing_now else "pending", sensors=sensors, sensors_key=key,
+                statistic=float(condition.statistic), threshold=float(condition.threshold),
+                p_value=None if condition.p_value is None else float(condition.p_value),
+                baseline_version=condition.baseline_version, started_t=device_t, last_seen_t=device_t,
+                started_at=now, last_seen_at=now, fired_at=now if firing_now else None,
+                summary=_summary(kind, sensors, device_name),
+            ))
+            if created:
+                transitions.append(_transition(alert, device_name, None, now, device_t))
+                continue
+        if device_t <= alert.last_seen_t:
+            continue  # not newer than what the alert has seen: replay, changes nothing
+        _update_from(alert, condition, device_t, now)
+        if alert.state == "pending" and device_t - alert.started_t >= pending_seconds:
+            alert.state, alert.fired_at = "firing", now
+            transitions.append(_transition(alert, device_name, "pending", now, device_t))
+
+    for (kind, key), alert in open_by_key.items():
+        if (kind, key) in wanted:
+            continue
+        if device_t - alert.last_seen_t >= resolve_seconds:
+            old_state = alert.state
+            alert.state, alert.resolved_t, alert.resolved_at = "resolved", device_t, now
+            transitions.append(_transition(alert, device_name, old_state, now, device_t))
+    session.flush()
+    return transitions
+
+
+# ------------------------------------------------------------------------------ no data
+def raise_no_data(session: Session, device_id: int, now: datetime, silent_seconds: float,
+                  threshold_seconds: float, last_t: float) -> AlertTransition | None:
+    """Open a firing no_data alert for a silent device (none if one is open already); flush.
+
+    ``silent_seconds``: wall-clock seconds since its last reading was received;
+    ``last_t``: the device time of that reading (the alert's started_t and last_seen_t).
+    """
+    _check_now(now)
+    device_name = _device_name(session, device_id)
+    alert, created = _insert_open_alert(session, dict(
+        device_id=device_id, kind="no_data", severity=NO_DATA_SEVERITY, state="firing", sensors=[],
+        sensors_key="", statistic=float(silent_seconds), threshold=float(threshold_seconds), p_value=None,
+        baseline_version=None, started_t=last_t, last_seen_t=last_t, started_at=now, last_seen_at=now,
+        fired_at=now, summary=f"{device_name}: no readings for {silent_seconds:.0f} s",
+    ))
+    session.flush()
+    return _transition(alert, device_name, None, now, last_t) if created else None
+
+
+def clear_no_data(session: Session, device_id: int, now: datetime, resumed_t: float) -> AlertTransition | None:
+    """Resolve the device's open no_data alert, if any: readings arrive again; flush.
+
+    ``resumed_t``: the device time of the newest reading.
+    """
+    _check_now(now)
+    alert = session.scalars(select(Alert).where(
+        Alert.device_id == device_id, Alert.kind == "no_data", Alert.state.in_(OPEN_STATES)).with_for_update()).first()
+    if alert is None:
+        return None
+    old_state = alert.state
+    alert.state, alert.resolved_t, alert.resolved_at = "resolved", resumed_t, now
+    session.flush()
+    return _transition(alert, _device_name(session, device_id), old_state, now, resumed_t)
+
+
+# ----------------------------------------------------------------------- REST services
+def _sensor_implicated(session: Session, sensor: str):
+    """A WHERE clause: the alert's sensors list holds exactly this name."""
+    if session.get_bind().dialect.name == "postgresql":
+        return cast(Alert.sensors, JSONB).contains([sensor])
+    entries = func.json_each(Alert.sensors).table_valued("value")
+    return exists(select(1).select_from(entries).where(column("value") == sensor))
+
+
+def _invalid_query(name: str, message: str, value: str) -> RequestValidationError:
+    """A 422 in FastAPI's own shape (a list of errors), as the OpenAPI description promises."""
+    return RequestValidationError([{"type": "value_error", "loc": ("query", name), "msg": message,
+                                    "input": value}])
+
+
+def _check_device(session: Session, device_id: int) -> None:
+    if not 0 < device_id <= MAX_ID or session.get(Device, device_id) is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no device with id {device_id}")
+
+
+def list_alerts(session: Session, *, device_id: int | None = None, states: list[str] | None = None,
+                kind: str | None = None, severity: str | None = None, sensor: str | None = None,
+                start: datetime | None = None, end: datetime | None = None, sort: str = "started_at",
+                order: str = "desc", limit: int = 100, offset: int = 0) -> AlertsPage:
+    """Alerts matching every filter given (start/end bound started_at, inclusive), one page."""
+    for name, moment in (("start", start), ("end", end)):
+        try:
+            moment is not None and moment.astimezone(timezone.utc)
+        except OverflowError:
+            raise _invalid_query(name, f"{name} ({moment.isoformat()}) is out of the range of dates",
+                                 moment.isoformat()) from None
+    if start is not None and end is not None and start > end:
+        raise _invalid_query("end", f"start ({start.isoformat()}) is after end ({end.isoformat()})", end.isoformat())
+    if device_id is not None:
+        _check_device(session, device_id)
+    where = []
+    if device_id is not None:
+        where.append(Alert.device_id == device_id)
+    if states:
+        where.append(Alert.state.in_(states))
+    if kind is not None:
+        where.append(Alert.kind == kind)
+    if severity is not None:
+        where.append(Alert.severity == severity)
+    if sensor is not None:
+        where.append(_sensor_implicated(session, sensor))
+    if start is not None:
+        where.append(Alert.started_at >= start)
+    if end is not None:
+        where.append(Alert.started_at <= end)
+    total = session.scalar(select(func.count()).select_from(Alert).where(*where))
+    sort_column = {
+        "started_at": Alert.started_at, "last_seen_at": Alert.last_seen_at, "statistic": Alert.statistic,
+        "id": Alert.id, "severity": case({"critical": 2}, value=Alert.severity, else_=1),
+    }[sort]
+    direction = (lambda c: c.desc()) if order == "desc" else (lambda c: c.asc())
+    rows = session.scalars(select(Alert).where(*where).order_by(direction(sort_column), direction(Alert.id))
+                           .limit(limit).offset(offset)).all()
+    return AlertsPage(total=total, items=[AlertRead.model_validate(row) for row in rows], limit=limit, offset=offset)
+
+
+def alert_counts(session: Session, device_id: int | None = None) -> AlertCounts:
+    if device_id is not None:
+        _check_device(session, device_id)
+    query = select(Alert.state, Alert.severity, Alert.acknowledged_at.is_not(None), func.count()).group_by(
+        Alert.state, Alert.severity, Alert.acknowledged_at.is_not(None))
+    if device_id is not None:
+        query = query.where(Alert.device_id == device_id)
+    counts, by_severity = AlertCounts(), SeverityCounts()
+    for state, severity, acknowledged, n in session.execute(query):
+        setattr(counts, state, getattr(counts, state) + n)
+        if state in OPEN_STATES:
+            setattr(by_severity, severity, getattr(by_severity, severity) + n)
+            if acknowledged:
+                counts.acknowledged_open += n
+    counts.by_severity = by_severity
+    return counts
+
+
+def get_alert(session: Session, alert_id: int) -> Alert:
+    alert = session.get(Alert, alert_id) if 0 < alert_id <= MAX_ID else None
+    if alert is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no alert with id {alert_id}")
+    return alert
+
+
+def acknowledge(session: Session, alert_id: int, now: datetime | None = None) -> Alert:
+    """Mark the alert seen by someone. Acknowledging again keeps the first time."""
+    alert = get_alert(session, alert_id)
+    if alert.acknowledged_at is None:
+        alert.acknowledged_at = now or utc_now()
+        session.commit()
+    return alert
