@@ -1,8 +1,9 @@
 """Every table, imported in one place so that ``Base.metadata`` is complete (Alembic, tests)."""
 
+from app.alerts.models import Alert
 from app.database import Base
 from app.devices.models import Device
 from app.ingest.models import Checkpoint, Reading
-from app.monitoring.models import Prediction, StepSizeSnapshot
+from app.monitoring.models import Baseline, Prediction, StepSizeSnapshot
 
-__all__ = ["Base", "Device", "Reading", "Checkpoint", "Prediction", "StepSizeSnapshot"]
+__all__ = ["Alert", "Baseline", "Base", "Device", "Reading", "Checkpoint", "Prediction", "StepSizeSnapshot"]

@@ -7,6 +7,8 @@ import sys
 
 from sqlalchemy import select
 
+from app.alerts.watcher import NoDataWatcher
+from app.alerts.webhooks import WebhookNotifier
 from app.config import Settings
 from app.database import make_engine, make_session_factory
 from app.devices.models import Device
@@ -38,7 +40,12 @@ class Runtime:
         self.viewer_token = settings.viewer_token.get_secret_value() if settings.viewer_token else None
         self.engine = make_engine(settings)
         self.session_factory = make_session_factory(self.engine)
-        self.learners = LearnerPool(settings, self.session_factory)
+        # Alert notifications: learners and the no-data watcher hand transitions to
+        # notifier.notify(...), which only queues them (own thread per webhook receiver).
+        self.notifier = WebhookNotifier.from_settings(settings)
+        self.no_data_watcher = NoDataWatcher(self.session_factory, self.notifier, settings.no_data_seconds,
+                                             settings.no_data_check_seconds)
+        self.learners = LearnerPool(settings, self.session_factory, on_alert_transitions=self.notifier.notify)
         self.log_writer = ReadingLogWriter(self.session_factory, settings.log_write_batch,
                                            on_committed=self.learners.notify)
         self.ingest = IngestHub(self.session_factory, self.log_writer)
@@ -55,11 +62,13 @@ class Runtime:
                 f"database schema is at revision {found}, the code needs {head}: run `hordewatch migrate`"
             )
         warm_up_engine()
+        self.notifier.start()
         self.log_writer.start()
         with self.session_factory() as session:
             devices = session.scalars(select(Device).order_by(Device.id)).all()
         for device in devices:
             self.start_learner(device)
+        self.no_data_watcher.start()
         log.info("started: %d device learners", len(devices))
 
     def start_learner(self, device: Device) -> None:
@@ -67,6 +76,8 @@ class Runtime:
 
     def stop(self) -> None:
         # Learners last-learn and checkpoint after the writer has stored what was accepted.
+        self.no_data_watcher.stop()
         self.log_writer.stop()
         self.learners.stop_all()
+        self.notifier.stop()  # after the learners: their last transitions are still sent
         self.engine.dispose()

@@ -6,13 +6,18 @@ import asyncio
 
 from websockets.exceptions import ConnectionClosed
 
-from app.ingest.client import IngestClient, frames_from_stream
+import numpy as np
+
+from app.ingest.client import Frame, IngestClient, frames_from_stream
+from engine.faults import Fault
 from engine.mpl import STEP_SECONDS, MPLSession
 
 # Generated an hour at a time: the session with the same seed and a longer duration
 # starts with the shorter one's readings, so each hour continues the last one (its
 # temperatures, rest/movement cycle and rest-3 drift), not a fresh session.
 CHUNK_SECONDS = 3600.0
+# Frames sent between waits for their acknowledgement while fast-forwarding.
+FAST_BATCH = 50
 
 
 def simulated_frames(seed: int, chunk: int) -> list:
@@ -24,10 +29,22 @@ def simulated_frames(seed: int, chunk: int) -> list:
                               session.times[first:first + chunk_steps], first_seq=first)
 
 
+def with_fault(frame: Frame, fault: Fault | None) -> Frame:
+    """The frame as a faulty sensor would send it (the fault acts from its start seq on)."""
+    if fault is None or frame.seq < fault.start:
+        return frame
+    return Frame(frame.seq, frame.t, fault(frame.seq, np.asarray(frame.values)).tolist())
+
+
 async def stream_simulated_mpl(url: str, token: str, seed: int = 0, speed: float = 1.0,
-                               on_progress=None) -> None:
+                               on_progress=None, fast_until_seq: int = 0, fault: Fault | None = None) -> None:
     """Stream one endless simulated MPL session, one frame per step at ``speed`` x real time,
-    resuming after the last stored seq; reconnects."""
+    resuming after the last stored seq; reconnects.
+
+    Frames before ``fast_until_seq`` go as fast as the server acknowledges them (the demo
+    fast-forwards through the warm-up and baseline); ``fault`` alters the frames from its
+    start seq on.
+    """
     client = IngestClient(url, token)
     hello = await client.connect()
     next_seq = (hello["last_stored_seq"] or -1) + 1
@@ -36,6 +53,7 @@ async def stream_simulated_mpl(url: str, token: str, seed: int = 0, speed: float
         chunk, offset = divmod(next_seq, chunk_steps)
         frames = simulated_frames(seed, chunk)
         for frame in frames[offset:]:
+            frame = with_fault(frame, fault)
             while not client.connected:
                 await asyncio.sleep(1.0)
                 try:
@@ -50,4 +68,12 @@ async def stream_simulated_mpl(url: str, token: str, seed: int = 0, speed: float
             next_seq = frame.seq + 1
             if on_progress is not None:
                 on_progress(frame.seq, client)
-            await asyncio.sleep(STEP_SECONDS / speed)
+            if frame.seq < fast_until_seq:
+                if frame.seq % FAST_BATCH == FAST_BATCH - 1:
+                    # Fast, but never more than a batch ahead of the acknowledgements.
+                    try:
+                        await client.wait_acked(frame.seq, timeout=30)
+                    except asyncio.TimeoutError:
+                        pass
+            else:
+                await asyncio.sleep(STEP_SECONDS / speed)

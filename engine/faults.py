@@ -171,19 +171,82 @@ class _GaussianReplacement(Fault):
     sensors, start, sensor_names
         See :class:`Fault`.
     mean, std
-        Of the replacement noise (``None``: the subclass's default, the paper's).
+        Of the replacement noise: one for all faulty sensors or one per faulty sensor (in
+        the order of ``sensors``); ``None``: the subclass's default, the paper's.
     seed
         Seeds the noise (keyed by step and sensor index, see :func:`counter_normal`).
+
+    Examples
+    --------
+    Per-sensor means and standard deviations, streaming and on the array alike:
+
+    >>> fault = Broken([0, 2], start=1, mean=[0.0, 100.0], std=[1.0, 0.0], seed=3)
+    >>> out = fault.apply(np.zeros((4, 3)))
+    >>> out[1:, 2].tolist(), float(abs(out[:, 1]).max())
+    ([100.0, 100.0, 100.0], 0.0)
+    >>> bool(np.array_equal(np.array([fault(k, row) for k, row in enumerate(np.zeros((4, 3)))]), out))
+    True
     """
 
     default_mean = 0.0
     default_std = 1.0
+    default_std_fraction = 1.0
 
     def __init__(self, sensors, start=0, mean=None, std=None, seed=0, sensor_names=None):
         super().__init__(sensors, start, sensor_names)
-        self.mean = self.default_mean if mean is None else float(mean)
-        self.std = self.default_std if std is None else float(std)
+        self.mean = self._per_sensor("mean", self.default_mean if mean is None else mean)
+        self.std = self._per_sensor("std", self.default_std if std is None else std)
+        if np.any(self.std < 0):
+            raise ValueError(f"std must be >= 0, got {std}")
         self.seed = int(seed)
+
+    def _per_sensor(self, name, value):
+        """A float for a scalar, else a float array with one entry per faulty sensor."""
+        array = np.asarray(value, dtype=np.float64)
+        if array.ndim == 0:
+            return float(array)
+        if array.shape != self.sensors.shape:
+            raise ValueError(f"{name} needs one value or {self.sensors.size} (one per faulty sensor), "
+                             f"got shape {array.shape}")
+        return array.copy()
+
+    @classmethod
+    def relative_to_range(cls, sensors, start=0, level=0.5, std_fraction=None, seed=0, specs=None):
+        """The fault with its mean and std relative to each faulty sensor's declared range.
+
+        ``mean = low + level * (high - low)`` and ``std = std_fraction * (high - low)``,
+        per sensor (``level`` and ``std_fraction``: one for all or one per faulty sensor).
+
+        Parameters
+        ----------
+        sensors, start, seed
+            See :class:`Fault` and above.
+        level
+            Where in its range each sensor reads (0: ``low``, 1: ``high``).
+        std_fraction
+            Noise standard deviation as a fraction of the range (``None``: the class's
+            ``default_std_fraction``).
+        specs
+            The sensors' :class:`~engine.mpl.SensorSpec` (``low``, ``high``, ``name``),
+            all of them, in stream order (default: the MPL's).
+
+        Examples
+        --------
+        >>> fault = Broken.relative_to_range("elbow", start=0)   # N(centre, 3 x range)
+        >>> np.round(fault.mean[:2], 6).tolist(), np.round(fault.std[:2], 6).tolist()
+        ([1.2, 0.0], [7.2, 6.0])
+        >>> Stuck.relative_to_range([12], level=0.25).mean.tolist()  # elbow_position in [0, 2.4]
+        [0.6]
+        """
+        if specs is None:
+            from engine.mpl import MPL_SENSORS as specs
+        indices = resolve_sensors(sensors, [spec.name for spec in specs])
+        low = np.array([specs[i].low for i in indices], dtype=np.float64)
+        span = np.array([specs[i].high for i in indices], dtype=np.float64) - low
+        fraction = cls.default_std_fraction if std_fraction is None else std_fraction
+        return cls(indices, start, mean=low + np.asarray(level, dtype=np.float64) * span,
+                   std=np.asarray(fraction, dtype=np.float64) * span, seed=seed,
+                   sensor_names=[spec.name for spec in specs])
 
     def _faulty(self, steps, healthy):
         return self.mean + self.std * counter_normal(self.seed, steps, self.sensors)
@@ -203,6 +266,8 @@ class Stuck(_GaussianReplacement):
 
     default_mean = 1.0
     default_std = 0.5
+    #: :meth:`relative_to_range`'s default: near-constant, 0.5 % of the range.
+    default_std_fraction = 0.005
 
 
 class Broken(_GaussianReplacement):
@@ -219,6 +284,9 @@ class Broken(_GaussianReplacement):
 
     default_mean = 0.0
     default_std = 10.0
+    #: :meth:`relative_to_range`'s default (with ``level=0.5``: the centre of the range): the
+    #: paper's N(0, 10) on sensors of range about 3, noise far beyond the range.
+    default_std_fraction = 3.0
 
 
 class Flatline(Fault):

@@ -21,9 +21,10 @@ import threading
 import time
 from dataclasses import dataclass
 from datetime import timedelta
+from typing import Any, Callable
 
 import numpy as np
-from sqlalchemy import delete, func, insert, select
+from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -32,10 +33,17 @@ from app.database import utc_now
 from app.devices.schemas import EngineProfile
 from app.ingest.model import DeviceModel
 from app.ingest.models import VALUES_DTYPE, Checkpoint, Reading
+from app.alerts.service import AlertTransition, observe_conditions
+from app.monitoring.detection import DETECTOR_KINDS, DeviceMonitor, Observation
 from app.monitoring.histograms import HistogramBins, step_size_histograms
-from app.monitoring.models import Prediction, StepSizeSnapshot
+from app.monitoring.models import Baseline, Prediction, StepSizeSnapshot
+from engine.detection import log_step_size_means
 
 log = logging.getLogger("hordewatch.learner")
+
+
+class BaselineUnavailable(ValueError):
+    """Too few step-size snapshots to fit a baseline from."""
 
 
 @dataclass
@@ -58,8 +66,10 @@ class DeviceLearner:
     """One thread per device: restore, replay, then learn each new chunk of the log."""
 
     def __init__(self, device_id: int, sensors: list[dict], profile: EngineProfile,
-                 settings: Settings, session_factory: sessionmaker[Session]):
+                 settings: Settings, session_factory: sessionmaker[Session],
+                 on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None):
         self.device_id = device_id
+        self.on_alert_transitions = on_alert_transitions
         self.sensors = sensors
         self.profile = profile
         self.settings = settings
@@ -67,6 +77,8 @@ class DeviceLearner:
         self.bins = HistogramBins(settings.histogram_log10_min, settings.histogram_log10_max,
                                   settings.histogram_bins)
         self.model: DeviceModel | None = None
+        self.monitor: DeviceMonitor | None = None
+        self._newest_baseline_version = 0
         self.state = "starting"
         self.error: str | None = None
         # Held while the model changes, so that a digest is never taken halfway.
@@ -74,10 +86,15 @@ class DeviceLearner:
         self._new_readings = threading.Event()
         self._stopping = threading.Event()
         self._final_checkpoint = True
-        self._checkpoint_requests: queue.SimpleQueue[concurrent.futures.Future] = queue.SimpleQueue()
+        # Work other threads hand to this one (checkpoints, baseline capture and reset): it
+        # runs between chunks, so it never sees the model halfway through a reading.
+        self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
         self._last_checkpoint_steps = 0
         self._last_checkpoint_time = time.monotonic()
         self._last_prune_time = time.monotonic()
+        # For /metrics: learning work since this process started (replay included).
+        self.steps_learned_total = 0
+        self.learn_seconds_total = 0.0
         self._thread = threading.Thread(target=self._run, name=f"learner-{device_id}", daemon=True)
 
     # -------------------------------------------------------------- control (any thread)
@@ -98,14 +115,18 @@ class DeviceLearner:
         self.begin_stop(final_checkpoint)
         self._thread.join(timeout)
 
-    def request_checkpoint(self) -> concurrent.futures.Future:
+    def request(self, action: Callable[[], Any]) -> concurrent.futures.Future:
+        """Run ``action`` on the learner thread between chunks; the future gets its result."""
         future: concurrent.futures.Future = concurrent.futures.Future()
         if not self._thread.is_alive():
             future.set_exception(RuntimeError(f"learner is {self.state}: {self.error or 'not running'}"))
             return future
-        self._checkpoint_requests.put(future)
+        self._requests.put((action, future))
         self._new_readings.set()
         return future
+
+    def request_checkpoint(self) -> concurrent.futures.Future:
+        return self.request(self._write_checkpoint)
 
     @property
     def learned_seq(self) -> int | None:
@@ -129,7 +150,7 @@ class DeviceLearner:
                 self._new_readings.clear()
                 try:
                     learned_any = self._learn_chunk()
-                    self._serve_checkpoint_requests()
+                    self._serve_requests()
                 except DBAPIError as error:
                     self._recover_from(error)
                     continue
@@ -152,8 +173,8 @@ class DeviceLearner:
             self.state = "failed"
             self.error = f"{type(error).__name__}: {error}"
             log.exception("learner of device %s failed", self.device_id)
-            while not self._checkpoint_requests.empty():
-                self._checkpoint_requests.get().set_exception(RuntimeError(self.error))
+            while not self._requests.empty():
+                self._requests.get()[1].set_exception(RuntimeError(self.error))
 
     def _restore_when_database_answers(self) -> None:
         while True:
@@ -176,6 +197,7 @@ class DeviceLearner:
 
     def _restore(self) -> None:
         model = DeviceModel(self.sensors, self.profile)
+        monitor = DeviceMonitor([sensor["name"] for sensor in self.sensors], self.settings)
         with self.session_factory() as session:
             newest = session.scalars(
                 select(Checkpoint).where(Checkpoint.device_id == self.device_id)
@@ -183,6 +205,8 @@ class DeviceLearner:
             ).first()
             if newest is not None:
                 model.restore(newest.state, newest.state_sha256)
+                if newest.detector_state is not None:
+                    monitor.load_state_dict(newest.detector_state)
                 covered = newest.seq
             else:
                 covered = -1
@@ -192,10 +216,16 @@ class DeviceLearner:
                                                      Prediction.seq > covered))
             session.execute(delete(StepSizeSnapshot).where(StepSizeSnapshot.device_id == self.device_id,
                                                            StepSizeSnapshot.seq > covered))
+            # Baselines are derived too (captured at the end of the warm-up sample); a captured
+            # or reset baseline on request is checkpointed before the request returns.
+            session.execute(delete(Baseline).where(Baseline.device_id == self.device_id, Baseline.seq > covered))
+            self._newest_baseline_version = session.scalar(
+                select(func.coalesce(func.max(Baseline.version), 0)).where(Baseline.device_id == self.device_id))
             session.commit()
         self._last_checkpoint_steps = model.steps
         with self.model_lock:
             self.model = model
+            self.monitor = monitor
         self.state = "replaying"
 
     def _learn_chunk(self) -> str | None:
@@ -212,9 +242,11 @@ class DeviceLearner:
             if self.state == "replaying":
                 self.state = "learning"
             return None
-        predictions, snapshots = [], []
+        predictions, snapshots, judged = [], [], []
         every_prediction = self.settings.predictions_every_steps
         every_histogram = self.settings.histogram_every_steps
+        started = time.perf_counter()
+        steps_before = model.steps
         with self.model_lock:
             for seq, t, values in rows:
                 learned = model.learn(seq, t, np.frombuffer(values, dtype=VALUES_DTYPE))
@@ -222,26 +254,126 @@ class DeviceLearner:
                     predictions.append({"device_id": self.device_id, "seq": seq, "t": t,
                                         "values": learned.predictions.astype(VALUES_DTYPE).tobytes()})
                 if learned.took_step and model.steps % every_histogram == 0:
-                    snapshots.append(self._snapshot_row(seq, t))
+                    row, observation = self._snapshot_row(seq, t)
+                    snapshots.append(row)
+                    judged.append((row, observation))
+        self.learn_seconds_total += time.perf_counter() - started
+        self.steps_learned_total += model.steps - steps_before
+        transitions: list[AlertTransition] = []
         with self.session_factory() as session:
             if predictions:
                 session.execute(insert(Prediction), predictions)
             if snapshots:
                 session.execute(insert(StepSizeSnapshot), snapshots)
+            for row, observation in judged:  # in snapshot order: the alert lifecycle runs on device time
+                transitions += self._record_observation(session, row, observation)
             session.commit()
+        if transitions and self.on_alert_transitions is not None:
+            self.on_alert_transitions(transitions)
         self._checkpoint_if_due(by_time=False)
         return "full" if len(rows) == self.settings.learn_chunk_readings else "partial"
 
-    def _snapshot_row(self, seq: int, t: float) -> dict:
+    def _snapshot_row(self, seq: int, t: float) -> tuple[dict, Observation]:
         horde = self.model.horde
         updated = horde.updated_features()
-        counts = step_size_histograms(horde.step_sizes(), updated, self.bins)
-        return {
+        step_sizes = horde.step_sizes()
+        counts = step_size_histograms(step_sizes, updated, self.bins)
+        log_means = log_step_size_means(step_sizes, self.monitor.detector.features_for(updated))
+        observation = self.monitor.observe(horde.steps, t, log_means)
+        if observation.fitted is not None:
+            self._newest_baseline_version += 1
+            self.monitor.baseline_version = self._newest_baseline_version
+        score = observation.score
+        row = {
             "device_id": self.device_id, "step": horde.steps, "seq": seq, "t": t, "created_at": utc_now(),
             "log10_min": self.bins.log10_min, "log10_max": self.bins.log10_max, "n_bins": self.bins.n_bins,
             "never_updated": int(updated.size - updated.sum()),
             "counts": counts.astype("<i4").tobytes(),
+            "log_step_size_means": log_means.astype("<f8").tobytes(),
+            "divergence": None if score is None else score.statistics.astype("<f8").tobytes(),
+            "device_statistic": None if score is None else score.device_statistic,
+            "threshold": None if score is None else score.threshold,
+            "baseline_version": None if score is None else self.monitor.baseline_version,
         }
+        return row, observation
+
+    def _record_observation(self, session: Session, row: dict, observation: Observation) -> list[AlertTransition]:
+        """A baseline fitted at this snapshot, and the alert conditions its score gives."""
+        if observation.fitted is not None:
+            start_step, start_t = self.monitor.sample_from
+            session.add(self._baseline_row("warm-up", observation.fitted, start_step, start_t, row))
+        if observation.score is None:
+            return []
+        settings = self.settings
+        return observe_conditions(session, self.device_id, self.monitor.conditions(observation.score),
+                                  set(DETECTOR_KINDS), device_t=row["t"], now=utc_now(),
+                                  pending_seconds=settings.alert_pending_seconds,
+                                  resolve_seconds=settings.alert_resolve_seconds)
+
+    def _baseline_row(self, reason: str, fitted, step_from: int, t_from: float, snapshot: dict) -> Baseline:
+        return Baseline(
+            device_id=self.device_id, version=self.monitor.baseline_version, reason=reason,
+            step_from=step_from, step_to=snapshot["step"], t_from=t_from, t_to=snapshot["t"], seq=snapshot["seq"],
+            n_snapshots=fitted.n_snapshots, detector=fitted.state_dict(),
+            log10_min=snapshot["log10_min"], log10_max=snapshot["log10_max"], n_bins=snapshot["n_bins"],
+            counts=snapshot["counts"], created_at=utc_now(),
+        )
+
+    # ------------------------------------------------------------------ baseline requests
+    def capture_baseline(self) -> int:
+        """Fit a baseline now from the snapshots of the last ``baseline_span_steps`` (on this thread)."""
+        steps = self.model.steps
+        with self.session_factory() as session:
+            recent = session.execute(
+                select(StepSizeSnapshot).where(StepSizeSnapshot.device_id == self.device_id,
+                                               StepSizeSnapshot.step > steps - self.settings.baseline_span_steps,
+                                               StepSizeSnapshot.log_step_size_means.is_not(None))
+                .order_by(StepSizeSnapshot.step)).scalars().all()
+            needed = self.monitor.detector.window + 2
+            if len(recent) < needed:
+                raise BaselineUnavailable(
+                    f"a baseline needs {needed} step-size snapshots in the last "
+                    f"{self.settings.baseline_span_steps} steps; device {self.device_id} has {len(recent)}")
+            log_means = np.array([np.frombuffer(snapshot.log_step_size_means, "<f8") for snapshot in recent])
+            with self.model_lock:
+                fitted = self.monitor.capture(log_means)
+                self._newest_baseline_version += 1
+                self.monitor.baseline_version = self._newest_baseline_version
+            self._retire_active_baseline(session)
+            newest = recent[-1]
+            snapshot = {"step": newest.step, "t": newest.t, "seq": newest.seq, "log10_min": newest.log10_min,
+                        "log10_max": newest.log10_max, "n_bins": newest.n_bins, "counts": newest.counts}
+            # seq: the model's, so that a restart from an older checkpoint drops it with the rest.
+            baseline = self._baseline_row("request", fitted, recent[0].step, recent[0].t,
+                                          {**snapshot, "seq": self.model.learned_seq})
+            session.add(baseline)
+            session.commit()
+        self._write_checkpoint()
+        return self.monitor.baseline_version
+
+    def reset_baseline(self) -> None:
+        """Retire the baseline; a new one is captured ``baseline_span_steps`` from now.
+
+        The open step-size alerts were judged against the retired baseline: they resolve now
+        (an operator resets after a repair, or to accept a new normal)."""
+        with self.session_factory() as session:
+            with self.model_lock:
+                self.monitor.reset(self.model.steps)
+            self._retire_active_baseline(session)
+            newest_t = session.scalar(select(Reading.t).where(Reading.device_id == self.device_id,
+                                                              Reading.seq == self.model.learned_seq))
+            transitions = observe_conditions(session, self.device_id, [], set(DETECTOR_KINDS),
+                                             device_t=newest_t if newest_t is not None else 0.0, now=utc_now(),
+                                             pending_seconds=self.settings.alert_pending_seconds,
+                                             resolve_seconds=0.0)
+            session.commit()
+        if transitions and self.on_alert_transitions is not None:
+            self.on_alert_transitions(transitions)
+        self._write_checkpoint()
+
+    def _retire_active_baseline(self, session: Session) -> None:
+        session.execute(update(Baseline).where(Baseline.device_id == self.device_id, Baseline.retired_at.is_(None))
+                        .values(retired_at=utc_now()))
 
     def _checkpoint_if_due(self, by_time: bool) -> None:
         progressed = self.steps - self._last_checkpoint_steps
@@ -254,22 +386,23 @@ class DeviceLearner:
         if due_by_steps or due_by_time:
             self._write_checkpoint()
 
-    def _serve_checkpoint_requests(self) -> None:
-        while not self._checkpoint_requests.empty():
-            future = self._checkpoint_requests.get()
+    def _serve_requests(self) -> None:
+        while not self._requests.empty():
+            action, future = self._requests.get()
             try:
-                future.set_result(self._write_checkpoint())
+                future.set_result(action())
             except Exception as error:
                 future.set_exception(error)
 
     def _write_checkpoint(self) -> CheckpointInfo:
         with self.model_lock:
             blob, digest = self.model.to_checkpoint()
+            detector_state = self.monitor.state_dict()
             seq = -1 if self.model.learned_seq is None else self.model.learned_seq
             steps = self.model.steps
         with self.session_factory() as session:
             checkpoint = Checkpoint(device_id=self.device_id, seq=seq, steps=steps, state=blob,
-                                    state_sha256=digest, created_at=utc_now())
+                                    state_sha256=digest, detector_state=detector_state, created_at=utc_now())
             session.add(checkpoint)
             session.flush()
             kept = select(Checkpoint.id).where(Checkpoint.device_id == self.device_id) \
@@ -313,15 +446,18 @@ def prune_readings(session_factory: sessionmaker[Session], device_id: int, reten
 class LearnerPool:
     """The learners of all devices, by device id."""
 
-    def __init__(self, settings: Settings, session_factory: sessionmaker[Session]):
+    def __init__(self, settings: Settings, session_factory: sessionmaker[Session],
+                 on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None):
         self.settings = settings
         self.session_factory = session_factory
+        self.on_alert_transitions = on_alert_transitions
         self._learners: dict[int, DeviceLearner] = {}
         self._lock = threading.Lock()
 
     def start(self, device_id: int, sensors: list[dict], profile: EngineProfile) -> DeviceLearner:
         with self._lock:
-            learner = DeviceLearner(device_id, sensors, profile, self.settings, self.session_factory)
+            learner = DeviceLearner(device_id, sensors, profile, self.settings, self.session_factory,
+                                    self.on_alert_transitions)
             self._learners[device_id] = learner
         learner.start()
         return learner

@@ -3,7 +3,7 @@ from __future__ import annotations
 from datetime import datetime
 
 import numpy as np
-from sqlalchemy import BigInteger, Double, ForeignKey, Index, Integer, LargeBinary, String
+from sqlalchemy import JSON, BigInteger, Double, ForeignKey, Index, Integer, LargeBinary, String
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.database import Base, UtcDateTime, utc_now
@@ -48,3 +48,7 @@ class Checkpoint(Base):
     state: Mapped[bytes] = mapped_column(LargeBinary)
     state_sha256: Mapped[str] = mapped_column(String(64))
     created_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utc_now)
+    # The step-size detector's state at the same seq (engine.detection.StepSizeDivergence's
+    # state_dict: its recent snapshots and baseline), so that a restart continues detection
+    # exactly where the checkpoint's model is. Added by migration 0003.
+    detector_state: Mapped[dict | None] = mapped_column(JSON, nullable=True)

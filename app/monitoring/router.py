@@ -2,10 +2,11 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Query
 
-from app.deps import AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, SessionDep, StartQuery
+from app.deps import AdminDep, AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, RuntimeDep, SessionDep, StartQuery
 from app.devices.service import get_device
 from app.monitoring import service
-from app.monitoring.schemas import PredictionsPage, SnapshotDetail, SnapshotSummary
+from app.monitoring.schemas import (BaselineRead, BaselineStatus, DivergencePage, PredictionsPage, SnapshotJudged,
+                                    SnapshotSummary)
 
 router = APIRouter(tags=["monitoring"], dependencies=[ReaderDep])
 
@@ -32,6 +33,44 @@ def list_step_size_snapshots(
 def get_step_size_snapshot(
     device_id: int, snapshot_id: int, session: SessionDep,
     sensor: str | None = Query(None, description="One sensor's GVF only; default: every GVF."),
-) -> SnapshotDetail:
+) -> SnapshotJudged:
     """One snapshot's histograms of log10 step size, for every GVF or one sensor's."""
     return service.snapshot_detail(session, get_device(session, device_id), snapshot_id, sensor)
+
+
+@router.get("/api/devices/{device_id}/divergence")
+def get_divergence(
+    device_id: int, session: SessionDep,
+    sensor: list[str] | None = Query(None, description="Sensors whose own statistic to include; default: none."),
+    start: StartQuery = None, end: EndQuery = None, limit: LimitQuery = 1000,
+    newest: bool = Query(False, description="The latest `limit` snapshots instead of the first."),
+) -> DivergencePage:
+    """The step-size divergence statistic per snapshot, with its threshold and baseline version."""
+    return service.divergence_page(session, get_device(session, device_id), sensor, start, end, limit, newest)
+
+
+@router.get("/api/devices/{device_id}/baseline")
+def get_baseline(
+    device_id: int, session: SessionDep,
+    version: int | None = Query(None, ge=1, description="A given version (default: the active one)."),
+) -> BaselineRead:
+    """The device's healthy step-size baseline: 404 while it is warming up."""
+    return service.active_baseline(session, get_device(session, device_id), version)
+
+
+@router.get("/api/devices/{device_id}/baseline-status")
+def get_baseline_status(device_id: int, session: SessionDep, runtime: RuntimeDep) -> BaselineStatus:
+    """Whether the device has a baseline, and when the next automatic one is captured."""
+    return service.baseline_status(runtime, get_device(session, device_id))
+
+
+@router.post("/api/devices/{device_id}/baseline", status_code=201, dependencies=[AdminDep])
+def capture_baseline(device_id: int, session: SessionDep, runtime: RuntimeDep) -> BaselineRead:
+    """Capture a new baseline now, from the step-size snapshots of the last baseline span (admin)."""
+    return service.capture_baseline(session, runtime, get_device(session, device_id))
+
+
+@router.delete("/api/devices/{device_id}/baseline", dependencies=[AdminDep])
+def reset_baseline(device_id: int, session: SessionDep, runtime: RuntimeDep) -> BaselineStatus:
+    """Retire the baseline; a new one is captured automatically one baseline span from now (admin)."""
+    return service.reset_baseline(runtime, get_device(session, device_id))

@@ -46,3 +46,57 @@ class SnapshotDetail(SnapshotSummary):
     n_features: int
     never_updated: int = Field(description="Features never active so far (left out of every histogram).")
     histograms: list[GvfHistogram]
+
+
+class GvfDivergence(GvfHistogram):
+    divergence: float | None = Field(
+        None, description="Signed divergence statistic of this GVF at the snapshot, in baseline units "
+        "(positive: step sizes rising, stuck-like; negative: falling, broken-like); null before a baseline.")
+
+
+class SnapshotJudged(SnapshotDetail):
+    histograms: list[GvfDivergence]
+    device_statistic: float | None = Field(None, description="The largest absolute divergence statistic.")
+    threshold: float | None = None
+    baseline_version: int | None = None
+
+
+class BaselineRead(BaseModel):
+    device_id: int
+    version: int
+    state: str = Field(description="active, or retired (replaced by a newer one or reset).")
+    reason: str = Field(description="warm-up (captured automatically) or request (POST .../baseline).")
+    created_at: datetime
+    retired_at: datetime | None
+    step_from: int
+    step_to: int
+    t_from: float
+    t_to: float
+    n_snapshots: int
+    bin_edges_log10: list[float]
+    histograms: list[GvfHistogram] = Field(description="Step-size histograms of the last snapshot it covers.")
+    scales: list[float] = Field(description="Per GVF: the healthy windowed change of its relative log step size "
+                                "level, the statistic's unit.")
+
+
+class BaselineStatus(BaseModel):
+    device_id: int
+    state: str = Field(description="warming up (no baseline yet), active, or unavailable (learner not running).")
+    version: int | None
+    steps: int = Field(description="Learning steps so far.")
+    capture_at_step: int | None = Field(description="Step at which the next baseline is captured automatically.")
+
+
+class DivergenceSeries(BaseModel):
+    name: str
+    statistic: list[float | None]
+
+
+class DivergencePage(BaseModel):
+    device_id: int
+    step: list[int]
+    t: list[float]
+    statistic: list[float | None] = Field(description="Device statistic per snapshot (null before a baseline).")
+    threshold: list[float | None]
+    baseline_version: list[int | None]
+    sensors: list[DivergenceSeries]

@@ -10,8 +10,10 @@ from app.devices.models import Device
 from app.devices.schemas import EngineProfile
 from app.ingest.models import VALUES_DTYPE, Reading
 from app.monitoring.histograms import HistogramBins
-from app.monitoring.models import Prediction, StepSizeSnapshot
-from app.monitoring.schemas import GvfHistogram, PredictionsPage, SensorSeries, SnapshotDetail, SnapshotSummary
+from app.monitoring.models import Baseline, Prediction, StepSizeSnapshot
+from app.monitoring.schemas import (BaselineRead, BaselineStatus, DivergencePage, DivergenceSeries, GvfDivergence,
+                                    GvfHistogram, PredictionsPage, SensorSeries, SnapshotJudged, SnapshotSummary)
+from app.runtime import Runtime
 
 
 def sensor_indices(device: Device, names: list[str] | None) -> list[int]:
@@ -60,19 +62,115 @@ def list_snapshots(session: Session, device: Device, start: float | None, end: f
     return [SnapshotSummary(**row._mapping) for row in session.execute(query.order_by(order).limit(limit))]
 
 
-def snapshot_detail(session: Session, device: Device, snapshot_id: int, sensor: str | None) -> SnapshotDetail:
+def _histograms(device: Device, counts_blob: bytes, n_bins: int, indices: list[int],
+                divergence: np.ndarray | None = None) -> list:
+    counts = np.frombuffer(counts_blob, dtype="<i4").reshape(len(device.sensors), n_bins + 2)
+    entry = GvfHistogram if divergence is None else GvfDivergence
+    extra = (lambda i: {}) if divergence is None else (lambda i: {"divergence": float(divergence[i])})
+    return [entry(sensor=device.sensors[i]["name"], gvf_index=i, underflow=int(counts[i, 0]),
+                  counts=counts[i, 1:-1].tolist(), overflow=int(counts[i, -1]), **extra(i)) for i in indices]
+
+
+def snapshot_detail(session: Session, device: Device, snapshot_id: int, sensor: str | None) -> SnapshotJudged:
     snapshot = session.get(StepSizeSnapshot, snapshot_id)
     if snapshot is None or snapshot.device_id != device.id:
         raise HTTPException(status.HTTP_404_NOT_FOUND,
                             detail=f"device {device.id} has no step-size snapshot {snapshot_id}")
     indices = sensor_indices(device, [sensor] if sensor else None)
-    counts = np.frombuffer(snapshot.counts, dtype="<i4").reshape(len(device.sensors), snapshot.n_bins + 2)
     bins = HistogramBins(snapshot.log10_min, snapshot.log10_max, snapshot.n_bins)
+    counts = np.frombuffer(snapshot.counts, dtype="<i4").reshape(len(device.sensors), snapshot.n_bins + 2)
     n_features = int(counts[0].sum()) + snapshot.never_updated
-    return SnapshotDetail(
+    divergence = (np.frombuffer(snapshot.divergence, "<f8") if snapshot.divergence is not None
+                  else np.full(len(device.sensors), np.nan))
+    histograms = _histograms(device, snapshot.counts, snapshot.n_bins, indices, divergence)
+    for histogram in histograms:
+        if np.isnan(histogram.divergence):
+            histogram.divergence = None
+    return SnapshotJudged(
         id=snapshot.id, device_id=device.id, step=snapshot.step, seq=snapshot.seq, t=snapshot.t,
         created_at=snapshot.created_at, bin_edges_log10=bins.edges_log10.tolist(), n_features=n_features,
-        never_updated=snapshot.never_updated,
-        histograms=[GvfHistogram(sensor=device.sensors[i]["name"], gvf_index=i, underflow=int(counts[i, 0]),
-                                 counts=counts[i, 1:-1].tolist(), overflow=int(counts[i, -1])) for i in indices],
+        never_updated=snapshot.never_updated, histograms=histograms, device_statistic=snapshot.device_statistic,
+        threshold=snapshot.threshold, baseline_version=snapshot.baseline_version,
     )
+
+
+def divergence_page(session: Session, device: Device, sensors: list[str] | None, start: float | None,
+                    end: float | None, limit: int, newest: bool) -> DivergencePage:
+    indices = sensor_indices(device, sensors) if sensors else []
+    query = select(StepSizeSnapshot.step, StepSizeSnapshot.t, StepSizeSnapshot.device_statistic,
+                   StepSizeSnapshot.threshold, StepSizeSnapshot.baseline_version, StepSizeSnapshot.divergence
+                   ).where(StepSizeSnapshot.device_id == device.id)
+    query = in_range(query, StepSizeSnapshot.t, StepSizeSnapshot.seq, start, end, None)
+    # newest: the latest `limit` snapshots (what a live chart wants), still returned oldest first.
+    order = StepSizeSnapshot.step.desc() if newest else StepSizeSnapshot.step
+    rows = session.execute(query.order_by(order).limit(limit)).all()
+    if newest:
+        rows.reverse()
+    per_sensor = {index: [] for index in indices}
+    for row in rows:
+        divergence = np.frombuffer(row.divergence, "<f8") if row.divergence is not None else None
+        for index in indices:
+            per_sensor[index].append(None if divergence is None else float(divergence[index]))
+    return DivergencePage(
+        device_id=device.id, step=[row.step for row in rows], t=[row._mapping["t"] for row in rows],  # Row.t is a method
+        statistic=[row.device_statistic for row in rows], threshold=[row.threshold for row in rows],
+        baseline_version=[row.baseline_version for row in rows],
+        sensors=[DivergenceSeries(name=device.sensors[index]["name"], statistic=per_sensor[index])
+                 for index in indices],
+    )
+
+
+def _baseline_read(device: Device, baseline: Baseline) -> BaselineRead:
+    bins = HistogramBins(baseline.log10_min, baseline.log10_max, baseline.n_bins)
+    return BaselineRead(
+        device_id=device.id, version=baseline.version, state="active" if baseline.retired_at is None else "retired",
+        reason=baseline.reason, created_at=baseline.created_at, retired_at=baseline.retired_at,
+        step_from=baseline.step_from, step_to=baseline.step_to, t_from=baseline.t_from, t_to=baseline.t_to,
+        n_snapshots=baseline.n_snapshots, bin_edges_log10=bins.edges_log10.tolist(),
+        histograms=_histograms(device, baseline.counts, baseline.n_bins, list(range(len(device.sensors)))),
+        scales=baseline.detector["scales"],
+    )
+
+
+def active_baseline(session: Session, device: Device, version: int | None = None) -> BaselineRead:
+    query = select(Baseline).where(Baseline.device_id == device.id)
+    query = query.where(Baseline.version == version) if version is not None else query.where(
+        Baseline.retired_at.is_(None))
+    baseline = session.scalars(query.order_by(Baseline.version.desc()).limit(1)).first()
+    if baseline is None:
+        what = f"baseline version {version}" if version is not None else "active baseline (it is still warming up)"
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"device {device.id} has no {what}")
+    return _baseline_read(device, baseline)
+
+
+def baseline_status(runtime: Runtime, device: Device) -> BaselineStatus:
+    learner = runtime.learners.get(device.id)
+    if learner is None or learner.monitor is None:
+        return BaselineStatus(device_id=device.id, state="unavailable", version=None, steps=0, capture_at_step=None)
+    monitor = learner.monitor
+    return BaselineStatus(device_id=device.id, state="active" if monitor.baseline_version else "warming up",
+                          version=monitor.baseline_version, steps=learner.steps,
+                          capture_at_step=monitor.steps_to_baseline)
+
+
+def _on_learner(runtime: Runtime, device: Device, action_name: str):
+    from app.ingest.learner import BaselineUnavailable
+    from app.ingest.service import running_learner
+
+    learner = running_learner(runtime, device)
+    try:
+        return learner.request(getattr(learner, action_name)).result(timeout=120)
+    except BaselineUnavailable as error:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=str(error))
+    except Exception as error:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"{action_name.replace('_', ' ')} failed: {error}")
+
+
+def capture_baseline(session: Session, runtime: Runtime, device: Device) -> BaselineRead:
+    version = _on_learner(runtime, device, "capture_baseline")
+    return active_baseline(session, device, version)
+
+
+def reset_baseline(runtime: Runtime, device: Device) -> BaselineStatus:
+    _on_learner(runtime, device, "reset_baseline")
+    return baseline_status(runtime, device)
