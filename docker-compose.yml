@@ -1,4 +1,5 @@
 # hordewatch and its PostgreSQL. `docker compose up` (set HORDEWATCH_ADMIN_TOKEN first).
+# Not run on the development machines (no Docker engine): see README "Running in production".
 services:
   db:
     image: postgres:15
@@ -23,13 +24,27 @@ services:
     environment:
       HORDEWATCH_DATABASE_URL: postgresql+psycopg://hordewatch:${POSTGRES_PASSWORD:-hordewatch}@db:5432/hordewatch
       HORDEWATCH_ADMIN_TOKEN: ${HORDEWATCH_ADMIN_TOKEN:?set HORDEWATCH_ADMIN_TOKEN}
+      HORDEWATCH_VIEWER_TOKEN: ${HORDEWATCH_VIEWER_TOKEN:-}
       HORDEWATCH_HOST: 0.0.0.0
       HORDEWATCH_PORT: "8000"
       HORDEWATCH_DATA_DIR: /var/lib/hordewatch
+      HORDEWATCH_LOG_LEVEL: ${HORDEWATCH_LOG_LEVEL:-info}
+      HORDEWATCH_LOG_FORMAT: ${HORDEWATCH_LOG_FORMAT:-json}
+      HORDEWATCH_METRICS_PUBLIC: ${HORDEWATCH_METRICS_PUBLIC:-false}
+      HORDEWATCH_RATE_LIMIT_READINGS_PER_SECOND: ${HORDEWATCH_RATE_LIMIT_READINGS_PER_SECOND:-1000}
+      HORDEWATCH_SHUTDOWN_DRAIN_SECONDS: ${HORDEWATCH_SHUTDOWN_DRAIN_SECONDS:-10}
     ports:
       - "8000:8000"
     volumes:
       - app-data:/var/lib/hordewatch
+    healthcheck:
+      test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/ready', timeout=4).status != 200)"]
+      interval: 10s
+      timeout: 5s
+      start_period: 60s
+      retries: 3
+    # SIGTERM, then up to the drain (10 s) + uvicorn's graceful timeout (30 s) before SIGKILL.
+    stop_grace_period: 45s
     restart: unless-stopped
 
 volumes:

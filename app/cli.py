@@ -55,7 +55,10 @@ def cmd_serve(args: argparse.Namespace) -> None:
     settings = Settings(**overrides) if overrides else get_settings()
     _ensure_admin_token(settings)
     _migrate(settings)
-    uvicorn.Server(_uvicorn_config(settings)).run()
+    from app.ops.shutdown import GracefulServer
+
+    config = _uvicorn_config(settings)
+    GracefulServer(config, config.app, settings.shutdown_drain_seconds).run()
 
 
 def cmd_migrate(args: argparse.Namespace) -> None:
@@ -109,6 +112,7 @@ async def _demo(settings: Settings, args: argparse.Namespace) -> None:
     device_id = device["id"]
     print(f"""
 hordewatch demo: a simulated Modular Prosthetic Limb (108 sensors) streams into device {device_id}
+  dashboard        {base}/  (sign in with the admin token below)
   API docs         {base}/docs
   device           {base}/api/devices/{device_id}
   model            {base}/api/devices/{device_id}/model
@@ -120,12 +124,38 @@ The API wants 'Authorization: Bearer <admin token>'; the token is in {settings.a
 """, flush=True)
     ws_url = f"ws://{settings.host}:{settings.port}/ws/devices/{device_id}/ingest"
 
+    baseline_seq = settings.baseline_warmup_steps + settings.baseline_span_steps
+    fault = None
+    if args.fault == "broken-elbow":
+        from engine.faults import Broken
+
+        fault_seq = baseline_seq + args.fault_after
+        fault = Broken.relative_to_range("elbow", start=fault_seq, seed=args.seed)
+        print(f"""The demo fast-forwards through the first {baseline_seq} readings (~{baseline_seq * 0.265 / 60:.0f} min
+of robot time): the warm-up and the healthy baseline. Then it streams at {args.speed:g}x real time and, at reading
+{fault_seq} (~{args.fault_after * 0.265 / args.speed:.0f} s later), BREAKS THE ELBOW SENSORS (noise over 3x their range):
+watch a 'falling' alert fire at {base}/api/alerts (or on the dashboard) a few minutes after.
+Switch it off with --fault none.
+""", flush=True)
+    else:
+        print(f"Fast-forwarding through the first {baseline_seq} readings (warm-up and baseline); no fault injected.",
+              flush=True)
+    announced = set()
+
     def progress(seq, client) -> None:
-        if seq % 100 == 0:
+        if seq % 500 == 0 or (seq >= baseline_seq and seq % 100 == 0):
             print(f"  streamed seq {seq}, acknowledged up to {client.acked_seq}", flush=True)
+        if seq == baseline_seq and "baseline" not in announced:
+            announced.add("baseline")
+            print(f"  reached reading {seq}: the baseline is captured as the learner gets here "
+                  f"({base}/api/devices/{device_id}/baseline-status); now {args.speed:g}x real time", flush=True)
+        if fault is not None and seq == fault.start and "fault" not in announced:
+            announced.add("fault")
+            print(f"  >>> reading {seq}: the elbow sensors are broken from now on", flush=True)
 
     streaming = asyncio.create_task(stream_simulated_mpl(ws_url, device["token"], seed=args.seed,
-                                                         speed=args.speed, on_progress=progress))
+                                                         speed=args.speed, on_progress=progress,
+                                                         fast_until_seq=baseline_seq, fault=fault))
     await asyncio.wait({serving, streaming}, return_when=asyncio.FIRST_COMPLETED)
     streaming.cancel()
     await asyncio.gather(streaming, return_exceptions=True)
@@ -153,7 +183,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--host", default="127.0.0.1")
     demo.add_argument("--port", type=int, default=8000)
     demo.add_argument("--seed", type=int, default=0, help="seed of the simulated session")
-    demo.add_argument("--speed", type=float, default=1.0, help="times real time (1: one reading per 0.265 s)")
+    demo.add_argument("--speed", type=float, default=1.0,
+                      help="times real time after the baseline (1: one reading per 0.265 s)")
+    demo.add_argument("--fault", choices=["broken-elbow", "none"], default="broken-elbow",
+                      help="fault injected after the baseline (default broken-elbow; none: a healthy robot)")
+    demo.add_argument("--fault-after", type=int, default=300, metavar="READINGS",
+                      help="readings after the baseline at which the fault starts (default 300, ~80 s)")
 
     migrate = commands.add_parser("migrate", help="bring the database schema to a revision (default head)")
     migrate.add_argument("--revision", default="head")

@@ -10,8 +10,15 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+# The step-size detector's calibration, from `python bench/detection.py` (see the README's
+# "Detection" section): the threshold for 1 false alarm per 8 h of healthy streaming and the
+# healthy tail it was read off, which gives alerts their p-values.
+DEFAULT_DETECTION_THRESHOLD = 15.0
+DEFAULT_TAIL = {"level": 6.0, "scale": 1.5, "excursions_per_hour": 1.0, "snapshots_per_hour": 135.8}
 
 
 class Settings(BaseSettings):
@@ -103,6 +110,95 @@ class Settings(BaseSettings):
     log_write_batch: int = Field(
         2000, ge=1, description="Most readings in one group commit of the readings log."
     )
+    # Per-device limits (helper C, hardening). A device over its rate gets an error frame
+    # "rate_limited" naming the limit; a device whose readings waiting for the log writer
+    # reach max_queued_readings_per_device is not read from until they are stored
+    # (back-pressure through TCP), so memory stays bounded whatever the senders do.
+    rate_limit_readings_per_second: float = Field(
+        1000.0, ge=0, description="Average readings per second a device may send (token bucket; 0: no limit).")
+    rate_limit_burst_readings: int = Field(
+        10_000, ge=1, description="Readings a device may send at once above its rate (bucket size).")
+    max_queued_readings_per_device: int = Field(
+        10_000, ge=1, description="Readings of one device waiting to be stored before its sockets stop being read.")
+
+    # --- operations (helper C) ------------------------------------------------------------
+    log_format: Literal["text", "json"] = Field("text", description="Log lines as text or as JSON lines.")
+    metrics_public: bool = Field(
+        False, description="Serve /metrics without a credential (default: a reader token is needed).")
+    shutdown_drain_seconds: float = Field(
+        10.0, ge=0, description="On SIGTERM: longest wait for ingest sockets to finish and acknowledge "
+        "the message they are storing before they are closed.")
+
+    # --- detection: the healthy baseline and the step-size divergence detector --------------
+    baseline_warmup_steps: int = Field(
+        6000, ge=0, description="Learning steps before a new device's healthy baseline starts to "
+        "gather (step sizes move fast early in learning; those snapshots are left out).")
+    baseline_span_steps: int = Field(
+        4000, ge=1, description="Learning steps of snapshots a baseline is fitted from; the baseline "
+        "is captured automatically at warm-up + span, and after a reset at reset + span.")
+    detection_window_snapshots: int = Field(
+        10, ge=1, description="Snapshots over which a GVF's relative step-size level's change is measured.")
+    detection_threshold: float = Field(
+        DEFAULT_DETECTION_THRESHOLD, gt=0, description="Threshold on the absolute divergence statistic "
+        "(baseline units). Default: calibrated by bench/detection.py for 1 false alarm per 8 h "
+        "of healthy streaming.")
+    detection_attribution_ratio: float = Field(
+        0.5, gt=0, le=1, description="A sensor is implicated if beyond the threshold and at least this "
+        "fraction of the strongest statistic of the same sign.")
+    detection_critical_factor: float = Field(
+        2.0, ge=1, description="An alert is critical when its statistic is this many thresholds.")
+    detection_tail_level: float = Field(
+        DEFAULT_TAIL["level"], description="Calibrated tail (bench/detection.py): level of the fitted excursions.")
+    detection_tail_scale: float = Field(
+        DEFAULT_TAIL["scale"], gt=0, description="Calibrated tail: exponential scale of excursion peaks.")
+    detection_tail_excursions_per_hour: float = Field(
+        DEFAULT_TAIL["excursions_per_hour"], ge=0, description="Calibrated tail: healthy excursions above "
+        "the level per hour.")
+    detection_tail_snapshots_per_hour: float = Field(
+        DEFAULT_TAIL["snapshots_per_hour"], gt=0, description="Calibrated tail: snapshots per hour of "
+        "the calibration streams (to turn excursions per hour into a p-value per evaluation).")
+
+    # --- alerts ------------------------------------------------------------------------
+    alert_pending_seconds: float = Field(
+        60.0, ge=0, description="Device time a detector condition must hold before its alert fires.")
+    alert_resolve_seconds: float = Field(
+        120.0, ge=0, description="Device time a condition must be absent before its alert resolves.")
+    no_data_seconds: float = Field(
+        60.0, gt=0, description="A device that has streamed and then sent nothing for this long (wall "
+        "clock) gets a no_data alert; it resolves when readings arrive again.")
+    no_data_check_seconds: float = Field(
+        5.0, gt=0, description="How often the no-data watcher looks at every device's last reading.")
+    webhook_urls: list[str] = Field(
+        default_factory=list, description='Alertmanager-style webhook receivers, as a JSON list '
+        '(HORDEWATCH_WEBHOOK_URLS=\'["https://example.org/hook"]\'): posted to when an alert fires '
+        'and when it resolves.')
+    webhook_max_attempts: int = Field(5, ge=1, description="Deliveries tried per notification and receiver.")
+    webhook_backoff_seconds: float = Field(
+        1.0, ge=0, description="Wait before the second attempt; it doubles before each further one.")
+    webhook_timeout_seconds: float = Field(5.0, gt=0, description="Timeout of one webhook request.")
+    webhook_queue_size: int = Field(
+        1000, ge=1, description="Notifications queued per receiver; beyond it new ones are dropped (and "
+        "counted and logged), so that a dead receiver never holds up the detector.")
+
+    @field_validator("webhook_urls")
+    @classmethod
+    def _check_webhook_urls(cls, urls: list[str]) -> list[str]:
+        for url in urls:
+            scheme, _, rest = url.partition("://")
+            if scheme not in ("http", "https") or not rest.strip("/"):
+                raise ValueError(f"webhook URL {url!r} is not an http:// or https:// URL")
+        return urls
+
+    # --- dashboard ---------------------------------------------------------------------
+    dashboard_push_interval_seconds: float = Field(
+        1.0, gt=0, description="How often the dashboard's WebSocket (/ws/dashboard) pushes changes.")
+    dashboard_silent_after_seconds: float = Field(
+        10.0, gt=0, description="A device that sent nothing for this long shows as silent on the dashboard.")
+    dashboard_auth_timeout_seconds: float = Field(
+        10.0, gt=0, description="Time a dashboard WebSocket has to send its token before it is closed.")
+    static_dir: Path | None = Field(
+        None, description="Folder of the dashboard's pages; default: the repository's static/ beside "
+        "the app package, else ./static.")
 
     @model_validator(mode="after")
     def _check_ranges(self) -> "Settings":

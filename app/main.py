@@ -6,10 +6,16 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
+from app.alerts.router import router as alerts_router
 from app.config import Settings, get_settings
+from app.dashboard.router import mount_static
+from app.dashboard.router import router as dashboard_router
 from app.devices.router import router as devices_router
 from app.ingest.router import router as ingest_router
 from app.monitoring.router import router as monitoring_router
+from app.ops.errors import install_error_handlers
+from app.ops.logging import configure_logging
+from app.ops.router import router as ops_router
 from app.runtime import Runtime
 
 DESCRIPTION = """Sensor-fault monitoring for sensor-rich robots. Devices stream readings over a
@@ -24,6 +30,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         runtime = Runtime(settings)
+        # Before anything logs: JSON lines if asked, and the tokens redacted from every line.
+        configure_logging(settings.log_level, settings.log_format, (runtime.admin_token, runtime.viewer_token))
         runtime.start()
         app.state.runtime = runtime
         try:
@@ -41,6 +49,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(devices_router)
     app.include_router(ingest_router)
     app.include_router(monitoring_router)
+    app.include_router(alerts_router)
+    app.include_router(dashboard_router)
+    mount_static(app, settings)  # after the dashboard router: its plotly.js route comes first
+    app.include_router(ops_router)
+    install_error_handlers(app)
     return app
 
 

@@ -135,6 +135,11 @@ def test_builtin_spec_and_health_and_docs(server):
         assert http.get("/docs").status_code == 200
         paths = http.get("/openapi.json").json()["paths"]
     documentation = {"/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
+    # The dashboard's pages and assets hold no data (they call the API like any client): the
+    # only routes not in the API's description.
+    pages = {"/", "/dashboard", "/dashboard/", "/dashboard/sign-in", "/dashboard/devices/{device_id}",
+             "/dashboard/alerts", "/static/vendor/plotly.min.js", "/static"}
     routes = route_paths(create_app().routes) - documentation
     assert "/ws/devices/{device_id}/ingest" in routes
-    assert routes == set(paths)
+    assert routes - pages == set(paths)
+    assert not pages & set(paths)

@@ -30,6 +30,7 @@ class ErrorCode:
     SEQ_NOT_INCREASING = "seq_not_increasing"
     SEQ_CONFLICT = "seq_conflict"
     STORAGE_UNAVAILABLE = "storage_unavailable"
+    RATE_LIMITED = "rate_limited"
 
 
 class FrameError(Exception):

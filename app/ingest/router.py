@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 
 from fastapi import APIRouter, HTTPException, WebSocket, status
 from fastapi.responses import JSONResponse
@@ -45,7 +46,12 @@ def ingest_websocket_protocol(device_id: int) -> JSONResponse:
     - or `{"type": "error", "seq": <offending seq or null>, "code": ..., "detail": ...}`: nothing of the
       message is stored. Codes: malformed_json, malformed_binary, message_too_large, too_many_frames,
       unknown_field, missing_field, invalid_frame, wrong_value_count, non_finite_value,
-      seq_not_increasing, seq_conflict, storage_unavailable.
+      seq_not_increasing, seq_conflict, storage_unavailable, rate_limited (over the device's readings/s;
+      the detail names the limit and when to send again).
+
+    While a device's readings waiting to be stored reach `max_queued_readings_per_device`, its sockets are
+    not read (back-pressure) and get one `{"type": "slow_down", ...}` notice. On shutdown a socket finishes
+    and acknowledges the message it is storing, then is closed with 1012 and a reason.
 
     After `max_consecutive_errors` refused messages in a row the server closes with 1008 (policy
     violation) and a reason; a message beyond 4 x `max_message_bytes` is cut by the WebSocket layer (1009).
@@ -57,50 +63,92 @@ def ingest_websocket_protocol(device_id: int) -> JSONResponse:
 @router.websocket(INGEST_PATH)
 async def ingest(websocket: WebSocket, device_id: int) -> None:
     runtime: Runtime = websocket.app.state.runtime
+    hub = runtime.ingest
+    if hub.draining:
+        await websocket.send_denial_response(JSONResponse(
+            {"detail": "the server is shutting down; connect again shortly"}, status_code=503))
+        return
     token = bearer_token(websocket.headers.get("authorization")) or websocket.query_params.get("token")
     device, refusal_status, detail = await asyncio.to_thread(_authenticate, runtime, device_id, token)
     if device is None:
         await websocket.send_denial_response(JSONResponse({"detail": detail}, status_code=refusal_status))
         return
     settings = runtime.settings
+    metrics = hub.metrics
     sensor_names = [sensor["name"] for sensor in device["sensors"]]
-    state = await runtime.ingest.device(device_id, sensor_names)
+    state = await hub.device(device_id, sensor_names, settings)
     await websocket.accept()
     state.connections.add(websocket)
+    metrics.connections.inc()
+
+    async def tell_to_slow_down(queued: int, limit: int) -> None:
+        await websocket.send_json({"type": "slow_down", "queued_readings": queued, "limit": limit,
+                                   "detail": f"device {device_id} has {queued} readings waiting to be stored "
+                                             f"(limit {limit}); this socket is not read until there is room"})
+
     try:
         await websocket.send_json({
             "type": "hello", "device_id": device_id, "n_sensors": len(sensor_names), "sensors": sensor_names,
             "last_stored_seq": state.last_stored_seq, "max_message_bytes": settings.max_message_bytes,
             "max_frames_per_message": settings.max_frames_per_message,
+            "rate_limit_readings_per_second": settings.rate_limit_readings_per_second,
+            "rate_limit_burst_readings": settings.rate_limit_burst_readings,
         })
         consecutive_errors = 0
         while True:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
                 break
+            if hub.draining:  # not started: the device resends it after reconnecting
+                await hub.close_for_shutdown(websocket)
+                break
+            hub.busy.add(websocket)
+            received_at = time.perf_counter()
+            metrics.messages_received.inc()
             data = message.get("text")
             if data is None:
                 data = message.get("bytes") or b""
             try:
                 frames = parse_message(data, sensor_names, settings.max_message_bytes,
                                        settings.max_frames_per_message)
-                accepted = await runtime.ingest.store(state, frames)
+                del data, message  # the parsed frames are what is kept while waiting
+                metrics.readings_received.inc(len(frames.seqs))
+                hub.check_rate(state, frames)
+                await hub.reserve(state, len(frames.seqs), tell_to_slow_down)
+                try:
+                    accepted = await hub.store(state, frames)
+                finally:
+                    await hub.release(state, len(frames.seqs))
             except FrameError as error:
+                metrics.messages_rejected.labels(error.code).inc()
                 # The server's own trouble (storage) is not the device's abuse.
                 consecutive_errors += error.code != ErrorCode.STORAGE_UNAVAILABLE
                 await websocket.send_json(error.as_message())
+                hub.busy.discard(websocket)
                 if consecutive_errors >= settings.max_consecutive_errors:
                     await websocket.close(POLICY_VIOLATION,
                                           f"{consecutive_errors} invalid messages in a row; last: {error.code}")
                     break
+                if hub.draining:
+                    await hub.close_for_shutdown(websocket)
+                    break
                 continue
             consecutive_errors = 0
+            metrics.readings_accepted.inc(accepted.new_frames)
             await websocket.send_json({"type": "ack", "seq": accepted.last_seq, "new": accepted.new_frames})
+            metrics.ack_latency.observe(time.perf_counter() - received_at)
+            hub.busy.discard(websocket)
+            if hub.draining:  # acknowledged what it had: now close
+                await hub.close_for_shutdown(websocket)
+                break
     except (WebSocketDisconnect, RuntimeError):
         # RuntimeError: the socket was closed under us (device deleted, server stopping).
         pass
     finally:
+        hub.busy.discard(websocket)
+        hub.closing.discard(websocket)
         state.connections.discard(websocket)
+        metrics.connections.dec()
 
 
 def _authenticate(runtime: Runtime, device_id: int, token: str | None):

@@ -21,11 +21,16 @@ from app.ingest.learner import DeviceLearner
 from app.ingest.models import VALUES_DTYPE, Checkpoint, Reading
 from app.ingest.protocol import ErrorCode, FrameError, Frames
 from app.ingest.schemas import CheckpointRead, ModelState, ReadingsPage
+from app.ops.limits import TokenBucket
+from app.ops.metrics import IngestMetrics
 
 if TYPE_CHECKING:  # the runtime imports this module
     from app.runtime import Runtime
 
 log = logging.getLogger("hordewatch.ingest")
+
+SERVICE_RESTART = 1012
+SHUTDOWN_REASON = "server shutting down; reconnect and resend what was not acknowledged"
 
 
 @dataclass
@@ -137,6 +142,12 @@ class DeviceIngest:
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     connections: set = field(default_factory=set)
     deleted: bool = False
+    # Limits: readings per second (shared by all sockets of the device), and readings
+    # parsed and waiting to be stored (bounded: a socket over it is not read until room).
+    bucket: TokenBucket | None = None
+    max_queued_readings: int = 10_000
+    queued_readings: int = 0
+    room: asyncio.Condition = field(default_factory=asyncio.Condition)
 
 
 @dataclass
@@ -153,15 +164,91 @@ class IngestHub:
         self.writer = writer
         self._devices: dict[int, DeviceIngest] = {}
         self._loading = asyncio.Lock()
+        self.metrics = IngestMetrics()
+        # Graceful shutdown: once draining, sockets finish the message they are storing,
+        # acknowledge it and close; ``busy`` holds the sockets in the middle of a message.
+        self.draining = False
+        self.busy: set = set()
+        self.closing: set = set()
 
-    async def device(self, device_id: int, sensor_names: list[str]) -> DeviceIngest:
+    async def device(self, device_id: int, sensor_names: list[str], settings=None) -> DeviceIngest:
         async with self._loading:
             state = self._devices.get(device_id)
             if state is None:
                 last = await asyncio.to_thread(self._last_stored_seq, device_id)
                 state = DeviceIngest(device_id, sensor_names, last)
+                if settings is not None:
+                    state.bucket = TokenBucket(settings.rate_limit_readings_per_second,
+                                               settings.rate_limit_burst_readings)
+                    state.max_queued_readings = settings.max_queued_readings_per_device
                 self._devices[device_id] = state
             return state
+
+    def check_rate(self, state: DeviceIngest, frames: Frames) -> None:
+        """Refuse (error frame ``rate_limited``, nothing stored) a message over the device's rate."""
+        if state.bucket is None:
+            return
+        n = len(frames.seqs)
+        wait = state.bucket.take(n)
+        if wait == 0.0:
+            return
+        limit = (f"the rate limit of {state.bucket.rate:g} readings/s with bursts of up to "
+                 f"{state.bucket.burst:g} readings")
+        if wait == float("inf"):
+            detail = f"a message of {n} readings can never fit {limit}: send fewer readings per message"
+        else:
+            detail = f"device {state.device_id} is over {limit}; nothing was stored, send again in {wait:.3f} s"
+        raise FrameError(ErrorCode.RATE_LIMITED, detail, int(frames.seqs[-1]))
+
+    async def reserve(self, state: DeviceIngest, n_readings: int, on_wait=None) -> None:
+        """Wait until ``n_readings`` more fit in the device's queue of readings waiting to be
+        stored; the caller does not read its socket meanwhile (back-pressure to the sender).
+        A message larger than the whole queue waits for it to be empty, then goes alone."""
+        def full() -> bool:
+            return bool(state.queued_readings) and state.queued_readings + n_readings > state.max_queued_readings
+
+        if full() and on_wait is not None:  # outside the condition: a slow send must not block release()
+            await on_wait(state.queued_readings, state.max_queued_readings)
+        async with state.room:
+            if full():
+                await state.room.wait_for(
+                    lambda: not state.queued_readings
+                    or state.queued_readings + n_readings <= state.max_queued_readings)
+            state.queued_readings += n_readings
+
+    async def release(self, state: DeviceIngest, n_readings: int) -> None:
+        async with state.room:
+            state.queued_readings -= n_readings
+            state.room.notify_all()
+
+    def open_sockets(self) -> list:
+        return [websocket for state in list(self._devices.values()) for websocket in list(state.connections)]
+
+    async def drain(self, timeout: float) -> int:
+        """Stop ingesting: each socket finishes (and acknowledges) the message it is storing,
+        idle ones are closed now (1012 with a reason). Returns the sockets still open at the
+        deadline (0 when all finished)."""
+        self.draining = True
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while True:
+            sockets = self.open_sockets()
+            for websocket in sockets:
+                if websocket not in self.busy:
+                    await self.close_for_shutdown(websocket)
+            sockets = [websocket for websocket in self.open_sockets() if websocket not in self.closing]
+            if not sockets or loop.time() >= deadline:
+                return len(sockets)
+            await asyncio.sleep(0.005)
+
+    async def close_for_shutdown(self, websocket) -> None:
+        if websocket in self.closing:
+            return
+        self.closing.add(websocket)
+        try:
+            await websocket.close(code=SERVICE_RESTART, reason=SHUTDOWN_REASON)
+        except Exception:  # already closed by the peer
+            pass
 
     def peek(self, device_id: int) -> DeviceIngest | None:
         return self._devices.get(device_id)

@@ -1,0 +1,41 @@
+"""``/ready`` and ``/metrics``."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST
+
+from app.deps import BearerDep, RuntimeDep, require_reader
+from app.ops.service import readiness
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/ready", responses={503: {"description": "Not ready: the database is unreachable or its "
+                                        "schema is not at the code's migration head."}})
+def ready(runtime: RuntimeDep) -> JSONResponse:
+    """Ready to serve: the database answers and its schema is at the migration head (no credential)."""
+    state = readiness(runtime.engine)
+    body = {"status": "ready" if state.ready else "not ready", "database": state.database,
+            "revision": state.revision, "head": state.head}
+    if not state.ready:
+        reason = (f"database {state.database}" if state.database != "ok"
+                  else f"schema at revision {state.revision}, the code needs {state.head}: run `hordewatch migrate`")
+        return JSONResponse({**body, "detail": f"not ready: {reason}"}, status_code=503)
+    return JSONResponse(body)
+
+
+def _metrics_access(runtime: RuntimeDep, credentials: BearerDep) -> None:
+    # Public only if the operator says so (a scraper inside a private network); otherwise a
+    # reader token, which Prometheus sends with `authorization: {credentials: ...}`.
+    if not runtime.settings.metrics_public:
+        require_reader(runtime, credentials)
+
+
+@router.get("/metrics", dependencies=[Depends(_metrics_access)], response_class=Response,
+            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format."}})
+def metrics(runtime: RuntimeDep) -> Response:
+    """Prometheus text format: readings received/accepted, rejections by reason, ack latency, learner
+    work, per-device lag, open alerts. Needs a reader token unless `HORDEWATCH_METRICS_PUBLIC=true`."""
+    return Response(runtime.ingest.metrics.exposition(runtime), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,84 @@
+"""Malformed, oversized, truncated and out-of-order ingest messages, each with the error code
+the server must answer it with (shared by tests/test_fuzz_ws.py and bench/fuzz.py)."""
+
+from __future__ import annotations
+
+import json
+import random
+import string
+
+import numpy as np
+
+from app.ingest.protocol import encode_binary
+
+
+def _frame(seq, t, values):
+    return {"seq": seq, "t": t, "values": values}
+
+
+def generate(rng: random.Random, n_sensors: int, last_seq: int, stored: dict, max_bytes: int,
+             max_frames: int) -> tuple[str | bytes, str]:
+    """One bad message and the error code it must get. ``stored``: seq -> (t, values) of stored readings."""
+    values = [rng.uniform(0, 1) for _ in range(n_sensors)]
+    next_seq = last_seq + 1 + rng.randrange(5)
+    kind = rng.randrange(14)
+    if kind == 0:
+        text = "".join(rng.choice(string.printable) for _ in range(rng.randrange(1, 200)))
+        try:
+            json.loads(text)
+        except ValueError:
+            return text, "malformed_json"
+        return "{" + text, "malformed_json"
+    if kind == 1:
+        whole = json.dumps(_frame(next_seq, 1.0, values))
+        return whole[:rng.randrange(1, len(whole) - 1)], "malformed_json"
+    if kind == 2:
+        record = encode_binary([next_seq], [1.0], [values])
+        cut = rng.randrange(0, len(record))
+        return record[:cut], "malformed_binary"
+    if kind == 3:
+        return "[" + " " * (max_bytes + rng.randrange(1, max_bytes)) + "]", "message_too_large"
+    if kind == 4:
+        count = rng.choice([0, n_sensors - 1, n_sensors + 1, rng.randrange(n_sensors + 2, 3 * n_sensors)])
+        return json.dumps(_frame(next_seq, 1.0, values[:1] * count)), "wrong_value_count"
+    if kind == 5:
+        position = rng.randrange(n_sensors)
+        text = json.dumps(_frame(next_seq, 1.0, values))
+        parts = text.split(", ")
+        bad = list(values)
+        bad[position] = 0.123456789
+        text = json.dumps(_frame(next_seq, 1.0, bad)).replace("0.123456789", rng.choice(["1e400", "-1e400"]))
+        return text, "non_finite_value"
+    if kind == 6:
+        bad = np.array([values])
+        bad[0, rng.randrange(n_sensors)] = rng.choice([np.nan, np.inf, -np.inf])
+        return encode_binary([next_seq], [1.0], bad), "non_finite_value"
+    if kind == 7:
+        frame = _frame(next_seq, 1.0, values)
+        frame[rng.choice(["sequence", "extra", "v", "time"])] = 1
+        return json.dumps(frame), "unknown_field"
+    if kind == 8:
+        frame = _frame(next_seq, 1.0, values)
+        for name in rng.sample(["seq", "t", "values"], rng.randrange(1, 4)):
+            del frame[name]
+        return json.dumps(frame), "missing_field"
+    if kind == 9:
+        frame = _frame(next_seq, 1.0, values)
+        field, bad = rng.choice([("seq", "7"), ("seq", -1), ("seq", True), ("seq", 1.5), ("seq", 2**64),
+                                 ("t", "now"), ("t", None), ("values", "x"), ("values", {"a": 1})])
+        frame[field] = bad
+        return json.dumps(frame), "invalid_frame"
+    if kind == 10:
+        return json.dumps([{}] * (max_frames + 1 + rng.randrange(10))), "too_many_frames"
+    if kind == 11:  # out of order inside one message
+        first = next_seq + 5
+        seqs = [first, first - rng.randrange(0, 5)]
+        return json.dumps({"frames": [_frame(s, 1.0, values) for s in seqs]}), "seq_not_increasing"
+    if kind == 12:  # a stored seq again, with other values
+        seq = rng.choice(list(stored))
+        t, stored_values = stored[seq]
+        changed = list(stored_values)
+        changed[rng.randrange(n_sensors)] += 1.0
+        return json.dumps(_frame(seq, t, changed)), "seq_conflict"
+    # kind 13: binary with a negative seq
+    return encode_binary([-1 - rng.randrange(1000)], [1.0], [values]), "invalid_frame"
