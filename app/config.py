@@ -17,8 +17,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 # The step-size detector's calibration, from `python bench/detection.py` (see the README's
 # "Detection" section): the threshold for 1 false alarm per 8 h of healthy streaming and the
 # healthy tail it was read off, which gives alerts their p-values.
-DEFAULT_DETECTION_THRESHOLD = 15.0
-DEFAULT_TAIL = {"level": 6.0, "scale": 1.5, "excursions_per_hour": 1.0, "snapshots_per_hour": 135.8}
+DEFAULT_DETECTION_THRESHOLD = 8.05
+DEFAULT_TAIL = {"level": 5.316, "scale": 1.106, "excursions_per_hour": 1.474, "snapshots_per_hour": 135.7}
 
 
 class Settings(BaseSettings):
@@ -80,8 +80,10 @@ class Settings(BaseSettings):
     checkpoint_every_seconds: float = Field(300.0, gt=0)
     checkpoints_kept: int = Field(2, ge=1, description="Newest checkpoints kept per device.")
     histogram_every_steps: int = Field(100, ge=1, description="Step-size histogram cadence K.")
-    histogram_bins: int = Field(50, ge=1)
-    histogram_log10_min: float = Field(-10.0, description="Lower edge of the first bin (log10 step size).")
+    # 0.05 log10 per bin: healthy step sizes sit within about one decade around the initial
+    # 1/n_active, and a 0.2-wide bin (the first default) put nearly all of them in one bin.
+    histogram_bins: int = Field(120, ge=1)
+    histogram_log10_min: float = Field(-6.0, description="Lower edge of the first bin (log10 step size).")
     histogram_log10_max: float = Field(0.0, description="Upper edge of the last bin (log10 step size).")
     predictions_every_steps: int = Field(1, ge=1, description="Store predictions every N readings.")
     learn_chunk_readings: int = Field(256, ge=1, description="Readings a learner reads from the log at once.")

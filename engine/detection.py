@@ -181,8 +181,35 @@ class TailCalibration:
         return asdict(self)
 
 
+def _chi2_quantile(probability: float, dof: float) -> float:
+    """The chi-square quantile by the Wilson-Hilferty approximation (good to ~1% for dof >= 2)."""
+    z = _normal_quantile(probability)
+    return dof * (1 - 2 / (9 * dof) + z * math.sqrt(2 / (9 * dof))) ** 3
+
+
+def _normal_quantile(probability: float) -> float:
+    """The standard normal quantile (Acklam's rational approximation, relative error < 1.2e-9)."""
+    a = (-3.969683028665376e+01, 2.209460984245205e+02, -2.759285104469687e+02, 1.383577518672690e+02,
+         -3.066479806614716e+01, 2.506628277459239e+00)
+    b = (-5.447609879822406e+01, 1.615858368580409e+02, -1.556989798598866e+02, 6.680131188771972e+01,
+         -1.328068155288572e+01)
+    c = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e+00, -2.549732539343734e+00,
+         4.374664141464968e+00, 2.938163982698783e+00)
+    d = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e+00, 3.754408661907416e+00)
+    if probability < 0.02425:
+        q = math.sqrt(-2 * math.log(probability))
+        return (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / \
+            ((((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1)
+    if probability > 1 - 0.02425:
+        return -_normal_quantile(1 - probability)
+    q = probability - 0.5
+    r = q * q
+    return (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q / \
+        (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1)
+
+
 def calibrate_threshold(healthy_statistics, hours: float, false_alarms_per_hour: float,
-                        level_quantile: float = 0.99) -> TailCalibration:
+                        level_quantile: float = 0.99, confidence: float = 0.95) -> TailCalibration:
     """The device-statistic threshold for a target false-alarm rate, from healthy streaming.
 
     Parameters
@@ -198,6 +225,11 @@ def calibrate_threshold(healthy_statistics, hours: float, false_alarms_per_hour:
         alert's pending time, so the achieved rate is at most this.
     level_quantile
         Quantile of all healthy statistics above which excursions are fitted.
+    confidence
+        The tail is fitted from few excursions (a few per hour of healthy data), so the
+        threshold uses upper confidence bounds at this level of both the excursion rate
+        (Poisson) and the exponential scale (chi-square): with little calibration data
+        it errs towards fewer false alarms. ``0.5`` gives (nearly) the point estimates.
 
     Examples
     --------
@@ -208,6 +240,9 @@ def calibrate_threshold(healthy_statistics, hours: float, false_alarms_per_hour:
     (True, True)
     >>> round(tail.exceedances_per_hour(tail.threshold), 3)
     0.125
+    >>> loose = calibrate_threshold(runs, hours=4.0, false_alarms_per_hour=0.125, confidence=0.5)
+    >>> bool(loose.threshold < tail.threshold)
+    True
     """
     runs = [np.asarray(run, dtype=np.float64) for run in healthy_statistics]
     pooled = np.concatenate(runs)
@@ -221,8 +256,10 @@ def calibrate_threshold(healthy_statistics, hours: float, false_alarms_per_hour:
         edges = np.flatnonzero(np.diff(np.concatenate([[False], above, [False]]).astype(np.int8)))
         peaks.extend(run[start:stop].max() for start, stop in zip(edges[::2], edges[1::2]))
     peaks = np.asarray(peaks)
-    excursions_per_hour = peaks.size / hours
-    scale = float(np.mean(peaks - level)) if peaks.size else 1.0
+    n = peaks.size
+    # Upper bounds: Poisson rate, chi2(2n + 2) / 2 events; exponential mean, 2 n mean / chi2_low(2n).
+    excursions_per_hour = _chi2_quantile(confidence, 2 * n + 2) / 2 / hours
+    scale = 2 * float(np.sum(peaks - level)) / _chi2_quantile(1 - confidence, 2 * n) if n else 1.0
     scale = max(scale, 1e-9)
     if excursions_per_hour > false_alarms_per_hour:
         threshold = level + scale * math.log(excursions_per_hour / false_alarms_per_hour)
@@ -308,6 +345,9 @@ class StepSizeDivergence:
         self.baseline: DivergenceBaseline | None = None
         # Latched sensors: index -> (sign, relative level where the change began).
         self._latched: dict[int, tuple[int, float]] = {}
+        # Released sensors whose recovery is still inside the window: index -> (sign it was
+        # latched with, snapshots left); not implicated with the other sign meanwhile.
+        self._recovering: dict[int, tuple[int, int]] = {}
         # The features the means are taken over: those updated when the healthy sample began.
         self.features: np.ndarray | None = None
         self._levels: list[np.ndarray] = []  # relative levels of recent snapshots, oldest first
@@ -346,6 +386,13 @@ class StepSizeDivergence:
         statistics = (levels - window_start) / self.baseline.scales
         device_statistic = float(np.max(np.abs(statistics)))
         implicated = {+1: self._implicated(statistics), -1: self._implicated(-statistics)}
+        for index, (sign, left) in list(self._recovering.items()):
+            if index in implicated[-sign]:
+                implicated[-sign].remove(index)
+            if left <= 1:
+                del self._recovering[index]
+            else:
+                self._recovering[index] = (sign, left - 1)
         for sign, indices in implicated.items():
             for index in indices:
                 if index not in self._latched:
@@ -359,9 +406,12 @@ class StepSizeDivergence:
                 continue
             if displacement < release:
                 del self._latched[index]
+                self._recovering[index] = (sign, self.window)
                 continue
             implicated[sign].append(index)
             statistics[index] = sign * max(displacement, sign * statistics[index])
+        for sign, indices in implicated.items():  # strongest first, whatever made them implicated
+            indices.sort(key=lambda index: (-sign * statistics[index], index))
         return DivergenceScore(
             statistics=statistics, device_statistic=device_statistic, threshold=self.threshold,
             rising=implicated[+1], falling=implicated[-1],
@@ -399,6 +449,7 @@ class StepSizeDivergence:
         self.baseline = DivergenceBaseline(self.window, scales, healthy[-1].copy(), healthy.shape[0])
         self._healthy = []
         self._latched = {}
+        self._recovering = {}
         return self.baseline
 
     def set_baseline(self, baseline: DivergenceBaseline | None) -> None:
@@ -408,6 +459,7 @@ class StepSizeDivergence:
         self.baseline = baseline
         self._healthy = []
         self._latched = {}
+        self._recovering = {}
         if baseline is None:
             self.features = None  # the next healthy sample picks its own
 
@@ -422,6 +474,7 @@ class StepSizeDivergence:
             "window": self.window, "threshold": self.threshold, "attribution_ratio": self.attribution_ratio,
             "min_scale_fraction": self.min_scale_fraction, "release_fraction": self.release_fraction,
             "latched": [[index, sign, anchor] for index, (sign, anchor) in sorted(self._latched.items())],
+            "recovering": [[index, sign, left] for index, (sign, left) in sorted(self._recovering.items())],
             "tail": None if self.tail is None else self.tail.state_dict(),
             "baseline": None if self.baseline is None else self.baseline.state_dict(),
             "levels": [levels.tolist() for levels in self._levels],
@@ -448,6 +501,7 @@ class StepSizeDivergence:
         self._levels = [np.asarray(levels, dtype=np.float64) for levels in state["levels"]]
         self._healthy = [np.asarray(levels, dtype=np.float64) for levels in state["healthy"]]
         self._latched = {int(index): (int(sign), float(anchor)) for index, sign, anchor in state["latched"]}
+        self._recovering = {int(index): (int(sign), int(left)) for index, sign, left in state["recovering"]}
         self.features = None
         if state["features"] is not None:
             self.features = np.zeros(state["features"]["n"], dtype=bool)
