@@ -16,7 +16,7 @@ from engine.mpl import STEP_SECONDS, MPLSession
 # starts with the shorter one's readings, so each hour continues the last one (its
 # temperatures, rest/movement cycle and rest-3 drift), not a fresh session.
 CHUNK_SECONDS = 3600.0
-# Frames sent between waits for their acknowledgement while fast-forwarding.
+# Frames per message while fast-forwarding (each message waits for its acknowledgement).
 FAST_BATCH = 50
 
 
@@ -49,31 +49,40 @@ async def stream_simulated_mpl(url: str, token: str, seed: int = 0, speed: float
     hello = await client.connect()
     next_seq = (hello["last_stored_seq"] or -1) + 1
     chunk_steps = int(CHUNK_SECONDS / STEP_SECONDS)
+    batch: list[Frame] = []
     while True:
         chunk, offset = divmod(next_seq, chunk_steps)
-        frames = simulated_frames(seed, chunk)
-        for frame in frames[offset:]:
-            frame = with_fault(frame, fault)
-            while not client.connected:
-                await asyncio.sleep(1.0)
-                try:
-                    await client.connect()
-                    await client.resend_unacked()
-                except OSError:
-                    continue
-            try:
-                await client.send([frame])
-            except ConnectionClosed:
-                pass  # kept as unacknowledged: resent after the reconnect
+        for frame in simulated_frames(seed, chunk)[offset:]:
+            batch.append(with_fault(frame, fault))
             next_seq = frame.seq + 1
+            fast = frame.seq < fast_until_seq
+            if fast and len(batch) < FAST_BATCH and next_seq < fast_until_seq:
+                continue  # fast-forwarding: one message per FAST_BATCH frames
+            await _send(client, batch, wait_ack=fast)
             if on_progress is not None:
-                on_progress(frame.seq, client)
-            if frame.seq < fast_until_seq:
-                if frame.seq % FAST_BATCH == FAST_BATCH - 1:
-                    # Fast, but never more than a batch ahead of the acknowledgements.
-                    try:
-                        await client.wait_acked(frame.seq, timeout=30)
-                    except asyncio.TimeoutError:
-                        pass
-            else:
+                for sent in batch:
+                    on_progress(sent.seq, client)
+            batch = []
+            if not fast:
                 await asyncio.sleep(STEP_SECONDS / speed)
+
+
+async def _send(client: IngestClient, frames: list[Frame], wait_ack: bool) -> None:
+    """Send one message (reconnecting first if need be); optionally wait for its ack, so that
+    a fast-forward is never more than a message ahead of the server."""
+    while not client.connected:
+        await asyncio.sleep(1.0)
+        try:
+            await client.connect()
+            await client.resend_unacked()
+        except OSError:
+            continue
+    try:
+        await client.send(frames)
+    except ConnectionClosed:
+        return  # kept as unacknowledged: resent after the reconnect
+    if wait_ack:
+        try:
+            await client.wait_acked(frames[-1].seq, timeout=30)
+        except asyncio.TimeoutError:
+            pass
