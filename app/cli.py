@@ -1,4 +1,4 @@
-"""The ``hordewatch`` command: serve, demo, migrate, reproduce."""
+"""The ``hordewatch`` command: serve, demo, migrate, calibrate, reproduce."""
 
 from __future__ import annotations
 
@@ -164,6 +164,35 @@ Switch it off with --fault none.
     await serving
 
 
+def cmd_calibrate(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    from app.devices.specs import BUILTIN_SENSOR_SPECS
+    from app.monitoring.calibration import CalibrationError, calibrate, settings_lines
+    from engine.datasets import CsvFormatError, read_csv
+
+    settings = get_settings()
+    try:
+        streams = [read_csv(path) for path in args.data]
+        if args.ranges_from_data:
+            values = np.concatenate([stream.values for stream in streams])
+            sensors = [{"name": name, "unit": "", "low": float(low), "high": float(high), "group": ""}
+                       for name, low, high in zip(streams[0].sensor_names, values.min(axis=0), values.max(axis=0))]
+        else:
+            sensors = BUILTIN_SENSOR_SPECS[args.sensor_spec]()
+        print(f"learning {sum(stream.n_steps for stream in streams)} readings of {len(streams)} recording(s) "
+              f"as the service would ({settings.engine_prototypes} prototypes) ...", file=sys.stderr, flush=True)
+        tail = calibrate(streams, sensors, settings, args.false_alarms_per_8h / 8)
+    except (OSError, CsvFormatError, CalibrationError) as error:
+        raise SystemExit(f"hordewatch calibrate: {error}")
+    print(f"# {tail.hours:.2f} h of healthy streaming after the baselines; healthy maximum "
+          f"{tail.healthy_maximum:.3f}; target {args.false_alarms_per_8h:g} false alarm(s) per 8 h.\n"
+          "# Put these in the server's environment (or .env):")
+    print("\n".join(settings_lines(tail)))
+    if args.out:
+        Path(args.out).write_text(json.dumps(tail.state_dict(), indent=2) + "\n")
+
+
 def cmd_reproduce(args: argparse.Namespace, rest: list[str]) -> None:
     from engine.experiments import main as reproduce_main
 
@@ -196,6 +225,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     commands.add_parser("reproduce", help="reproduce the paper's experiments (engine.experiments)",
                         add_help=False)
+
+    calibrate = commands.add_parser(
+        "calibrate", help="calibrate the detector's threshold on healthy recordings (CSV) of a robot")
+    calibrate.add_argument("--data", nargs="+", required=True, metavar="CSV",
+                           help="healthy recordings: a header of sensor names (and an optional t column)")
+    spec = calibrate.add_mutually_exclusive_group()
+    spec.add_argument("--sensor-spec", default="mpl-v3", help="the sensors' ranges: a built-in spec (mpl-v3)")
+    spec.add_argument("--ranges-from-data", action="store_true",
+                      help="take each sensor's range from the recordings' minima and maxima instead")
+    calibrate.add_argument("--false-alarms-per-8h", type=float, default=1.0, help="the target (default 1)")
+    calibrate.add_argument("--out", help="also write the calibration as JSON here")
     return parser
 
 
@@ -204,7 +244,7 @@ def main(argv: list[str] | None = None) -> None:
     if argv and argv[0] == "reproduce":
         return cmd_reproduce(argparse.Namespace(), argv[1:])
     args = build_parser().parse_args(argv)
-    {"serve": cmd_serve, "migrate": cmd_migrate, "demo": cmd_demo}[args.command](args)
+    {"serve": cmd_serve, "migrate": cmd_migrate, "demo": cmd_demo, "calibrate": cmd_calibrate}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -37,7 +37,6 @@ from app.alerts.service import AlertTransition, observe_conditions
 from app.monitoring.detection import DETECTOR_KINDS, DeviceMonitor, Observation
 from app.monitoring.histograms import HistogramBins, step_size_histograms
 from app.monitoring.models import Baseline, Prediction, StepSizeSnapshot
-from engine.detection import log_step_size_means
 
 log = logging.getLogger("hordewatch.learner")
 
@@ -278,8 +277,7 @@ class DeviceLearner:
         updated = horde.updated_features()
         step_sizes = horde.step_sizes()
         counts = step_size_histograms(step_sizes, updated, self.bins)
-        log_means = log_step_size_means(step_sizes, self.monitor.detector.features_for(updated))
-        observation = self.monitor.observe(horde.steps, t, log_means)
+        log_means, observation = self.monitor.observe_horde(horde, t, step_sizes, updated)
         if observation.fitted is not None:
             self._newest_baseline_version += 1
             self.monitor.baseline_version = self._newest_baseline_version

@@ -20,7 +20,9 @@ import numpy as np
 
 from app.alerts.service import Condition
 from app.config import Settings
-from engine.detection import DivergenceBaseline, DivergenceScore, StepSizeDivergence, TailCalibration
+from engine.detection import (DivergenceBaseline, DivergenceScore, StepSizeDivergence, TailCalibration,
+                              log_step_size_means)
+from engine.horde import Horde
 
 DETECTOR_KINDS = frozenset({"rising", "falling"})
 
@@ -56,6 +58,16 @@ class DeviceMonitor:
         self.sample_from: tuple[int, float] | None = None  # (step, t) of the sample's first snapshot
 
     # ------------------------------------------------------------------ per snapshot
+    def observe_horde(self, horde: Horde, t: float, step_sizes: np.ndarray | None = None,
+                      updated: np.ndarray | None = None) -> tuple[np.ndarray, Observation]:
+        """Summarise the Horde's step sizes now (over the sample's features) and observe them;
+        returns the per-GVF log means with the observation. The service's learner and
+        ``hordewatch calibrate`` both go through here."""
+        step_sizes = horde.step_sizes() if step_sizes is None else step_sizes
+        updated = horde.updated_features() if updated is None else updated
+        log_means = log_step_size_means(step_sizes, self.detector.features_for(updated))
+        return log_means, self.observe(horde.steps, t, log_means)
+
     def observe(self, step: int, t: float, log_means: np.ndarray) -> Observation:
         score = self.detector.update(log_means)
         fitted = None
