@@ -182,6 +182,14 @@ class Settings(BaseSettings):
         1000, ge=1, description="Notifications queued per receiver; beyond it new ones are dropped (and "
         "counted and logged), so that a dead receiver never holds up the detector.")
 
+    @field_validator("admin_token", "viewer_token", mode="before")
+    @classmethod
+    def _empty_token_is_unset(cls, token):
+        # docker-compose passes an unset variable as "": that must mean no token, never "".
+        if token is None or (isinstance(token, str) and not token.strip()):
+            return None
+        return token
+
     @field_validator("webhook_urls")
     @classmethod
     def _check_webhook_urls(cls, urls: list[str]) -> list[str]:
