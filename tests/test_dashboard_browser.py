@@ -2,7 +2,8 @@
 with a simulated MPL streaming into it: sign in, the fleet page, the device page's charts
 drawing and growing, a broken elbow injected, its alert shown live on the page, acknowledged
 there, the REST API agreeing; the alerts page; the page reconnecting after a server restart.
-Screenshots of the three pages go to docs/screenshots/.
+Screenshots of the three pages go to a temporary folder, or, with
+HORDEWATCH_UPDATE_SCREENSHOTS=1, to docs/screenshots/ (the README's).
 
 The browser is /usr/bin/chromium (`apt-get install chromium`; .ci/run installs it). It is never
 downloaded, and its absence fails the test rather than skipping it.
@@ -15,7 +16,9 @@ runs on SQLite and Postgres in test_dashboard_live.py. The detector's settings l
 from __future__ import annotations
 
 import asyncio
+import os
 import re
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -30,7 +33,10 @@ from engine.faults import Broken
 from engine.mpl import MPL_SENSORS, SENSOR_GROUPS, STEP_SECONDS, MPLSession
 
 CHROMIUM = Path("/usr/bin/chromium")
-SCREENSHOTS = REPO / "docs" / "screenshots"
+# The README's screenshots are refreshed only when asked for (HORDEWATCH_UPDATE_SCREENSHOTS=1),
+# so that a test run never changes tracked files; otherwise they go to a folder of their own.
+SCREENSHOTS = (REPO / "docs" / "screenshots" if os.environ.get("HORDEWATCH_UPDATE_SCREENSHOTS") == "1"
+               else Path(tempfile.gettempdir()) / "hordewatch-screenshots")
 ELBOW = {MPL_SENSORS[i].name for i in SENSOR_GROUPS["elbow"]}
 
 #: The detector's defaults (what its threshold is calibrated with); shorter ones gave false alarms.
