@@ -13,6 +13,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from engine.profile import EngineProfile
+
 
 # The step-size detector's calibration, from `python bench/detection.py` (see the README's
 # "Detection" section): the threshold for 1 false alarm per 8 h of healthy streaming and the
@@ -215,6 +217,13 @@ class Settings(BaseSettings):
         if self.histogram_log10_min >= self.histogram_log10_max:
             raise ValueError("histogram_log10_min must be below histogram_log10_max")
         return self
+
+    def engine_profile(self) -> "EngineProfile":
+        """The engine profile new devices get (``HORDEWATCH_ENGINE_*``)."""
+        return EngineProfile(prototypes=self.engine_prototypes, active_ratio=self.engine_active_ratio,
+                             learner=self.engine_learner, gamma=self.engine_gamma, lam=self.engine_lambda,
+                             alpha=self.engine_alpha, theta=self.engine_theta, tau=self.engine_tau,
+                             dtype=self.engine_dtype, seed=self.engine_seed)
 
     @property
     def resolved_database_url(self) -> str:

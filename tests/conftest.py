@@ -27,10 +27,9 @@ from sqlalchemy import create_engine
 from sqlalchemy.engine import make_url
 
 from app.ingest.client import Frame, IngestClient, frames_from_stream
-from app.ingest.model import state_digest
-from engine.coding import SelectiveKanervaCoder
-from engine.datasets import MinMaxNormaliser
 from engine.horde import Horde
+from engine.pipeline import HordePipeline
+from engine.profile import EngineProfile
 from engine.mpl import MPLSession
 
 REPO = Path(__file__).resolve().parent.parent
@@ -189,34 +188,27 @@ def mpl_session() -> Session:
 
 @dataclass
 class ReferenceRun:
-    horde: Horde
-    last_active: np.ndarray | None
+    pipeline: HordePipeline
     predictions: dict[int, np.ndarray]  # by seq
 
+    @property
+    def horde(self) -> Horde:
+        return self.pipeline.horde
+
     def digest(self) -> str:
-        return state_digest(self.horde.state_dict(), self.last_active)
+        return self.pipeline.digest()
 
 
 def reference_run(device: dict, frames: list[Frame]) -> ReferenceRun:
-    """An uninterrupted in-process run over the same readings, built from the engine directly:
-    min-max normalised readings, their Kanerva features, one GVF per sensor with the
-    normalised reading as cumulant."""
-    sensors, profile = device["sensors"], device["engine_profile"]
-    n_active = max(1, round(profile["prototypes"] * profile["active_ratio"]))
-    normaliser = MinMaxNormaliser.from_ranges([s["low"] for s in sensors], [s["high"] for s in sensors])
-    coder = SelectiveKanervaCoder(len(sensors), profile["prototypes"], n_active, seed=profile["seed"])
-    horde = Horde(len(sensors), coder.n_features, learner=profile["learner"], gamma=profile["gamma"],
-                  lam=profile["lam"], alpha=profile["alpha"] or 1.0 / n_active, theta=profile["theta"],
-                  tau=profile["tau"], dtype=np.dtype(profile["dtype"]))
-    last_active, predictions = None, {}
+    """An uninterrupted in-process run over the same readings through the engine's one
+    pipeline (engine.pipeline.HordePipeline), built from what the server reports of the device."""
+    sensors = device["sensors"]
+    pipeline = HordePipeline([s["low"] for s in sensors], [s["high"] for s in sensors],
+                             EngineProfile.from_dict(device["engine_profile"]))
+    predictions = {}
     for frame in frames:
-        observation = normaliser.transform(np.asarray(frame.values, dtype=np.float64))
-        active = coder.encode(observation)
-        if last_active is not None:
-            horde.update(last_active, active, observation)
-        last_active = active
-        predictions[frame.seq] = horde.predict(active)
-    return ReferenceRun(horde, last_active, predictions)
+        predictions[frame.seq] = pipeline.learn(frame.t, np.asarray(frame.values, dtype=np.float64)).predictions
+    return ReferenceRun(pipeline, predictions)
 
 
 def run(coroutine):

@@ -1,0 +1,212 @@
+"""The one streaming pipeline from a raw reading to learning and to what detection reads.
+
+A reading is min-max normalised with the sensors' declared ranges (clipped into [0, 1)),
+coded by selective Kanerva coding, and learned by the Horde as the transition from the
+previous reading's state, with the normalised reading as every GVF's cumulant (GVF i
+predicts sensor i). Every ``snapshot_every`` learning steps the pipeline hands out a
+:class:`StepSizeSnapshot` of the Horde's step sizes, which detection summarises.
+
+The service's learner, ``hordewatch calibrate``, the detection benchmark, the paper's
+reproduction and the test suite's reference all learn through :class:`HordePipeline`.
+
+Invariants, which make a restarted learner bit-identical to one that never stopped:
+
+1. One reading at a time: reading k (k >= 1) is the transition S_{k-1} -> S_k; the first
+   reading only sets S_0. :meth:`HordePipeline.learn_batch` codes many readings in one
+   matrix product and is proven equal to one at a time (``tests/test_pipeline.py``): the
+   coder's float64 ranking makes the features independent of the batch.
+2. The whole learning state is the Horde's state plus the last reading's features
+   (:meth:`HordePipeline.state_dict`); :meth:`HordePipeline.digest` hashes exactly that.
+3. A snapshot is taken after the step whose count is a multiple of ``snapshot_every``,
+   never on the first reading (no step is taken there).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from engine.coding import SelectiveKanervaCoder
+from engine.datasets import MinMaxNormaliser
+from engine.horde import Horde
+from engine.profile import EngineProfile
+
+__all__ = ["HordePipeline", "LearnedReading", "StepSizeSnapshot", "state_digest", "LAST_ACTIVE_KEY"]
+
+#: The entry of a saved pipeline state that holds the last reading's features.
+LAST_ACTIVE_KEY = "last_active"
+
+
+def state_digest(horde_state: dict, last_active: np.ndarray | None) -> str:
+    """sha256 of everything a pipeline needs to continue: the Horde's state and the last features.
+
+    Every entry is taken as a numpy array (a plain number becomes a 0-d one), so a state
+    and the same state read back from a checkpoint give the same digest.
+    """
+    digest = hashlib.sha256()
+    entries = dict(horde_state)
+    entries[LAST_ACTIVE_KEY] = np.array([], dtype=np.int64) if last_active is None else last_active
+    for key in sorted(entries):
+        array = np.ascontiguousarray(np.asarray(entries[key]))
+        digest.update(f"{key}|{array.dtype.str}|{array.shape}|".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+@dataclass
+class StepSizeSnapshot:
+    """The Horde's step sizes after learning step ``step`` (device time ``t``).
+
+    ``step_sizes`` is ``n_gvfs x n_features``; ``updated`` marks the features learned at
+    least once (the others still hold the initial step size).
+    """
+
+    step: int
+    t: float
+    step_sizes: np.ndarray
+    updated: np.ndarray
+
+
+@dataclass
+class LearnedReading:
+    """What learning one reading gave: every GVF's prediction for the new state, each GVF's
+    TD error (None on the first reading, where no step is taken) and the snapshot, if due."""
+
+    t: float
+    predictions: np.ndarray
+    td_errors: np.ndarray | None
+    snapshot: StepSizeSnapshot | None
+
+    @property
+    def took_step(self) -> bool:
+        return self.td_errors is not None
+
+
+class HordePipeline:
+    """Normaliser, selective Kanerva coder and Horde, fed one raw reading at a time.
+
+    Parameters
+    ----------
+    low, high
+        Each sensor's declared range; readings are normalised by ``(x - low) / (high - low)``
+        and clipped into ``[0, 1)``.
+    profile
+        The coder's and learner's settings (:class:`engine.profile.EngineProfile`).
+    sensor_names
+        Optional, for error messages.
+    snapshot_every
+        Learning steps between step-size snapshots.
+
+    Examples
+    --------
+    >>> from engine.mpl import MPL_SENSORS, MPLSession
+    >>> stream = MPLSession(duration_s=30.0, seed=1).generate()
+    >>> pipeline = HordePipeline([s.low for s in MPL_SENSORS], [s.high for s in MPL_SENSORS],
+    ...                          EngineProfile(prototypes=500), snapshot_every=50)
+    >>> snapshots = [learned.snapshot for learned in
+    ...              (pipeline.learn(t, values) for t, values in zip(stream.times, stream.values))
+    ...              if learned.snapshot is not None]
+    >>> pipeline.steps, [snapshot.step for snapshot in snapshots], snapshots[0].step_sizes.shape
+    (112, [50, 100], (108, 500))
+    >>> restored = HordePipeline.from_state_dict(pipeline.state_dict())
+    >>> restored.digest() == pipeline.digest()
+    True
+    """
+
+    def __init__(self, low: Sequence[float], high: Sequence[float], profile: EngineProfile | None = None,
+                 sensor_names: Sequence[str] | None = None, snapshot_every: int = 100):
+        self.profile = EngineProfile() if profile is None else profile
+        if int(snapshot_every) < 1:
+            raise ValueError(f"snapshot_every must be >= 1, got {snapshot_every}")
+        self.snapshot_every = int(snapshot_every)
+        self.normaliser = MinMaxNormaliser.from_ranges(low, high, sensor_names)
+        n_sensors = self.normaliser.n_sensors
+        self.coder = SelectiveKanervaCoder(n_dims=n_sensors, n_prototypes=self.profile.prototypes,
+                                           n_active=self.profile.n_active, seed=self.profile.seed)
+        self.horde = Horde(n_gvfs=n_sensors, n_features=self.coder.n_features, learner=self.profile.learner,
+                           gamma=self.profile.gamma, lam=self.profile.lam, alpha=self.profile.initial_alpha,
+                           theta=self.profile.theta, tau=self.profile.tau, dtype=np.dtype(self.profile.dtype))
+        self.last_active: np.ndarray | None = None
+
+    @property
+    def steps(self) -> int:
+        return self.horde.steps
+
+    @property
+    def n_sensors(self) -> int:
+        return self.normaliser.n_sensors
+
+    # ------------------------------------------------------------------ learning
+    def normalise(self, values) -> np.ndarray:
+        """Readings (one, or ``n x n_sensors``) mapped into [0, 1) as the coder takes them."""
+        return self.normaliser.transform(np.asarray(values, dtype=np.float64), count_clipped=False)
+
+    def learn(self, t: float, values) -> LearnedReading:
+        """Learn one raw reading taken at device time ``t``."""
+        observation = self.normalise(values)
+        return self._learn_features(float(t), observation, self.coder.encode(observation))
+
+    def learn_batch(self, times, values) -> list[LearnedReading]:
+        """Learn many readings in order; the same model as :meth:`learn` one at a time."""
+        observations = self.normalise(np.atleast_2d(values))
+        features = self.coder.encode_batch(observations)
+        return [self._learn_features(float(t), observation, active)
+                for t, observation, active in zip(times, observations, features)]
+
+    def _learn_features(self, t: float, observation: np.ndarray, active: np.ndarray) -> LearnedReading:
+        td_errors = None
+        if self.last_active is not None:
+            td_errors = self.horde.update(self.last_active, active, observation)
+        self.last_active = active
+        snapshot = None
+        if td_errors is not None and self.horde.steps % self.snapshot_every == 0:
+            snapshot = self.snapshot(t)
+        return LearnedReading(t, self.horde.predict(active), td_errors, snapshot)
+
+    def snapshot(self, t: float) -> StepSizeSnapshot:
+        """The step sizes now (also between cadences, e.g. for a display)."""
+        return StepSizeSnapshot(self.horde.steps, float(t), self.horde.step_sizes(), self.horde.updated_features())
+
+    def predict(self) -> np.ndarray:
+        """Every GVF's prediction for the last reading's state (zeros before the first)."""
+        if self.last_active is None:
+            return np.zeros(self.n_sensors)
+        return self.horde.predict(self.last_active)
+
+    # ------------------------------------------------------------------ saving
+    def state_dict(self) -> dict[str, Any]:
+        """The whole state: the profile, ranges, cadence, the Horde's arrays and the last features."""
+        return {"profile": self.profile.to_dict(), "low": self.normaliser.low.copy(),
+                "high": self.normaliser.high.copy(), "sensor_names": self.normaliser.sensor_names,
+                "snapshot_every": self.snapshot_every, "horde": self.horde.state_dict(),
+                LAST_ACTIVE_KEY: None if self.last_active is None else self.last_active.copy()}
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> "HordePipeline":
+        missing = {"profile", "low", "high", "horde", LAST_ACTIVE_KEY} - set(state)
+        if missing:
+            raise KeyError(f"pipeline state lacks {sorted(missing)}")
+        pipeline = cls(state["low"], state["high"], EngineProfile.from_dict(state["profile"]),
+                       state.get("sensor_names"), state.get("snapshot_every", 100))
+        pipeline.load_learning_state(state["horde"], state[LAST_ACTIVE_KEY])
+        return pipeline
+
+    def load_learning_state(self, horde_state: dict[str, Any], last_active: np.ndarray | None) -> None:
+        """Continue from a saved Horde state and last features (the rest is this pipeline's)."""
+        horde = Horde.from_state_dict(horde_state)
+        if horde.n_gvfs != self.n_sensors or horde.n_features != self.coder.n_features:
+            raise ValueError(f"saved Horde is {horde.n_gvfs} GVFs x {horde.n_features} features, this "
+                             f"pipeline needs {self.n_sensors} x {self.coder.n_features}")
+        self.horde = horde
+        self.last_active = None if last_active is None else np.asarray(last_active)
+
+    def digest(self) -> str:
+        return state_digest(self.horde.state_dict(), self.last_active)
+
+    def __repr__(self) -> str:
+        p = self.profile
+        return (f"HordePipeline({self.n_sensors} sensors, {p.prototypes} prototypes / {p.n_active} active, "
+                f"{p.learner}, gamma={p.gamma}, steps={self.steps})")

@@ -1,0 +1,184 @@
+"""The engine profile: how a device's Horde is built, and the one place its bounds live.
+
+Every consumer derives from :data:`PROFILE_FIELDS`: the service's settings
+(``HORDEWATCH_ENGINE_*``), the REST device profile and its overrides (pydantic models built
+from these fields, so a request outside a bound is a 422 naming the field), the detection
+benchmark and ``hordewatch calibrate``. A bound is where a learner stops being one that
+runs: each was found by the property test ``tests/test_engine_profile.py``, which draws
+profiles at and beyond every bound and checks that an accepted one learns 1,000 readings.
+
+Why each bound:
+
+* ``prototypes`` <= 200,000 and ``n_active`` >= 1: above that a Horde of a few hundred
+  sensors no longer fits in memory (the state is four ``prototypes x sensors`` float arrays);
+  :func:`state_bytes` is checked against the service's limit for the device's own sensors.
+* ``gamma`` < 1: a continuing GVF with gamma = 1 predicts an unbounded sum.
+* ``alpha`` <= 1 / n_active: the initial (TIDBD) or fixed (TD) step size times the number of
+  active binary features is the size of the first update relative to the TD error; above 1
+  TD overshoots and diverges.
+* ``theta`` <= 1, ``tau`` in [1, 1e9]: TIDBD's meta step size and the AutoStep normaliser's
+  decay time; the paper uses 0.01 and 1e4.
+* ``seed`` in [0, 2**63 - 1]: what numpy's generator and the databases' integers take.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+__all__ = ["EngineProfile", "ProfileError", "ProfileField", "PROFILE_FIELDS", "MAX_SEED", "state_bytes"]
+
+MAX_SEED = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class ProfileField:
+    """One setting of the profile: its type, default, bounds and meaning.
+
+    ``ge``/``gt``/``le``/``lt`` follow pydantic's names (inclusive / exclusive bounds);
+    ``choices`` lists the allowed values of a string setting.
+    """
+
+    name: str
+    type: type
+    default: Any
+    description: str
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+    choices: tuple[str, ...] | None = None
+    optional: bool = False
+
+    def bounds(self) -> dict[str, float]:
+        """The pydantic ``Field`` keyword arguments of the numeric bounds."""
+        return {key: value for key in ("ge", "gt", "le", "lt") if (value := getattr(self, key)) is not None}
+
+    def check(self, value: Any) -> str | None:
+        """Why ``value`` is not allowed, or None."""
+        if value is None:
+            return None if self.optional else "is required"
+        if self.choices is not None:
+            return None if value in self.choices else f"must be one of {list(self.choices)}, got {value!r}"
+        if self.type is int and (isinstance(value, bool) or not isinstance(value, int)):
+            return f"must be an integer, got {value!r}"
+        if self.type is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                return f"must be a number, got {value!r}"
+            if not math.isfinite(value):
+                return f"must be finite, got {value!r}"
+        for key, test, words in (("ge", lambda v, b: v >= b, ">="), ("gt", lambda v, b: v > b, ">"),
+                                 ("le", lambda v, b: v <= b, "<="), ("lt", lambda v, b: v < b, "<")):
+            bound = getattr(self, key)
+            if bound is not None and not test(value, bound):
+                return f"must be {words} {bound:g}, got {value!r}"
+        return None
+
+
+PROFILE_FIELDS: tuple[ProfileField, ...] = (
+    ProfileField("prototypes", int, 4000, "Kanerva prototypes (paper: 30000).", ge=1, le=200_000),
+    ProfileField("active_ratio", float, 0.032, "Fraction of prototypes active per reading (paper: 0.032).",
+                 gt=0, le=1),
+    ProfileField("learner", str, "tidbd", "tidbd: AutoStep TIDBD, a step size per feature per GVF; "
+                 "td: TD with one fixed step size per GVF.", choices=("tidbd", "td")),
+    ProfileField("gamma", float, 0.9, "Discount rate of every GVF.", ge=0, lt=1),
+    ProfileField("lam", float, 0.0, "Trace-decay rate lambda.", ge=0, le=1),
+    ProfileField("alpha", float, None, "Initial (TIDBD) or fixed (TD) step size; default and upper "
+                 "bound 1 / n_active (the paper's).", gt=0, le=1, optional=True),
+    ProfileField("theta", float, 0.01, "TIDBD meta step size (paper: 0.01).", gt=0, le=1),
+    ProfileField("tau", float, 1e4, "AutoStep normaliser decay (paper: 1e4).", ge=1, le=1e9),
+    ProfileField("dtype", str, "float64", "Floating-point type of the learner's state.",
+                 choices=("float64", "float32")),
+    ProfileField("seed", int, 0, "Seed of the Kanerva prototypes.", ge=0, le=MAX_SEED),
+)
+FIELDS_BY_NAME = {spec.name: spec for spec in PROFILE_FIELDS}
+
+
+class ProfileError(ValueError):
+    """A profile outside its bounds; ``field`` names the setting."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.reason = message
+
+
+@dataclass(frozen=True)
+class EngineProfile:
+    """How a device's Horde is built: coder size, learner and its parameters.
+
+    Parameters
+    ----------
+    prototypes, active_ratio
+        Selective Kanerva coder: ``n_active = max(1, round(prototypes * active_ratio))``.
+    learner
+        ``"tidbd"`` or ``"td"``.
+    gamma, lam, alpha, theta, tau
+        As :class:`engine.horde.Horde`; ``alpha`` None means ``1 / n_active``.
+    dtype
+        ``"float64"`` or ``"float32"``.
+    seed
+        Seed of the prototypes.
+
+    Examples
+    --------
+    >>> profile = EngineProfile(prototypes=30_000)
+    >>> profile.n_active, profile.initial_alpha == 1 / 960
+    (960, True)
+    >>> EngineProfile(gamma=1.0)
+    Traceback (most recent call last):
+    ...
+    engine.profile.ProfileError: gamma: must be < 1, got 1.0
+    """
+
+    prototypes: int = 4000
+    active_ratio: float = 0.032
+    learner: str = "tidbd"
+    gamma: float = 0.9
+    lam: float = 0.0
+    alpha: float | None = None
+    theta: float = 0.01
+    tau: float = 1e4
+    dtype: str = "float64"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for spec in PROFILE_FIELDS:
+            problem = spec.check(getattr(self, spec.name))
+            if problem is not None:
+                raise ProfileError(spec.name, problem)
+        if self.alpha is not None and self.alpha * self.n_active > 1:
+            raise ProfileError("alpha", f"must be at most 1 / n_active = {1 / self.n_active:.6g} "
+                               f"({self.n_active} active features), got {self.alpha!r}")
+
+    @property
+    def n_active(self) -> int:
+        return max(1, round(self.prototypes * self.active_ratio))
+
+    @property
+    def initial_alpha(self) -> float:
+        return self.alpha if self.alpha is not None else 1.0 / self.n_active
+
+    def with_overrides(self, **overrides: Any) -> "EngineProfile":
+        """This profile with the given settings changed (None leaves a setting as it is)."""
+        return replace(self, **{key: value for key, value in overrides.items() if value is not None})
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "EngineProfile":
+        unknown = set(values) - {spec.name for spec in fields(cls)}
+        if unknown:
+            raise ProfileError(sorted(unknown)[0], "is not an engine setting")
+        return cls(**values)
+
+
+def state_bytes(profile: EngineProfile, n_sensors: int) -> int:
+    """Bytes of a Horde's learner state for ``n_sensors`` GVFs under ``profile`` (what a
+    checkpoint holds): four per-feature arrays for TIDBD, one for TD, plus traces with lambda > 0."""
+    itemsize = 8 if profile.dtype == "float64" else 4
+    arrays = 4 if profile.learner == "tidbd" else 1
+    traces = 1 if profile.lam > 0 else 0
+    return itemsize * profile.prototypes * (arrays * n_sensors + traces)
