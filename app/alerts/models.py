@@ -6,9 +6,15 @@ from sqlalchemy import JSON, CheckConstraint, Double, ForeignKey, Index, Integer
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.database import Base, UtcDateTime
+from engine.alerting import ALERT_KINDS as KINDS
+from engine.alerting import SENSORS_KEY_MAX_CHARS, SEVERITIES
 
-KINDS = ("rising", "falling", "no_data")
-SEVERITIES = ("warning", "critical")
+# The kinds, severities and the sensors key's length are the alert lifecycle's
+# (engine.alerting); the table checks them. SENSORS_KEY_MAX_CHARS: Postgres refuses btree
+# index entries above ~2700 bytes; a longer key (a device with very many or long sensor
+# names) is stored as "sha256:<hex>" of the joined names, still one key per set of sensors.
+__all__ = ["KINDS", "SEVERITIES", "STATES", "OPEN_STATES", "OPEN_PREDICATE", "SENSORS_KEY_MAX_CHARS", "Alert"]
+
 STATES = ("pending", "firing", "resolved")
 OPEN_STATES = ("pending", "firing")
 
@@ -16,11 +22,6 @@ OPEN_STATES = ("pending", "firing")
 #: (app/alerts/service.py): both databases infer the arbiter index only from an identical
 #: predicate, and only from literals (a bound parameter cannot prove the implication).
 OPEN_PREDICATE = "state IN ('pending', 'firing')"
-
-#: Longest sensors_key stored as the plain joined names. Postgres refuses btree index
-#: entries above ~2700 bytes; a longer key (a device with very many or long sensor names)
-#: is stored as "sha256:<hex>" of the joined names, still one key per set of sensors.
-SENSORS_KEY_MAX_CHARS = 600
 
 
 def _one_of(column: str, values: tuple[str, ...]) -> str:

@@ -5,9 +5,14 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-AlertKind = Literal["rising", "falling", "no_data"]
-AlertSeverity = Literal["warning", "critical"]
-AlertState = Literal["pending", "firing", "resolved"]
+from app.alerts.models import STATES
+from engine.alerting import ALERT_KINDS, SEVERITIES
+
+# Literal of a tuple is the Literal of its members: the kinds and severities are
+# engine.alerting's, the states the table's.
+AlertKind = Literal[ALERT_KINDS]
+AlertSeverity = Literal[SEVERITIES]
+AlertState = Literal[STATES]
 AlertSort = Literal["started_at", "last_seen_at", "severity", "statistic", "id"]
 
 

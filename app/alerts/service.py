@@ -1,16 +1,19 @@
-"""Alerts: their lifecycle (detector conditions and device silence) and the REST services.
+"""Alerts: the lifecycle's decisions persisted in the ``alerts`` table, and the REST services.
 
-Lifecycle. A detector condition that holds opens an alert (``pending``); it becomes
-``firing`` once it has held for ``pending_seconds`` of device time and ``resolved`` once it
-has been absent for ``resolve_seconds`` of device time (a pending alert that clears never
-fires). Device time, the readings' ``t``, decides, so that a learner replaying the log after
-a crash takes the same decisions again; an observation at or before the device time an alert
-already covers changes nothing (replay is idempotent).
+Lifecycle. The rules are :mod:`engine.alerting`'s (pure code, the same the detection
+benchmark runs in memory): a detector condition that holds opens an alert (``pending``); it
+becomes ``firing`` once it has held for ``pending_seconds`` of device time and ``resolved``
+once it has been absent for ``resolve_seconds`` of device time (a pending alert that clears
+never fires). Device time, the readings' ``t``, decides, so that a learner replaying the log
+after a crash takes the same decisions again; an observation at or before the device time an
+alert already covers changes nothing (replay is idempotent). :func:`observe_conditions` reads
+the open alerts, asks :func:`engine.alerting.plan_changes` what changes, and applies each
+change to the rows.
 
 At most one open alert per (device, kind, sensors): a partial unique index enforces it, and
 an alert is opened with ``INSERT ... ON CONFLICT DO NOTHING`` on that index, so that of two
-transactions opening the same alert at once the second waits for the first and then updates
-its alert instead of failing or duplicating it.
+transactions opening the same alert at once the second waits for the first and then advances
+its alert (:func:`engine.alerting.advance`) instead of failing or duplicating it.
 """
 
 from __future__ import annotations
@@ -28,41 +31,26 @@ from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
-from app.alerts.models import (KINDS, OPEN_PREDICATE, OPEN_STATES, SENSORS_KEY_MAX_CHARS, SEVERITIES, Alert)
+from app.alerts.models import KINDS, OPEN_PREDICATE, OPEN_STATES, Alert
 from app.alerts.schemas import Alert as AlertRead
 from app.alerts.schemas import AlertCounts, AlertsPage, SeverityCounts
 from app.database import utc_now
 from app.devices.models import Device
+from engine.alerting import (SEVERITY_RANK, Condition, OpenAlert, advance, plan_changes, sensors_key,
+                             strongest_conditions)
 
-SEVERITY_RANK = {"warning": 1, "critical": 2}
+# Condition, sensors_key and SEVERITY_RANK are the engine's (engine.alerting); imported from
+# here by the learner and the tests.
+__all__ = ["KINDS", "SEVERITY_RANK", "Condition", "AlertTransition", "sensors_key", "observe_conditions",
+           "raise_no_data", "clear_no_data", "list_alerts", "alert_counts", "get_alert", "acknowledge"]
+
 KIND_WORDS = {"rising": "step sizes rising (stuck-like)", "falling": "step sizes falling (broken or noisy)",
               "no_data": "no readings"}
 #: no_data alerts concern the whole device, not some of its sensors.
 NO_DATA_SEVERITY = "warning"
-#: The kinds the step-size detector decides on (``kinds`` of its observe_conditions calls).
-DETECTOR_KINDS = frozenset({"rising", "falling"})
 #: Ids are 32-bit integer columns: a larger id in a URL names nothing (and must not reach
 #: Postgres, which would refuse to compare it).
 MAX_ID = 2**31 - 1
-
-
-@dataclass(frozen=True)
-class Condition:
-    """What the detector says holds now, for one (kind, sensors)."""
-
-    kind: str                 # "rising" | "falling" | "no_data"
-    sensors: tuple[str, ...]  # sensor names implicated (sorted by the service into sensors_key)
-    severity: str             # "warning" | "critical"
-    statistic: float
-    threshold: float
-    p_value: float | None = None
-    baseline_version: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.kind not in KINDS:
-            raise ValueError(f"unknown alert kind {self.kind!r}; kinds: {list(KINDS)}")
-        if self.severity not in SEVERITIES:
-            raise ValueError(f"unknown severity {self.severity!r}; severities: {list(SEVERITIES)}")
 
 
 @dataclass(frozen=True)
@@ -93,14 +81,6 @@ class AlertTransition:
         """Stable per alert: the firing and the resolved notification of one alert share it."""
         key = f"{self.device_id}\x1f{self.kind}\x1f{','.join(self.sensors)}\x1f{self.alert_id}"
         return hashlib.sha256(key.encode()).hexdigest()[:16]
-
-
-def sensors_key(sensors: Iterable[str]) -> str:
-    """The sorted, distinct names joined by ","; over SENSORS_KEY_MAX_CHARS, "sha256:" of that."""
-    joined = ",".join(sorted(set(sensors)))
-    if len(joined) > SENSORS_KEY_MAX_CHARS:
-        return "sha256:" + hashlib.sha256(joined.encode()).hexdigest()
-    return joined
 
 
 def _summary(kind: str, sensors: list[str], device_name: str) -> str:
@@ -222,36 +202,24 @@ def observe_conditions(session: Session, device_id: int, conditions: list[Condit
         Every state change (opened, fired, resolved), for ``runtime.notifier.notify``.
     """
     _check_now(now)
-    unknown = set(kinds) - set(KINDS)
-    if unknown:
-        raise ValueError(f"unknown alert kinds {sorted(unknown)}; kinds: {list(KINDS)}")
-    wanted: dict[tuple[str, str], Condition] = {}
-    for condition in conditions:
-        if condition.kind not in kinds:
-            raise ValueError(f"a {condition.kind!r} condition was given, but kinds is {sorted(kinds)}")
-        key = (condition.kind, sensors_key(condition.sensors))
-        held = wanted.get(key)
-        if held is None or (SEVERITY_RANK[condition.severity], condition.statistic) > (
-                SEVERITY_RANK[held.severity], held.statistic):
-            wanted[key] = condition
+    wanted = strongest_conditions(conditions, kinds)
     if not wanted and not kinds:
         return []
     device_name = _device_name(session, device_id)
-    open_by_key = {(alert.kind, alert.sensors_key): alert for alert in _open_alerts(session, device_id, kinds)}
+    rows = {(alert.kind, alert.sensors_key): alert for alert in _open_alerts(session, device_id, kinds)}
+    open_alerts = {key: _open_alert(alert) for key, alert in rows.items()}
+    changes = plan_changes(open_alerts, wanted, device_t, pending_seconds, resolve_seconds,
+                           lambda key: _covered_until(session, device_id, *key))
     transitions: list[AlertTransition] = []
-
-    for (kind, key), condition in wanted.items():
-        alert = open_by_key.get((kind, key))
-        if alert is None:
-            covered = _covered_until(session, device_id, kind, key)
-            if covered is not None and device_t <= covered:
-                continue  # a replay of what an existing alert already accounts for
+    for change in changes:
+        (kind, key), condition = change.key, change.condition
+        if change.action == "open":
             sensors = sorted(set(condition.sensors))
-            firing_now = pending_seconds <= 0
+            firing_now = change.new_state == "firing"
             alert, created = _insert_open_alert(session, dict(
-                device_id=device_id, kind=kind, severity=condition.severity,
-                state="firing" if firing_now else "pending", sensors=sensors, sensors_key=key,
-                statistic=float(condition.statistic), threshold=float(condition.threshold),
+                device_id=device_id, kind=kind, severity=condition.severity, state=change.new_state,
+                sensors=sensors, sensors_key=key, statistic=float(condition.statistic),
+                threshold=float(condition.threshold),
                 p_value=None if condition.p_value is None else float(condition.p_value),
                 baseline_version=condition.baseline_version, started_t=device_t, last_seen_t=device_t,
                 started_at=now, last_seen_at=now, fired_at=now if firing_now else None,
@@ -260,22 +228,27 @@ def observe_conditions(session: Session, device_id: int, conditions: list[Condit
             if created:
                 transitions.append(_transition(alert, device_name, None, now, device_t))
                 continue
-        if device_t <= alert.last_seen_t:
-            continue  # not newer than what the alert has seen: replay, changes nothing
+            # Another transaction opened it meanwhile: this observation is a repeat for it.
+            new_state = advance(_open_alert(alert), device_t, pending_seconds)
+            if new_state is None:
+                continue  # not newer than what that alert has seen
+        elif change.action == "update":
+            alert, new_state = rows[change.key], change.new_state
+        else:
+            alert = rows[change.key]
+            alert.state, alert.resolved_t, alert.resolved_at = "resolved", device_t, now
+            transitions.append(_transition(alert, device_name, change.old_state, now, device_t))
+            continue
         _update_from(alert, condition, device_t, now)
-        if alert.state == "pending" and device_t - alert.started_t >= pending_seconds:
+        if new_state == "firing" and alert.state == "pending":
             alert.state, alert.fired_at = "firing", now
             transitions.append(_transition(alert, device_name, "pending", now, device_t))
-
-    for (kind, key), alert in open_by_key.items():
-        if (kind, key) in wanted:
-            continue
-        if device_t - alert.last_seen_t >= resolve_seconds:
-            old_state = alert.state
-            alert.state, alert.resolved_t, alert.resolved_at = "resolved", device_t, now
-            transitions.append(_transition(alert, device_name, old_state, now, device_t))
     session.flush()
     return transitions
+
+
+def _open_alert(alert: Alert) -> OpenAlert:
+    return OpenAlert(alert.state, alert.started_t, alert.last_seen_t)
 
 
 # ------------------------------------------------------------------------------ no data
