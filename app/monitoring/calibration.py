@@ -1,8 +1,10 @@
 """Calibrating the detector's threshold on a robot's own healthy recordings (``hordewatch calibrate``).
 
-Each recording is learned exactly as the service learns a device's stream (the same
-:class:`~app.ingest.model.DeviceModel`, snapshot cadence, baseline policy and detector),
-and the device statistics after each recording's baseline go to
+Each recording is learned exactly as the service learns a device's stream: through
+:class:`engine.monitoring.HordeMonitor`, built as the learner builds it (the engine profile
+``settings.engine_profile()``, the snapshot cadence ``histogram_every_steps``, and the
+baseline policy and detector of :func:`app.monitoring.detection.policy_from_settings`). The
+device statistics after each recording's baseline go to
 :func:`engine.detection.calibrate_threshold`.
 """
 
@@ -11,15 +13,26 @@ from __future__ import annotations
 import numpy as np
 
 from app.config import Settings
-from app.devices.schemas import EngineProfile
-from app.ingest.model import DeviceModel
-from app.monitoring.detection import DeviceMonitor
+from app.monitoring.detection import policy_from_settings
 from engine.datasets import SensorStream
 from engine.detection import TailCalibration, calibrate_threshold
+from engine.monitoring import HordeMonitor
+from engine.pipeline import HordePipeline
+
+#: Readings learned per batch (learn_batch codes them in one go; memory stays bounded).
+CHUNK_READINGS = 2048
 
 
 class CalibrationError(ValueError):
     """A recording cannot be used for calibration (the message says why)."""
+
+
+def monitor_for(sensors: list[dict], settings: Settings) -> HordeMonitor:
+    """A new device's pipeline and detector under these settings, as the service's learner builds them."""
+    names = [sensor["name"] for sensor in sensors]
+    pipeline = HordePipeline([sensor["low"] for sensor in sensors], [sensor["high"] for sensor in sensors],
+                             settings.engine_profile(), names, snapshot_every=settings.histogram_every_steps)
+    return HordeMonitor(pipeline, policy_from_settings(names, settings))
 
 
 def healthy_device_statistics(stream: SensorStream, sensors: list[dict], settings: Settings) -> np.ndarray:
@@ -30,15 +43,13 @@ def healthy_device_statistics(stream: SensorStream, sensors: list[dict], setting
         extra = [name for name in stream.sensor_names if name not in names]
         raise CalibrationError(f"the recording's columns are not the sensor spec's, in order "
                                f"(missing: {missing[:5]}, not in the spec: {extra[:5]})")
-    model = DeviceModel(sensors, EngineProfile.from_settings(settings))
-    monitor = DeviceMonitor(names, settings)
+    monitor = monitor_for(sensors, settings)
     statistics = []
-    for seq, (t, values) in enumerate(zip(stream.times, stream.values)):
-        learned = model.learn(seq, float(t), values)
-        if learned.took_step and model.steps % settings.histogram_every_steps == 0:
-            _, observation = monitor.observe_horde(model.horde, float(t))
-            if observation.score is not None:
-                statistics.append(observation.score.device_statistic)
+    for start in range(0, stream.n_steps, CHUNK_READINGS):
+        stop = start + CHUNK_READINGS
+        for reading in monitor.learn_batch(stream.times[start:stop], stream.values[start:stop]):
+            if reading.observation is not None and reading.observation.score is not None:
+                statistics.append(reading.observation.score.device_statistic)
     return np.asarray(statistics)
 
 
