@@ -333,12 +333,20 @@ class MinMaxNormaliser:
         return cls(low, high, sensor_names)
 
     @classmethod
-    def from_specs(cls, specs=None) -> "MinMaxNormaliser":
-        """From :class:`engine.mpl.SensorSpec` ranges (default: all of ``MPL_SENSORS``)."""
-        if specs is None:
-            from engine.mpl import MPL_SENSORS
+    def from_specs(cls, specs) -> "MinMaxNormaliser":
+        """From sensor specs with ``name``, ``low`` and ``high``, in stream order.
 
-            specs = MPL_SENSORS
+        The specs are an explicit argument (for the MPL: ``engine.mpl.MPL_SENSORS``); this
+        module knows no robot, so :mod:`engine.mpl` can import it without a cycle.
+
+        Examples
+        --------
+        >>> from collections import namedtuple
+        >>> Spec = namedtuple("Spec", "name low high")
+        >>> MinMaxNormaliser.from_specs([Spec("a", 0.0, 2.0)]).transform([1.0]).tolist()
+        [0.5]
+        """
+        specs = list(specs)
         return cls([s.low for s in specs], [s.high for s in specs], [s.name for s in specs])
 
     @classmethod

@@ -1,8 +1,9 @@
 """Sensor-fault injection as a reusable stream transform.
 
-Each fault acts on a set of sensors (indices, names, or an MPL group name such as
+Each fault acts on a set of sensors (indices, names, or a group name such as the MPL's
 ``"elbow"``) from a given step on, and can be used two ways that give identical
-numbers, bit for bit:
+numbers, bit for bit (names and groups are the MPL's, :data:`engine.mpl.SENSOR_NAMES` and
+:data:`engine.mpl.SENSOR_GROUPS`, unless ``sensor_names`` and ``groups`` say otherwise):
 
 * on a whole ``steps x sensors`` array: ``fault.apply(values)`` returns a new array
   (the input is never changed);
@@ -40,9 +41,12 @@ True
 
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
+
+from engine.datasets import SensorStream
+from engine.mpl import MPL_SENSORS, SENSOR_GROUPS, SENSOR_NAMES
 
 __all__ = ["Fault", "Stuck", "Broken", "Flatline", "Drift", "FaultChain", "apply_faults", "resolve_sensors"]
 
@@ -83,8 +87,13 @@ def counter_normal(seed: int, steps: np.ndarray, columns: np.ndarray) -> np.ndar
     return radius * np.cos(2.0 * np.pi * _uniform(_splitmix64(keyed ^ np.uint64(2))))
 
 
-def resolve_sensors(sensors, sensor_names: Sequence[str] | None = None) -> np.ndarray:
-    """Sensor indices from indices, sensor names, or a group name of ``engine.mpl.SENSOR_GROUPS``.
+def resolve_sensors(sensors, sensor_names: Sequence[str] | None = None,
+                    groups: Mapping[str, Sequence[int]] = SENSOR_GROUPS) -> np.ndarray:
+    """Sensor indices from indices, sensor names, or a group name of ``groups``.
+
+    ``sensor_names`` None means the MPL's (:data:`engine.mpl.SENSOR_NAMES`); ``groups``
+    defaults to the MPL's (:data:`engine.mpl.SENSOR_GROUPS`). A sensor's own name wins
+    over a group of the same name.
 
     Examples
     --------
@@ -92,13 +101,13 @@ def resolve_sensors(sensors, sensor_names: Sequence[str] | None = None) -> np.nd
     [12, 13, 14, 15]
     >>> resolve_sensors(["b", 0], sensor_names=["a", "b"]).tolist()
     [1, 0]
+    >>> resolve_sensors("arm", sensor_names=["a", "b", "c"], groups={"arm": (0, 2)}).tolist()
+    [0, 2]
     """
-    from engine.mpl import SENSOR_GROUPS, SENSOR_NAMES
-
     names = list(sensor_names) if sensor_names is not None else list(SENSOR_NAMES)
     if isinstance(sensors, (str, int, np.integer)):
-        if isinstance(sensors, str) and sensors not in names and sensors in SENSOR_GROUPS:
-            return np.array(SENSOR_GROUPS[sensors], dtype=np.intp)
+        if isinstance(sensors, str) and sensors not in names and sensors in groups:
+            return np.array(groups[sensors], dtype=np.intp)
         sensors = [sensors]
     lookup = {name: i for i, name in enumerate(names)}
     indices = []
@@ -122,15 +131,18 @@ class Fault:
     Parameters
     ----------
     sensors
-        Indices, names, or an MPL group name (e.g. ``"elbow"``).
+        Indices, names, or a group name of ``groups`` (e.g. the MPL's ``"elbow"``).
     start
         First faulty step (0-based).
     sensor_names
-        Names used to resolve ``sensors`` given by name (default: the MPL sensors).
+        Names used to resolve ``sensors`` given by name (None: the MPL sensors').
+    groups
+        Named groups of sensor indices (default: the MPL's :data:`engine.mpl.SENSOR_GROUPS`).
     """
 
-    def __init__(self, sensors, start: int = 0, sensor_names: Sequence[str] | None = None):
-        self.sensors = resolve_sensors(sensors, sensor_names)
+    def __init__(self, sensors, start: int = 0, sensor_names: Sequence[str] | None = None,
+                 groups: Mapping[str, Sequence[int]] = SENSOR_GROUPS):
+        self.sensors = resolve_sensors(sensors, sensor_names, groups)
         self.start = int(start)
         if self.start < 0:
             raise ValueError("start must be >= 0")
@@ -168,7 +180,7 @@ class _GaussianReplacement(Fault):
 
     Parameters
     ----------
-    sensors, start, sensor_names
+    sensors, start, sensor_names, groups
         See :class:`Fault`.
     mean, std
         Of the replacement noise: one for all faulty sensors or one per faulty sensor (in
@@ -192,8 +204,8 @@ class _GaussianReplacement(Fault):
     default_std = 1.0
     default_std_fraction = 1.0
 
-    def __init__(self, sensors, start=0, mean=None, std=None, seed=0, sensor_names=None):
-        super().__init__(sensors, start, sensor_names)
+    def __init__(self, sensors, start=0, mean=None, std=None, seed=0, sensor_names=None, groups=SENSOR_GROUPS):
+        super().__init__(sensors, start, sensor_names, groups)
         self.mean = self._per_sensor("mean", self.default_mean if mean is None else mean)
         self.std = self._per_sensor("std", self.default_std if std is None else std)
         if np.any(self.std < 0):
@@ -211,7 +223,8 @@ class _GaussianReplacement(Fault):
         return array.copy()
 
     @classmethod
-    def relative_to_range(cls, sensors, start=0, level=0.5, std_fraction=None, seed=0, specs=None):
+    def relative_to_range(cls, sensors, start=0, level=0.5, std_fraction=None, seed=0, specs=MPL_SENSORS,
+                          groups=SENSOR_GROUPS):
         """The fault with its mean and std relative to each faulty sensor's declared range.
 
         ``mean = low + level * (high - low)`` and ``std = std_fraction * (high - low)``,
@@ -219,7 +232,7 @@ class _GaussianReplacement(Fault):
 
         Parameters
         ----------
-        sensors, start, seed
+        sensors, start, seed, groups
             See :class:`Fault` and above.
         level
             Where in its range each sensor reads (0: ``low``, 1: ``high``).
@@ -228,7 +241,7 @@ class _GaussianReplacement(Fault):
             ``default_std_fraction``).
         specs
             The sensors' :class:`~engine.mpl.SensorSpec` (``low``, ``high``, ``name``),
-            all of them, in stream order (default: the MPL's).
+            all of them, in stream order (default: the MPL's, :data:`engine.mpl.MPL_SENSORS`).
 
         Examples
         --------
@@ -238,15 +251,13 @@ class _GaussianReplacement(Fault):
         >>> Stuck.relative_to_range([12], level=0.25).mean.tolist()  # elbow_position in [0, 2.4]
         [0.6]
         """
-        if specs is None:
-            from engine.mpl import MPL_SENSORS as specs
-        indices = resolve_sensors(sensors, [spec.name for spec in specs])
+        indices = resolve_sensors(sensors, [spec.name for spec in specs], groups)
         low = np.array([specs[i].low for i in indices], dtype=np.float64)
         span = np.array([specs[i].high for i in indices], dtype=np.float64) - low
         fraction = cls.default_std_fraction if std_fraction is None else std_fraction
         return cls(indices, start, mean=low + np.asarray(level, dtype=np.float64) * span,
                    std=np.asarray(fraction, dtype=np.float64) * span, seed=seed,
-                   sensor_names=[spec.name for spec in specs])
+                   sensor_names=[spec.name for spec in specs], groups=groups)
 
     def _faulty(self, steps, healthy):
         return self.mean + self.std * counter_normal(self.seed, steps, self.sensors)
@@ -294,7 +305,7 @@ class Flatline(Fault):
 
     Parameters
     ----------
-    sensors, start, sensor_names
+    sensors, start, sensor_names, groups
         See :class:`Fault`.
     value
         The constant (one for all, or one per sensor). ``None`` (default): each sensor's
@@ -309,8 +320,8 @@ class Flatline(Fault):
     [0.0, 2.0, 2.0, 2.0]
     """
 
-    def __init__(self, sensors, start=0, value=None, sensor_names=None):
-        super().__init__(sensors, start, sensor_names)
+    def __init__(self, sensors, start=0, value=None, sensor_names=None, groups=SENSOR_GROUPS):
+        super().__init__(sensors, start, sensor_names, groups)
         self.value = None if value is None else np.broadcast_to(np.asarray(value, dtype=np.float64), self.sensors.shape)
         self._held = self.value
 
@@ -336,7 +347,7 @@ class Drift(Fault):
 
     Parameters
     ----------
-    sensors, start, sensor_names
+    sensors, start, sensor_names, groups
         See :class:`Fault`.
     rate
         Added per step, in the sensor's units (one for all, or one per sensor).
@@ -347,8 +358,8 @@ class Drift(Fault):
     [0.0, 0.5, 1.0, 1.5]
     """
 
-    def __init__(self, sensors, start=0, rate=1e-3, sensor_names=None):
-        super().__init__(sensors, start, sensor_names)
+    def __init__(self, sensors, start=0, rate=1e-3, sensor_names=None, groups=SENSOR_GROUPS):
+        super().__init__(sensors, start, sensor_names, groups)
         self.rate = np.broadcast_to(np.asarray(rate, dtype=np.float64), self.sensors.shape)
 
     def _faulty(self, steps, healthy):
@@ -391,8 +402,6 @@ def apply_faults(data, faults: Iterable[Fault]):
     >>> apply_faults(np.zeros((2, 2)), [Flatline([1], value=3.0)]).tolist()
     [[0.0, 3.0], [0.0, 3.0]]
     """
-    from engine.datasets import SensorStream
-
     chain = FaultChain(faults)
     if isinstance(data, SensorStream):
         return data.with_values(chain.apply(data.values))
