@@ -1,4 +1,4 @@
-"""Typed dependencies: the session, the runtime, and who is calling."""
+"""Typed dependencies: the session, the runtime and its parts, and who is calling."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from app.config import Settings
+from app.ingest.service import IngestHub
+from app.learning.pool import LearnerPool
 from app.runtime import Runtime
 from app.security import tokens_equal
 
@@ -34,6 +36,20 @@ def get_session(runtime: RuntimeDep) -> Iterator[Session]:
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def get_learners(runtime: RuntimeDep) -> LearnerPool:
+    return runtime.learners
+
+
+LearnersDep = Annotated[LearnerPool, Depends(get_learners)]
+
+
+def get_ingest_hub(runtime: RuntimeDep) -> IngestHub:
+    return runtime.ingest
+
+
+IngestHubDep = Annotated[IngestHub, Depends(get_ingest_hub)]
 
 _bearer = HTTPBearer(auto_error=False, description="The admin token (or the viewer token, to read).")
 BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]

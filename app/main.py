@@ -12,6 +12,7 @@ from app.dashboard.router import mount_static
 from app.dashboard.router import router as dashboard_router
 from app.devices.router import router as devices_router
 from app.ingest.router import router as ingest_router
+from app.learning.router import router as learning_router
 from app.monitoring.router import router as monitoring_router
 from app.ops.errors import install_error_handlers
 from app.ops.logging import configure_logging
@@ -48,6 +49,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.include_router(devices_router)
     app.include_router(ingest_router)
+    app.include_router(learning_router)
     app.include_router(monitoring_router)
     app.include_router(alerts_router)
     app.include_router(dashboard_router)

@@ -3,7 +3,8 @@
 from app.alerts.models import Alert
 from app.database import Base
 from app.devices.models import Device
-from app.ingest.models import Checkpoint, Reading
+from app.ingest.models import Reading
+from app.learning.models import Checkpoint
 from app.monitoring.models import Baseline, Prediction, StepSizeSnapshot
 
 __all__ = ["Alert", "Baseline", "Base", "Device", "Reading", "Checkpoint", "Prediction", "StepSizeSnapshot"]

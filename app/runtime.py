@@ -1,4 +1,8 @@
-"""What a running server holds besides its routes: the database, the log writer, the learners."""
+"""What a running server holds besides its routes: the database, the log writer, the learners.
+
+Only the routers and :mod:`app.deps` see the :class:`Runtime`; the services take the parts
+they need (a session factory, the settings, the learner pool, the ingest hub).
+"""
 
 from __future__ import annotations
 
@@ -12,11 +16,10 @@ from app.alerts.webhooks import WebhookNotifier
 from app.config import Settings
 from app.database import make_engine, make_session_factory
 from app.devices.models import Device
-from app.devices.schemas import EngineProfile
-from app.ingest.learner import LearnerPool
-from app.ingest.model import warm_up_engine
 from app.ingest.service import IngestHub, ReadingLogWriter
+from app.learning.pool import LearnerPool, warm_up_engine
 from app.migrations import current_revision, head_revision
+from app.ops.metrics import StateCollector
 
 log = logging.getLogger("hordewatch")
 
@@ -49,6 +52,8 @@ class Runtime:
         self.log_writer = ReadingLogWriter(self.session_factory, settings.log_write_batch,
                                            on_committed=self.learners.notify)
         self.ingest = IngestHub(self.session_factory, self.log_writer)
+        self.ingest.metrics.collect_state(StateCollector(self.session_factory, self.learners.all,
+                                                         self._stored_top))
 
     def start(self) -> None:
         # Learner threads run numpy in many short GIL-releasing calls; with Python's default
@@ -72,7 +77,12 @@ class Runtime:
         log.info("started: %d device learners", len(devices))
 
     def start_learner(self, device: Device) -> None:
-        self.learners.start(device.id, device.sensors, EngineProfile.model_validate(device.engine_profile))
+        """Start a device's learner (the same as ``self.learners.start_device(device)``)."""
+        self.learners.start_device(device)
+
+    def _stored_top(self, device_id: int) -> int | None:
+        state = self.ingest.peek(device_id)
+        return state.last_stored_seq if state is not None else None
 
     def stop(self) -> None:
         # Learners last-learn and checkpoint after the writer has stored what was accepted.

@@ -11,7 +11,8 @@ from sqlalchemy import create_engine, select
 from websockets.exceptions import ConnectionClosed
 
 from app.ingest.client import IngestClient
-from app.ingest.models import Checkpoint, Reading
+from app.ingest.models import Reading
+from app.learning.models import Checkpoint
 from conftest import ServerProcess, reference_run, run, stream_frames
 
 N_FRAMES = 700

@@ -16,9 +16,9 @@ from app.alerts.schemas import SeverityCounts
 from app.config import Settings
 from app.dashboard.schemas import FleetDevice, LastReading
 from app.devices.models import Device
-from app.devices.schemas import EngineProfile
 from app.devices.service import device_status
 from app.ingest.models import Reading
+from app.learning import service as learning
 from app.monitoring import service as monitoring
 from app.monitoring.models import StepSizeSnapshot
 from app.monitoring.schemas import BaselineStatus, DivergencePage, PredictionsPage, SnapshotSummary
@@ -70,7 +70,7 @@ def fleet(session: Session, runtime: Runtime, settings: Settings, now: datetime)
         last = last_reading(session, device.id, status.last_stored_seq)
         summaries.append(FleetDevice(
             id=device.id, name=device.name, sensor_spec_name=device.sensor_spec_name,
-            n_sensors=len(device.sensors), gamma=EngineProfile.model_validate(device.engine_profile).gamma,
+            n_sensors=len(device.sensors), gamma=float(device.engine_profile["gamma"]),
             status=status, state=streaming_state(status.connections, last, now, settings.dashboard_silent_after_seconds),
             last_reading=last, baseline=baseline_state(runtime, device),
             open_alerts=open_alerts.get(device.id, SeverityCounts()),
@@ -124,7 +124,7 @@ def alert_fingerprint(alert: AlertRead) -> tuple:
 def baseline_state(runtime: Runtime, device: Device) -> BaselineStatus:
     """The detector's baseline status: state (warming up, active, unavailable), version, steps,
     capture_at_step."""
-    return monitoring.baseline_status(runtime, device)
+    return learning.baseline_status(runtime.learners, device.id)
 
 
 def new_divergence(session: Session, device: Device, sensor: str | None, after_step: int | None) -> DivergencePage:

@@ -3,7 +3,7 @@ from __future__ import annotations
 from datetime import datetime
 
 import numpy as np
-from sqlalchemy import JSON, BigInteger, Double, ForeignKey, Index, Integer, LargeBinary, String
+from sqlalchemy import BigInteger, Double, ForeignKey, Index, Integer, LargeBinary
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.database import Base, UtcDateTime, utc_now
@@ -33,22 +33,3 @@ class Reading(PerReadingRow, Base):
     __table_args__ = (Index("ix_readings_device_id_t", "device_id", "t"),)
 
     received_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utc_now)
-
-
-class Checkpoint(Base):
-    """A device's learner state after the reading ``seq``: ``np.savez`` of the Horde's arrays."""
-
-    __tablename__ = "checkpoints"
-    __table_args__ = (Index("ix_checkpoints_device_id_seq", "device_id", "seq"),)
-
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    device_id: Mapped[int] = mapped_column(Integer, ForeignKey("devices.id", ondelete="CASCADE"))
-    seq: Mapped[int] = mapped_column(BigInteger)
-    steps: Mapped[int] = mapped_column(BigInteger)
-    state: Mapped[bytes] = mapped_column(LargeBinary)
-    state_sha256: Mapped[str] = mapped_column(String(64))
-    created_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utc_now)
-    # The step-size detector's state at the same seq (engine.detection.StepSizeDivergence's
-    # state_dict: its recent snapshots and baseline), so that a restart continues detection
-    # exactly where the checkpoint's model is. Added by migration 0003.
-    detector_state: Mapped[dict | None] = mapped_column(JSON, nullable=True)

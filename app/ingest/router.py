@@ -8,11 +8,11 @@ from fastapi import APIRouter, HTTPException, WebSocket, status
 from fastapi.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect
 
-from app.deps import AdminDep, AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, RuntimeDep, SessionDep, StartQuery
+from app.deps import AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, SessionDep, StartQuery
 from app.devices.service import device_for_token, get_device
 from app.ingest import service
 from app.ingest.protocol import ErrorCode, FrameError, parse_message
-from app.ingest.schemas import CheckpointRead, ModelState, ReadingsPage
+from app.ingest.schemas import ReadingsPage
 from app.runtime import Runtime
 from app.security import bearer_token
 
@@ -164,21 +164,3 @@ def list_readings(device_id: int, session: SessionDep, start: StartQuery = None,
                   after_seq: AfterSeqQuery = None, limit: LimitQuery = 1000) -> ReadingsPage:
     """The readings log of a device, in seq order."""
     return service.readings_page(session, get_device(session, device_id), start, end, after_seq, limit)
-
-
-@router.get("/api/devices/{device_id}/model", dependencies=[ReaderDep])
-def get_model_state(device_id: int, session: SessionDep, runtime: RuntimeDep) -> ModelState:
-    """Where the device's Horde is, with a digest of its whole state (for bit-identity checks)."""
-    return service.model_state(session, runtime, get_device(session, device_id))
-
-
-@router.post("/api/devices/{device_id}/checkpoints", status_code=status.HTTP_201_CREATED, dependencies=[AdminDep])
-def create_checkpoint(device_id: int, session: SessionDep, runtime: RuntimeDep) -> CheckpointRead:
-    """Checkpoint the device's Horde now, at the last reading it has learned."""
-    return service.checkpoint_now(runtime, get_device(session, device_id))
-
-
-@router.get("/api/devices/{device_id}/checkpoints", dependencies=[ReaderDep])
-def list_checkpoints(device_id: int, session: SessionDep) -> list[CheckpointRead]:
-    """The device's kept checkpoints, newest first (metadata, not the state)."""
-    return service.list_checkpoints(session, get_device(session, device_id))

@@ -1,4 +1,8 @@
-"""Ingestion: the group-committing readings-log writer and each device's accept/dedup rules."""
+"""Ingestion: the group-committing readings-log writer and each device's accept/dedup rules.
+
+Ingest accepts, validates, stores and acknowledges; the learners (:mod:`app.learning`) read
+what it stored, told by ``ReadingLogWriter.on_committed``.
+"""
 
 from __future__ import annotations
 
@@ -7,25 +11,19 @@ import logging
 import queue
 import threading
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
-from fastapi import HTTPException, status
 from sqlalchemy import func, insert, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.database import in_range, one_page, utc_now
 from app.devices.models import Device
-from app.devices.service import last_stored_seq
-from app.ingest.learner import DeviceLearner
-from app.ingest.models import VALUES_DTYPE, Checkpoint, Reading
+from app.ingest.models import VALUES_DTYPE, Reading
 from app.ingest.protocol import ErrorCode, FrameError, Frames
-from app.ingest.schemas import CheckpointRead, ModelState, ReadingsPage
+from app.ingest.schemas import ReadingsPage
 from app.ops.limits import TokenBucket
 from app.ops.metrics import IngestMetrics
-
-if TYPE_CHECKING:  # the runtime imports this module
-    from app.runtime import Runtime
 
 log = logging.getLogger("hordewatch.ingest")
 
@@ -253,9 +251,16 @@ class IngestHub:
     def peek(self, device_id: int) -> DeviceIngest | None:
         return self._devices.get(device_id)
 
+    def last_stored_seq(self, session: Session, device_id: int) -> int | None:
+        """The top of the device's log: what this hub stored last, else the database's."""
+        state = self._devices.get(device_id)
+        if state is not None:
+            return state.last_stored_seq
+        return _top_of_log(session, device_id)
+
     def _last_stored_seq(self, device_id: int) -> int | None:
         with self.session_factory() as session:
-            return session.scalar(select(func.max(Reading.seq)).where(Reading.device_id == device_id))
+            return _top_of_log(session, device_id)
 
     async def forget(self, device_id: int, reason: str) -> None:
         """The device was deleted: close its sockets."""
@@ -334,6 +339,10 @@ class IngestHub:
                                  f"seq {seq} is already stored with other t or values", seq)
 
 
+def _top_of_log(session: Session, device_id: int) -> int | None:
+    return session.scalar(select(func.max(Reading.seq)).where(Reading.device_id == device_id))
+
+
 # ------------------------------------------------------------------------ REST services
 def readings_page(session: Session, device: Device, start: float | None, end: float | None,
                   after_seq: int | None, limit: int) -> ReadingsPage:
@@ -346,37 +355,3 @@ def readings_page(session: Session, device: Device, start: float | None, end: fl
         values=[np.frombuffer(row.values, dtype=VALUES_DTYPE).tolist() for row in rows],
         next_after_seq=rows[-1].seq if more else None,
     )
-
-
-def running_learner(runtime: Runtime, device: Device) -> DeviceLearner:
-    learner = runtime.learners.get(device.id)
-    if learner is None or learner.model is None:
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"the learner of device {device.id} is not running yet")
-    return learner
-
-
-def model_state(session: Session, runtime: Runtime, device: Device) -> ModelState:
-    learner = running_learner(runtime, device)
-    snapshot = learner.snapshot()
-    return ModelState(device_id=device.id, learned_seq=snapshot.learned_seq,
-                      last_stored_seq=last_stored_seq(session, runtime, device.id),
-                      steps=snapshot.steps, state_sha256=snapshot.state_sha256, learner_state=learner.state)
-
-
-def checkpoint_now(runtime: Runtime, device: Device) -> CheckpointRead:
-    try:
-        info = running_learner(runtime, device).request_checkpoint().result(timeout=120)
-    except HTTPException:
-        raise
-    except Exception as error:
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"checkpoint failed: {error}")
-    return CheckpointRead(**vars(info))
-
-
-def list_checkpoints(session: Session, device: Device) -> list[CheckpointRead]:
-    rows = session.execute(
-        select(Checkpoint.id, Checkpoint.seq, Checkpoint.steps, Checkpoint.state_sha256, Checkpoint.created_at,
-               func.length(Checkpoint.state).label("size_bytes"))
-        .where(Checkpoint.device_id == device.id).order_by(Checkpoint.seq.desc())
-    ).all()
-    return [CheckpointRead(**row._mapping) for row in rows]

@@ -2,13 +2,14 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Query
 
-from app.deps import AdminDep, AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, RuntimeDep, SessionDep, StartQuery
+from app.deps import AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, SessionDep, StartQuery
 from app.devices.service import get_device
 from app.monitoring import service
-from app.monitoring.schemas import (BaselineRead, BaselineStatus, DivergencePage, PredictionsPage, SnapshotJudged,
-                                    SnapshotSummary)
+from app.monitoring.schemas import BaselineRead, DivergencePage, PredictionsPage, SnapshotJudged, SnapshotSummary
 
 router = APIRouter(tags=["monitoring"], dependencies=[ReaderDep])
+# The baseline status and the baseline requests (capture, reset) are the learner's: app/learning/router.py.
+
 
 @router.get("/api/devices/{device_id}/predictions")
 def get_predictions(
@@ -56,21 +57,3 @@ def get_baseline(
 ) -> BaselineRead:
     """The device's healthy step-size baseline: 404 while it is warming up."""
     return service.active_baseline(session, get_device(session, device_id), version)
-
-
-@router.get("/api/devices/{device_id}/baseline-status")
-def get_baseline_status(device_id: int, session: SessionDep, runtime: RuntimeDep) -> BaselineStatus:
-    """Whether the device has a baseline, and when the next automatic one is captured."""
-    return service.baseline_status(runtime, get_device(session, device_id))
-
-
-@router.post("/api/devices/{device_id}/baseline", status_code=201, dependencies=[AdminDep])
-def capture_baseline(device_id: int, session: SessionDep, runtime: RuntimeDep) -> BaselineRead:
-    """Capture a new baseline now, from the step-size snapshots of the last baseline span (admin)."""
-    return service.capture_baseline(session, runtime, get_device(session, device_id))
-
-
-@router.delete("/api/devices/{device_id}/baseline", dependencies=[AdminDep])
-def reset_baseline(device_id: int, session: SessionDep, runtime: RuntimeDep) -> BaselineStatus:
-    """Retire the baseline; a new one is captured automatically one baseline span from now (admin)."""
-    return service.reset_baseline(runtime, get_device(session, device_id))

@@ -1,19 +1,26 @@
+"""Monitoring: what learning derives (predictions, step-size snapshots, baselines), read and written.
+
+The REST reads are here, and so are the writes the learner makes (:mod:`app.learning`
+calls the functions at the end of this module; monitoring never imports learning).
+"""
+
 from __future__ import annotations
 
 import numpy as np
 from fastapi import HTTPException, status
-from sqlalchemy import select
+from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
-from app.database import in_range, one_page
+from app.database import in_range, one_page, utc_now
 from app.devices.models import Device
-from app.devices.schemas import EngineProfile
 from app.ingest.models import VALUES_DTYPE, Reading
-from app.monitoring.histograms import HistogramBins
+from app.monitoring.histograms import HistogramBins, step_size_histograms
 from app.monitoring.models import Baseline, Prediction, StepSizeSnapshot
-from app.monitoring.schemas import (BaselineRead, BaselineStatus, DivergencePage, DivergenceSeries, GvfDivergence,
-                                    GvfHistogram, PredictionsPage, SensorSeries, SnapshotJudged, SnapshotSummary)
-from app.runtime import Runtime
+from app.monitoring.schemas import (BaselineRead, DivergencePage, DivergenceSeries, GvfDivergence, GvfHistogram,
+                                    PredictionsPage, SensorSeries, SnapshotJudged, SnapshotSummary)
+from engine.detection import DivergenceBaseline
+from engine.monitoring import Observation
+from engine.pipeline import StepSizeSnapshot as StepSizes
 
 
 def sensor_indices(device: Device, names: list[str] | None) -> list[int]:
@@ -38,7 +45,7 @@ def predictions_page(session: Session, device: Device, sensors: list[str] | None
     n_sensors = len(device.sensors)
     predictions = np.array([np.frombuffer(row.values, VALUES_DTYPE) for row in rows]).reshape(-1, n_sensors)
     readings = np.array([np.frombuffer(row.readings, VALUES_DTYPE) for row in rows]).reshape(-1, n_sensors)
-    gamma = EngineProfile.model_validate(device.engine_profile).gamma
+    gamma = float(device.engine_profile["gamma"])
     series = []
     for index in indices:
         sensor = device.sensors[index]
@@ -143,34 +150,78 @@ def active_baseline(session: Session, device: Device, version: int | None = None
     return _baseline_read(device, baseline)
 
 
-def baseline_status(runtime: Runtime, device: Device) -> BaselineStatus:
-    learner = runtime.learners.get(device.id)
-    if learner is None or learner.monitor is None:
-        return BaselineStatus(device_id=device.id, state="unavailable", version=None, steps=0, capture_at_step=None)
-    monitor = learner.monitor
-    return BaselineStatus(device_id=device.id, state="active" if monitor.baseline_version else "warming up",
-                          version=monitor.baseline_version, steps=learner.steps,
-                          capture_at_step=monitor.steps_to_baseline)
+# ------------------------------------------------------- what the learner writes
+def prediction_row(device_id: int, seq: int, t: float, predictions: np.ndarray) -> dict:
+    return {"device_id": device_id, "seq": seq, "t": t, "values": predictions.astype(VALUES_DTYPE).tobytes()}
 
 
-def _on_learner(runtime: Runtime, device: Device, action_name: str):
-    from app.ingest.learner import BaselineUnavailable
-    from app.ingest.service import running_learner
+def snapshot_row(device_id: int, seq: int, snapshot: StepSizes, observation: Observation, bins: HistogramBins,
+                 baseline_version: int | None) -> dict:
+    """The ``step_size_snapshots`` row of one snapshot: histogram counts from its step sizes
+    over the updated features, the per-GVF log means and the score the policy gave them."""
+    counts = step_size_histograms(snapshot.step_sizes, snapshot.updated, bins)
+    score = observation.score
+    return {
+        "device_id": device_id, "step": snapshot.step, "seq": seq, "t": snapshot.t, "created_at": utc_now(),
+        "log10_min": bins.log10_min, "log10_max": bins.log10_max, "n_bins": bins.n_bins,
+        "never_updated": int(snapshot.updated.size - snapshot.updated.sum()),
+        "counts": counts.astype("<i4").tobytes(),
+        "log_step_size_means": observation.log_means.astype("<f8").tobytes(),
+        "divergence": None if score is None else score.statistics.astype("<f8").tobytes(),
+        "device_statistic": None if score is None else score.device_statistic,
+        "threshold": None if score is None else score.threshold,
+        "baseline_version": None if score is None else baseline_version,
+    }
 
-    learner = running_learner(runtime, device)
-    try:
-        return learner.request(getattr(learner, action_name)).result(timeout=120)
-    except BaselineUnavailable as error:
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=str(error))
-    except Exception as error:
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"{action_name.replace('_', ' ')} failed: {error}")
+
+def store_derived(session: Session, predictions: list[dict], snapshots: list[dict]) -> None:
+    """Insert prediction and snapshot rows (from :func:`prediction_row`, :func:`snapshot_row`)."""
+    if predictions:
+        session.execute(insert(Prediction), predictions)
+    if snapshots:
+        session.execute(insert(StepSizeSnapshot), snapshots)
 
 
-def capture_baseline(session: Session, runtime: Runtime, device: Device) -> BaselineRead:
-    version = _on_learner(runtime, device, "capture_baseline")
-    return active_baseline(session, device, version)
+def forget_derived_after(session: Session, device_id: int, seq: int) -> None:
+    """Delete the predictions, snapshots and baselines derived from readings after ``seq``
+    (a learner restarting from a checkpoint at ``seq`` writes them again)."""
+    session.execute(delete(Prediction).where(Prediction.device_id == device_id, Prediction.seq > seq))
+    session.execute(delete(StepSizeSnapshot).where(StepSizeSnapshot.device_id == device_id,
+                                                   StepSizeSnapshot.seq > seq))
+    session.execute(delete(Baseline).where(Baseline.device_id == device_id, Baseline.seq > seq))
 
 
-def reset_baseline(runtime: Runtime, device: Device) -> BaselineStatus:
-    _on_learner(runtime, device, "reset_baseline")
-    return baseline_status(runtime, device)
+def prune_predictions(session: Session, device_id: int, covered: int, first_kept_reading: int) -> None:
+    """Delete the predictions at or below ``covered`` whose readings are gone (below the first kept)."""
+    session.execute(delete(Prediction).where(Prediction.device_id == device_id, Prediction.seq <= covered,
+                                             Prediction.seq < first_kept_reading))
+
+
+def newest_baseline_version(session: Session, device_id: int) -> int:
+    return session.scalar(select(func.coalesce(func.max(Baseline.version), 0)).where(Baseline.device_id == device_id))
+
+
+def add_baseline(session: Session, device_id: int, version: int | None, reason: str, fitted: DivergenceBaseline,
+                 step_from: int, t_from: float, snapshot: dict) -> None:
+    """A baseline fitted from the sample that began at (``step_from``, ``t_from``) and ended at
+    ``snapshot`` (a :func:`snapshot_row`-like dict: step, t, seq, bins and counts)."""
+    session.add(Baseline(
+        device_id=device_id, version=version, reason=reason,
+        step_from=step_from, step_to=snapshot["step"], t_from=t_from, t_to=snapshot["t"], seq=snapshot["seq"],
+        n_snapshots=fitted.n_snapshots, detector=fitted.state_dict(),
+        log10_min=snapshot["log10_min"], log10_max=snapshot["log10_max"], n_bins=snapshot["n_bins"],
+        counts=snapshot["counts"], created_at=utc_now(),
+    ))
+
+
+def retire_active_baseline(session: Session, device_id: int) -> None:
+    session.execute(update(Baseline).where(Baseline.device_id == device_id, Baseline.retired_at.is_(None))
+                    .values(retired_at=utc_now()))
+
+
+def snapshots_since(session: Session, device_id: int, after_step: int) -> list[StepSizeSnapshot]:
+    """The device's snapshots after ``after_step`` that have log step-size means, in step order."""
+    return session.execute(
+        select(StepSizeSnapshot).where(StepSizeSnapshot.device_id == device_id, StepSizeSnapshot.step > after_step,
+                                       StepSizeSnapshot.log_step_size_means.is_not(None))
+        .order_by(StepSizeSnapshot.step)).scalars().all()

@@ -9,16 +9,15 @@ never share or clash over series.
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING
+from typing import Any, Callable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
 
+from app.alerts.models import Alert
 from app.ingest.models import Reading
-
-if TYPE_CHECKING:
-    from app.runtime import Runtime
 
 log = logging.getLogger("hordewatch.ops")
 
@@ -49,20 +48,28 @@ class IngestMetrics:
             buckets=ACK_LATENCY_BUCKETS, registry=self.registry)
         self.connections = Gauge(
             "hordewatch_ingest_connections", "Open ingest WebSockets.", registry=self.registry)
-        self._runtime_collector: RuntimeCollector | None = None
 
-    def exposition(self, runtime: Runtime) -> bytes:
-        if self._runtime_collector is None:
-            self._runtime_collector = RuntimeCollector(runtime)
-            self.registry.register(self._runtime_collector)
+    def collect_state(self, collector: "StateCollector") -> None:
+        """Also expose the state ``collector`` reads at each scrape (once per app)."""
+        self.registry.register(collector)
+
+    def exposition(self) -> bytes:
         return generate_latest(self.registry)
 
 
-class RuntimeCollector:
-    """Learner work, per-device lag and open alerts, read when scraped."""
+class StateCollector:
+    """Learner work, per-device lag and open alerts, read when scraped.
 
-    def __init__(self, runtime: Runtime):
-        self.runtime = runtime
+    ``learners()`` gives every learner by device id (objects with ``steps_learned_total``,
+    ``learn_seconds_total`` and ``learned_seq``); ``stored_top(device_id)`` the ingest side's
+    newest stored seq of a device, if it knows one.
+    """
+
+    def __init__(self, session_factory: sessionmaker[Session], learners: Callable[[], dict[int, Any]],
+                 stored_top: Callable[[int], int | None]):
+        self.session_factory = session_factory
+        self.learners = learners
+        self.stored_top = stored_top
 
     def describe(self):
         return []  # series depend on the devices present; no fixed description
@@ -74,7 +81,7 @@ class RuntimeCollector:
                                       "step time = rate(seconds) / rate(steps).", labels=["device_id"])
         lag = GaugeMetricFamily("hordewatch_learner_lag_readings", "Readings stored but not learned yet "
                                 "(last stored seq - learned seq).", labels=["device_id"])
-        learners = self._learners()
+        learners = self.learners()
         last_stored = self._last_stored_seqs()
         for device_id, learner in sorted(learners.items()):
             label = [str(device_id)]
@@ -91,31 +98,22 @@ class RuntimeCollector:
         if alerts is not None:
             yield alerts
 
-    def _learners(self) -> dict:
-        pool = self.runtime.learners
-        with pool._lock:  # a consistent copy; the pool's dict changes when devices come and go
-            return dict(pool._learners)
-
     def _last_stored_seqs(self) -> dict[int, int]:
-        with self.runtime.session_factory() as session:
+        with self.session_factory() as session:
             rows = session.execute(select(Reading.device_id, func.max(Reading.seq)).group_by(Reading.device_id))
             stored = {device_id: seq for device_id, seq in rows}
         # The ingest side knows a newer top than a query that raced a commit.
         for device_id in list(stored):
-            state = self.runtime.ingest.peek(device_id)
-            if state is not None and state.last_stored_seq is not None:
-                stored[device_id] = max(stored[device_id], state.last_stored_seq)
+            top = self.stored_top(device_id)
+            if top is not None:
+                stored[device_id] = max(stored[device_id], top)
         return stored
 
     def _open_alerts(self) -> GaugeMetricFamily | None:
-        try:
-            from app.alerts.models import Alert
-        except ImportError:  # the alerts domain is not part of this build
-            return None
         family = GaugeMetricFamily("hordewatch_alerts_open", "Open (pending or firing) alerts.",
                                    labels=["state", "severity"])
         try:
-            with self.runtime.session_factory() as session:
+            with self.session_factory() as session:
                 rows = session.execute(select(Alert.state, Alert.severity, func.count())
                                        .where(Alert.state.in_(OPEN_ALERT_STATES))
                                        .group_by(Alert.state, Alert.severity)).all()

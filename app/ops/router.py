@@ -38,4 +38,4 @@ def _metrics_access(runtime: RuntimeDep, credentials: BearerDep) -> None:
 def metrics(runtime: RuntimeDep) -> Response:
     """Prometheus text format: readings received/accepted, rejections by reason, ack latency, learner
     work, per-device lag, open alerts. Needs a reader token unless `HORDEWATCH_METRICS_PUBLIC=true`."""
-    return Response(runtime.ingest.metrics.exposition(runtime), media_type=CONTENT_TYPE_LATEST)
+    return Response(runtime.ingest.metrics.exposition(), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,373 @@
+"""Per-device learner threads: they consume the readings log in seq order, off the event loop.
+
+Ordering, which is what makes a restart bit-identical to a run that never stopped:
+
+1. A reading is acknowledged only after its group commit into ``readings``.
+2. A learner reads the log in seq order, after its own ``learned_seq``; it never sees a
+   reading that was not committed, and never one twice.
+3. Everything learning derives (predictions, step-size snapshots, checkpoints) is written
+   by the learner after it has learned the chunk; a checkpoint records the seq it covers.
+4. On start the learner loads the newest checkpoint, deletes the predictions and snapshots
+   after the checkpoint's seq (a killed run may have written some of them), and replays the
+   log from there: learning is deterministic, so it writes them again, identically.
+
+Each learner drives one :class:`engine.monitoring.HordeMonitor` (the engine's
+:class:`~engine.pipeline.HordePipeline` and :class:`~engine.monitoring.BaselinePolicy`),
+one reading at a time; the rows it derives are written through :mod:`app.monitoring.service`
+and the alert conditions judged by :func:`app.alerts.service.observe_conditions`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.exc import DBAPIError
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.alerts.service import AlertTransition, observe_conditions
+from app.config import Settings
+from app.database import utc_now
+from app.ingest.models import VALUES_DTYPE, Reading
+from app.learning import checkpoints
+from app.learning.checkpoints import CheckpointInfo
+from app.monitoring import service as monitoring
+from app.monitoring.detection import policy_from_settings
+from app.monitoring.histograms import HistogramBins
+from engine.monitoring import DETECTOR_KINDS, BaselinePolicy, HordeMonitor
+from engine.pipeline import HordePipeline
+from engine.profile import EngineProfile
+
+log = logging.getLogger("hordewatch.learner")
+
+
+class BaselineUnavailable(ValueError):
+    """Too few step-size snapshots to fit a baseline from."""
+
+
+@dataclass
+class ModelSnapshot:
+    learned_seq: int | None
+    steps: int
+    state_sha256: str
+
+
+class DeviceLearner:
+    """One thread per device: restore, replay, then learn each new chunk of the log.
+
+    ``profile`` is the device's engine profile (an :class:`engine.profile.EngineProfile` or
+    its dict); a profile the engine refuses fails this learner, not the server.
+    """
+
+    def __init__(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict,
+                 settings: Settings, session_factory: sessionmaker[Session],
+                 on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None):
+        self.device_id = device_id
+        self.on_alert_transitions = on_alert_transitions
+        self.sensors = sensors
+        self.profile = profile
+        self.settings = settings
+        self.session_factory = session_factory
+        self.bins = HistogramBins(settings.histogram_log10_min, settings.histogram_log10_max,
+                                  settings.histogram_bins)
+        self.monitor: HordeMonitor | None = None
+        self.learned_seq: int | None = None
+        self.state = "starting"
+        self.error: str | None = None
+        # Held while the model changes, so that a digest is never taken halfway.
+        self.model_lock = threading.Lock()
+        self._new_readings = threading.Event()
+        self._stopping = threading.Event()
+        self._final_checkpoint = True
+        # Work other threads hand to this one (checkpoints, baseline capture and reset): it
+        # runs between chunks, so it never sees the model halfway through a reading.
+        self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
+        self._last_checkpoint_steps = 0
+        self._last_checkpoint_time = time.monotonic()
+        self._last_prune_time = time.monotonic()
+        # For /metrics: learning work since this process started (replay included).
+        self.steps_learned_total = 0
+        self.learn_seconds_total = 0.0
+        self._thread = threading.Thread(target=self._run, name=f"learner-{device_id}", daemon=True)
+
+    # -------------------------------------------------------------- control (any thread)
+    def start(self) -> None:
+        self._thread.start()
+
+    def notify(self) -> None:
+        """New readings were committed to the log."""
+        self._new_readings.set()
+
+    def begin_stop(self, final_checkpoint: bool = True) -> None:
+        """Ask the thread to learn what is in the log, checkpoint (optionally) and end."""
+        self._final_checkpoint = final_checkpoint
+        self._stopping.set()
+        self._new_readings.set()
+
+    def stop(self, final_checkpoint: bool = True, timeout: float | None = None) -> None:
+        self.begin_stop(final_checkpoint)
+        self._thread.join(timeout)
+
+    def request(self, action: Callable[[], Any]) -> concurrent.futures.Future:
+        """Run ``action`` on the learner thread between chunks; the future gets its result."""
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        if not self._thread.is_alive():
+            future.set_exception(RuntimeError(f"learner is {self.state}: {self.error or 'not running'}"))
+            return future
+        self._requests.put((action, future))
+        self._new_readings.set()
+        return future
+
+    def request_checkpoint(self) -> concurrent.futures.Future:
+        return self.request(self._write_checkpoint)
+
+    @property
+    def pipeline(self) -> HordePipeline | None:
+        return self.monitor.pipeline if self.monitor is not None else None
+
+    @property
+    def policy(self) -> BaselinePolicy | None:
+        return self.monitor.policy if self.monitor is not None else None
+
+    @property
+    def steps(self) -> int:
+        return self.monitor.pipeline.steps if self.monitor is not None else 0
+
+    def snapshot(self) -> ModelSnapshot | None:
+        if self.monitor is None:
+            return None
+        with self.model_lock:
+            return ModelSnapshot(self.learned_seq, self.monitor.pipeline.steps, self.monitor.pipeline.digest())
+
+    # ----------------------------------------------------------------- the thread
+    def _run(self) -> None:
+        try:
+            self._restore_when_database_answers()
+            while True:
+                self._new_readings.clear()
+                try:
+                    learned_any = self._learn_chunk()
+                    self._serve_requests()
+                except DBAPIError as error:
+                    self._recover_from(error)
+                    continue
+                if self._stopping.is_set():
+                    break  # the rest of the log is replayed at the next start: stopping stays quick
+                if learned_any == "full":
+                    continue  # more is waiting: no pause
+                if learned_any:
+                    # Let readings gather: one chunk and one write of derived rows per interval
+                    # instead of per reading, so learners contend less with the log writer.
+                    self._stopping.wait(self.settings.learn_interval_seconds)
+                    continue
+                self._checkpoint_if_due(by_time=True)
+                self._prune_if_due()
+                self._new_readings.wait(timeout=1.0)
+            if self._final_checkpoint and self.steps > self._last_checkpoint_steps:
+                self._write_checkpoint()
+            self.state = "stopped"
+        except Exception as error:  # a learner failure must not take the server down
+            self.state = "failed"
+            self.error = f"{type(error).__name__}: {error}"
+            log.exception("learner of device %s failed", self.device_id)
+            while not self._requests.empty():
+                self._requests.get()[1].set_exception(RuntimeError(self.error))
+
+    def _restore_when_database_answers(self) -> None:
+        while True:
+            try:
+                return self._restore()
+            except DBAPIError as error:
+                if self._stopping.is_set():
+                    raise
+                log.warning("learner of device %s waits for the database: %s", self.device_id, error)
+                self.state = "waiting for database"
+                time.sleep(1.0)
+
+    def _recover_from(self, error: DBAPIError) -> None:
+        # The model may be ahead of what its derived rows say; rather than reason about
+        # which write failed, start again from the checkpoint: replay is exact.
+        log.warning("learner of device %s lost the database, restarting from its checkpoint: %s",
+                    self.device_id, error)
+        time.sleep(1.0)
+        self._restore_when_database_answers()
+
+    def _new_monitor(self) -> HordeMonitor:
+        profile = self.profile if isinstance(self.profile, EngineProfile) else EngineProfile.from_dict(self.profile)
+        names = [sensor["name"] for sensor in self.sensors]
+        pipeline = HordePipeline([sensor["low"] for sensor in self.sensors],
+                                 [sensor["high"] for sensor in self.sensors], profile, names,
+                                 snapshot_every=self.settings.histogram_every_steps)
+        return HordeMonitor(pipeline, policy_from_settings(names, self.settings))
+
+    def _restore(self) -> None:
+        monitor = self._new_monitor()
+        learned_seq = None
+        with self.session_factory() as session:
+            newest = checkpoints.newest_checkpoint(session, self.device_id)
+            if newest is not None:
+                learned_seq = checkpoints.restore_state(monitor.pipeline, newest.state, newest.state_sha256)
+                if newest.detector_state is not None:
+                    monitor.policy.load_state_dict(newest.detector_state)
+                covered = newest.seq
+            else:
+                covered = -1
+            # Derived rows after the checkpoint may exist (a kill between their commit and
+            # the next checkpoint): replay writes them again, bit for bit. Baselines are
+            # derived too (fitted at the end of the warm-up sample); a baseline captured or
+            # reset on request is checkpointed before the request returns.
+            monitoring.forget_derived_after(session, self.device_id, covered)
+            # Baseline versions continue from the stored ones (a version is never reused).
+            monitor.versions_issued = monitoring.newest_baseline_version(session, self.device_id)
+            session.commit()
+        self._last_checkpoint_steps = monitor.pipeline.steps
+        with self.model_lock:
+            self.monitor = monitor
+            self.learned_seq = learned_seq
+        self.state = "replaying"
+
+    def _learn_chunk(self) -> str | None:
+        """Learn the next chunk of the log: None if there was nothing, "full" if the chunk was full."""
+        monitor, pipeline = self.monitor, self.monitor.pipeline
+        after = -1 if self.learned_seq is None else self.learned_seq
+        with self.session_factory() as session:
+            rows = session.execute(
+                select(Reading.seq, Reading.t, Reading.values)
+                .where(Reading.device_id == self.device_id, Reading.seq > after)
+                .order_by(Reading.seq).limit(self.settings.learn_chunk_readings)
+            ).all()
+        if not rows:
+            if self.state == "replaying":
+                self.state = "learning"
+            return None
+        predictions, snapshots, judged = [], [], []
+        every_prediction = self.settings.predictions_every_steps
+        started = time.perf_counter()
+        steps_before = pipeline.steps
+        with self.model_lock:
+            for seq, t, values in rows:
+                # One reading at a time, never a batch (invariant 1 of engine.pipeline).
+                reading = monitor.learn(t, np.frombuffer(values, dtype=VALUES_DTYPE))
+                self.learned_seq = seq
+                if pipeline.steps % every_prediction == 0:
+                    predictions.append(monitoring.prediction_row(self.device_id, seq, t,
+                                                                 reading.learned.predictions))
+                observation = reading.observation
+                if observation is not None:
+                    version = monitor.policy.baseline_version
+                    row = monitoring.snapshot_row(self.device_id, seq, reading.learned.snapshot, observation,
+                                                  self.bins, version)
+                    snapshots.append(row)
+                    judged.append((row, observation, version, monitor.policy.conditions(observation.score)))
+        self.learn_seconds_total += time.perf_counter() - started
+        self.steps_learned_total += pipeline.steps - steps_before
+        transitions: list[AlertTransition] = []
+        with self.session_factory() as session:
+            monitoring.store_derived(session, predictions, snapshots)
+            for row, observation, version, conditions in judged:  # in snapshot order: alerts run on device time
+                if observation.fitted is not None:
+                    step_from, t_from = observation.sample_from
+                    monitoring.add_baseline(session, self.device_id, version, "warm-up", observation.fitted,
+                                            step_from, t_from, row)
+                if observation.score is not None:
+                    transitions += observe_conditions(
+                        session, self.device_id, conditions, set(DETECTOR_KINDS), device_t=row["t"], now=utc_now(),
+                        pending_seconds=self.settings.alert_pending_seconds,
+                        resolve_seconds=self.settings.alert_resolve_seconds)
+            session.commit()
+        if transitions and self.on_alert_transitions is not None:
+            self.on_alert_transitions(transitions)
+        self._checkpoint_if_due(by_time=False)
+        return "full" if len(rows) == self.settings.learn_chunk_readings else "partial"
+
+    # ------------------------------------------------------------------ baseline requests
+    def capture_baseline(self) -> int:
+        """Fit a baseline now from the snapshots of the last ``baseline_span_steps`` (on this thread)."""
+        monitor = self.monitor
+        span = self.settings.baseline_span_steps
+        with self.session_factory() as session:
+            recent = monitoring.snapshots_since(session, self.device_id, monitor.pipeline.steps - span)
+            needed = monitor.policy.detector.window + 2
+            if len(recent) < needed:
+                raise BaselineUnavailable(
+                    f"a baseline needs {needed} step-size snapshots in the last "
+                    f"{span} steps; device {self.device_id} has {len(recent)}")
+            log_means = np.array([np.frombuffer(snapshot.log_step_size_means, "<f8") for snapshot in recent])
+            with self.model_lock:
+                fitted = monitor.policy.capture(log_means)
+                version = monitor.issue_version()
+            monitoring.retire_active_baseline(session, self.device_id)
+            newest = recent[-1]
+            # seq: the model's, so that a restart from an older checkpoint drops it with the rest.
+            snapshot = {"step": newest.step, "t": newest.t, "seq": self.learned_seq, "log10_min": newest.log10_min,
+                        "log10_max": newest.log10_max, "n_bins": newest.n_bins, "counts": newest.counts}
+            monitoring.add_baseline(session, self.device_id, version, "request", fitted, recent[0].step,
+                                    recent[0].t, snapshot)
+            session.commit()
+        self._write_checkpoint()
+        return version
+
+    def reset_baseline(self) -> None:
+        """Retire the baseline; a new one is captured ``baseline_span_steps`` from now.
+
+        The open step-size alerts were judged against the retired baseline: they resolve now
+        (an operator resets after a repair, or to accept a new normal)."""
+        with self.session_factory() as session:
+            with self.model_lock:
+                self.monitor.policy.reset(self.monitor.pipeline.steps)
+            monitoring.retire_active_baseline(session, self.device_id)
+            newest_t = session.scalar(select(Reading.t).where(Reading.device_id == self.device_id,
+                                                              Reading.seq == self.learned_seq))
+            transitions = observe_conditions(session, self.device_id, [], set(DETECTOR_KINDS),
+                                             device_t=newest_t if newest_t is not None else 0.0, now=utc_now(),
+                                             pending_seconds=self.settings.alert_pending_seconds,
+                                             resolve_seconds=0.0)
+            session.commit()
+        if transitions and self.on_alert_transitions is not None:
+            self.on_alert_transitions(transitions)
+        self._write_checkpoint()
+
+    # ------------------------------------------------------------ checkpoints, pruning
+    def _checkpoint_if_due(self, by_time: bool) -> None:
+        progressed = self.steps - self._last_checkpoint_steps
+        if progressed <= 0:
+            return
+        due_by_steps = progressed >= self.settings.checkpoint_every_steps
+        due_by_time = by_time and (
+            time.monotonic() - self._last_checkpoint_time >= self.settings.checkpoint_every_seconds
+        )
+        if due_by_steps or due_by_time:
+            self._write_checkpoint()
+
+    def _serve_requests(self) -> None:
+        while not self._requests.empty():
+            action, future = self._requests.get()
+            try:
+                future.set_result(action())
+            except Exception as error:
+                future.set_exception(error)
+
+    def _write_checkpoint(self) -> CheckpointInfo:
+        with self.model_lock:
+            blob, digest = checkpoints.encode_state(self.monitor.pipeline, self.learned_seq)
+            detector_state = self.monitor.policy.state_dict()
+            seq = -1 if self.learned_seq is None else self.learned_seq
+            steps = self.monitor.pipeline.steps
+        info = checkpoints.save_checkpoint(self.session_factory, self.device_id, seq, steps, blob, digest,
+                                           detector_state, self.settings.checkpoints_kept)
+        self._last_checkpoint_steps = steps
+        self._last_checkpoint_time = time.monotonic()
+        return info
+
+    def _prune_if_due(self) -> None:
+        if time.monotonic() - self._last_prune_time < self.settings.prune_every_seconds:
+            return
+        self._last_prune_time = time.monotonic()
+        checkpoints.prune_readings(self.session_factory, self.device_id, self.settings.retention_seconds)
