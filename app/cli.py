@@ -194,7 +194,7 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
 
 
 def cmd_reproduce(args: argparse.Namespace, rest: list[str]) -> None:
-    from engine.experiments import main as reproduce_main
+    from engine.paper.cli import main as reproduce_main
 
     reproduce_main(rest)
 
@@ -223,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     migrate.add_argument("--revision", default="head")
     migrate.add_argument("--downgrade", metavar="REVISION", help="downgrade to REVISION instead (e.g. base)")
 
-    commands.add_parser("reproduce", help="reproduce the paper's experiments (engine.experiments)",
+    commands.add_parser("reproduce", help="reproduce the paper's experiments (engine.paper)",
                         add_help=False)
 
     calibrate = commands.add_parser(

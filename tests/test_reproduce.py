@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from engine.datasets import write_csv
-from engine.experiments import TINY, main
+from engine.paper.cli import main
+from engine.paper.experiments import TINY
 from engine.mpl import MPLSession
 
 

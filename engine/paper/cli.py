@@ -1,0 +1,69 @@
+"""``hordewatch reproduce``: the command line of the paper's reproduction (:mod:`engine.paper.experiments`).
+
+``python -m engine.paper`` is the same command. The flags choose the size (``--tiny``,
+``--quick``, ``--full``), the data (``--data FILE.csv``, default the simulated session), the
+output folder (``--out DIR``, whose ``runs/`` is the resume cache), the processes
+(``--workers``) and the error that picks the best settings (``--select``); the report
+(:mod:`engine.paper.report`) goes into ``--out`` and the findings table to stdout.
+
+Examples
+--------
+>>> parse_args(["--tiny", "--out", "x"]).size, parse_args(["--out", "x"]).size
+('tiny', 'quick')
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from engine.paper import experiments
+from engine.paper.experiments import CONFIGS, run_all, source
+from engine.paper.findings import findings_markdown
+from engine.paper.report import write_report
+from engine.paper.streams import load_stream
+
+__all__ = ["main", "parse_args"]
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="hordewatch reproduce", description=experiments.__doc__.split("\n")[0])
+    size = parser.add_mutually_exclusive_group()
+    for name in ("tiny", "quick", "full"):
+        size.add_argument(f"--{name}", dest="size", action="store_const", const=name,
+                          help=_SIZE_HELP[name])
+    parser.add_argument("--data", metavar="FILE.csv", help="a recorded session (one column per sensor, optional t)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (runs/ inside it is the resume cache)")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default 2; 1 for --tiny)")
+    parser.add_argument("--select", choices=("normalised", "paper"), default="normalised",
+                        help="error that picks the best settings and TD's per-GVF step sizes (default normalised: "
+                             "the paper's RMSE favours predicting 0, see the report)")
+    parser.set_defaults(size="quick")
+    return parser.parse_args(argv)
+
+
+_SIZE_HELP = {
+    "tiny": "seconds: 2 tiny coders, coarse 2.65 s steps, 2 trials (the test suite's)",
+    "quick": "default, about 6.5 min on 2 cores: n in {2500,5000,10000,20000} x eta in {0.008,0.032}, "
+             "11 TD step sizes, 5 trials (3 with faults), 6 initial step sizes in experiment 4",
+    "full": "the paper's grid (n 4 x eta 6 x 11 step sizes), 30 trials; about an hour on 2 cores",
+}
+
+
+def main(argv=None) -> int:
+    """``hordewatch reproduce``: run the experiments and write the report into ``--out``."""
+    args = parse_args(argv)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config = CONFIGS[args.size]
+    results = run_all(config, out_dir, args.data, args.workers, criterion=args.select)
+    stream = load_stream(source(config, args.data, 0))
+    findings = write_report(results, stream, out_dir)
+    print(f"report written to {out_dir} in {results['wall_seconds']:.0f} s", file=sys.stderr)
+    print(findings_markdown(findings))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

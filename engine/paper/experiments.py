@@ -1,0 +1,270 @@
+"""The paper's four experiments on the simulated MPL session (or a recorded CSV).
+
+``hordewatch reproduce [--tiny | --quick | --full] [--data FILE.csv] --out DIR`` runs
+
+1. the TD sweep over Table 1's grid (prototypes ``n`` x ratio ``eta`` x 11 step sizes
+   ``alpha = k / (n eta)``) and TIDBD's sweep over ``n`` x ``eta``; the best setting of
+   each; per-GVF TD step sizes (the best ``k`` of each GVF at TD's best setting); then
+   independent trials of both learners, RMSE per rest/movement period (the paper's and
+   a normalised one) and TIDBD's step-size distributions at four snapshots;
+2. the four elbow sensors stuck from the start (``N(1, 0.5)``): step-size
+   distributions of the elbow GVFs against the other 104;
+3. the same four broken (``N(0, 10)``): step sizes, and RMSE on the 104 working sensors
+   for TD and TIDBD;
+4. sensitivity: accumulated RMSE against the initial step size for TD and for TIDBD with
+   ``theta`` in {0.005, 0.01, 0.02, 0.04, 0.08, 0.16};
+
+and writes ``report.html``, ``report.md`` and ``results.json`` (see :mod:`engine.paper.report`).
+
+This module builds the experiments' tasks and summarises their results; a task's runs are
+learned by :mod:`engine.paper.runs` (through :class:`engine.pipeline.HordePipeline`'s
+normaliser and coder; what it cannot express for the paper is listed there), its stream
+comes from :mod:`engine.paper.streams`, and the command line is :mod:`engine.paper.cli`.
+
+Protocol
+--------
+Cumulants are the raw readings (108 GVFs, gamma 0.9, lambda 0). The Kanerva coder sees
+the readings min-max normalised over the whole stream (the paper computed offline; a
+faulty stream is normalised over its own, faulty, values). Predictions are made at
+``S_t`` before the update of ``S_t -> S_{t+1}``. Trial *k* uses session seed *k* (sensor
+noise and pattern jitter), coder seed *k*, and fault seed *k*; the sweep is trial 0.
+Settings are ranked by the mean over steps of the per-step RMSE, per-GVF TD step sizes by
+each GVF's mean squared error, both in the normalised form by default (``--select
+paper`` uses the paper's errors divided by ``|G_t|``, as the paper did: on the simulated
+session that picks the smallest step size, since a prediction of about 0 has a
+relative error of about 1 everywhere, which beats any learned prediction where a return
+is near 0).
+
+Every finished run is saved under ``DIR/runs/<key>.npz`` (key: a hash of its
+parameters) and skipped when the command is run again, so an interrupted run resumes.
+Runs go to a ``ProcessPoolExecutor`` (:class:`engine.paper.runs.Scheduler`); progress and an
+ETA are printed on stderr.
+
+Examples
+--------
+>>> TINY.n_steps, len(TINY.prototypes) * len(TINY.etas)
+(679, 2)
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from engine.mpl import STEP_SECONDS
+from engine.paper.runs import Scheduler
+from engine.paper.streams import elbow_indices, load_stream
+
+__all__ = ["Config", "TINY", "QUICK", "FULL", "CONFIGS", "run_all", "source"]
+
+PAPER_ALPHA_FACTORS = (0.001, 0.002, 0.004, 0.008, 0.016, 0.032, 0.064, 0.128, 0.256, 0.512, 1.024)
+PAPER_THETAS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16)
+
+
+@dataclass(frozen=True)
+class Config:
+    """One size of the reproduction: grid, trials and session length.
+
+    Parameters
+    ----------
+    name
+        ``tiny``, ``quick`` or ``full``.
+    duration_s, step_s
+        The simulated session (ignored with ``--data``).
+    prototypes, etas, alpha_factors
+        Table 1's grid: ``n``, ``eta`` and ``k`` of ``alpha = k / (n eta)``.
+    n_trials
+        Independent trials of both learners at their best settings (experiment 1).
+    fault_trials
+        Trials of experiments 2 and 3.
+    sensitivity_factors, thetas
+        Experiment 4's initial step sizes ``k / (n eta)`` and meta step sizes.
+    workers
+        Processes.
+    """
+
+    name: str
+    duration_s: float
+    step_s: float
+    prototypes: tuple[int, ...]
+    etas: tuple[float, ...]
+    alpha_factors: tuple[float, ...]
+    n_trials: int
+    fault_trials: int
+    sensitivity_factors: tuple[float, ...]
+    thetas: tuple[float, ...] = PAPER_THETAS
+    workers: int = 2
+
+    @property
+    def n_steps(self) -> int:
+        return int(math.floor(self.duration_s / self.step_s + 1e-9))
+
+
+TINY = Config("tiny", 1800.0, 10 * STEP_SECONDS, (200, 400), (0.05,), (0.016, 0.128, 1.024), 2, 1,
+              (0.016, 0.256), (0.01, 0.16), workers=1)
+QUICK = Config("quick", 1800.0, STEP_SECONDS, (2500, 5000, 10000, 20000), (0.008, 0.032), PAPER_ALPHA_FACTORS, 5, 3,
+               PAPER_ALPHA_FACTORS[::2])
+FULL = Config("full", 1800.0, STEP_SECONDS, (10000, 20000, 30000, 40000), (0.001, 0.002, 0.004, 0.008, 0.016, 0.032),
+              PAPER_ALPHA_FACTORS, 30, 30, PAPER_ALPHA_FACTORS)
+CONFIGS = {config.name: config for config in (TINY, QUICK, FULL)}
+
+
+# --------------------------------------------------------------------------- experiments
+def source(config: Config, data: str | None, trial: int, fault: str | None = None) -> dict:
+    """The source description of trial ``trial``'s stream (see :mod:`engine.paper.streams`)."""
+    if data:
+        return {"kind": "csv", "path": str(Path(data).resolve()), "seed": trial, "fault": fault}
+    return {"kind": "mpl", "duration_s": config.duration_s, "step_s": config.step_s, "seed": trial, "fault": fault}
+
+
+def _coder(n: int, eta: float, trial: int) -> dict:
+    return {"n": int(n), "eta": float(eta), "seed": int(trial)}
+
+
+def _tidbd_run(factor: float = 1.0, theta: float = 0.01, snapshots: bool = True) -> dict:
+    return {"learner": "tidbd", "alpha_factors": [factor], "theta": theta, "snapshots": snapshots}
+
+
+def sweep_tasks(config: Config, data: str | None) -> list[dict]:
+    """Experiment 1, step 1: every (n, eta) with TD at every step size and TIDBD, trial 0."""
+    td = {"learner": "td", "alpha_factors": list(config.alpha_factors)}
+    return [{"source": source(config, data, 0), "coder": _coder(n, eta, 0), "runs": [td, _tidbd_run(snapshots=False)]}
+            for n in config.prototypes for eta in config.etas]
+
+
+def summarise_sweep(config: Config, tasks: list[dict], results: list[list[dict]], criterion: str = "normalised") -> dict:
+    """Best settings, per-GVF TD step sizes and the spread of the RMSE over the sweep.
+
+    ``criterion`` (``"normalised"`` or ``"paper"``) is the error that ranks the settings and
+    the per-GVF step sizes; the spreads (sigma) are of the paper's RMSE, as in the paper.
+    """
+    settings = []
+    for task, (td, tidbd) in zip(tasks, results):
+        settings.append({
+            "n": task["coder"]["n"], "eta": task["coder"]["eta"], "n_active": td["n_active"],
+            "td_paper": [b["all"]["paper_mean"] for b in td["blocks"]],
+            "td_normalised": [b["all"]["normalised_mean"] for b in td["blocks"]],
+            "td_per_gvf": np.array([b["all"][f"{criterion}_per_gvf"] for b in td["blocks"]]),
+            "tidbd_paper": tidbd["blocks"][0]["all"]["paper_mean"],
+            "tidbd_normalised": tidbd["blocks"][0]["all"]["normalised_mean"],
+        })
+    best_td = min(range(len(settings)), key=lambda i: np.nanmin(settings[i][f"td_{criterion}"]))
+    best_tidbd = min(range(len(settings)), key=lambda i: settings[i][f"tidbd_{criterion}"])
+    per_gvf = settings[best_td]["td_per_gvf"]
+    per_gvf = np.where(np.isnan(per_gvf), np.inf, per_gvf)
+    factors = np.asarray(config.alpha_factors)[np.argmin(per_gvf, axis=0)]
+    td_all = [v for s in settings for v in s["td_paper"]]
+    td_best = [np.nanmin(s["td_paper"]) for s in settings]
+    for s in settings:
+        del s["td_per_gvf"]
+    return {
+        "criterion": criterion,
+        "alpha_factors": list(config.alpha_factors),
+        "settings": settings,
+        "best_td": {k: settings[best_td][k] for k in ("n", "eta", "n_active")},
+        "best_tidbd": {k: settings[best_tidbd][k] for k in ("n", "eta", "n_active")},
+        "td_alpha_factor_per_gvf": factors.tolist(),
+        "sigma": {"td_all": float(np.nanstd(td_all)), "td_best_alpha": float(np.nanstd(td_best)),
+                  "tidbd": float(np.nanstd([s["tidbd_paper"] for s in settings]))},
+    }
+
+
+def trial_tasks(config: Config, data, sweep: dict, fault: str | None, n_trials: int) -> list[dict]:
+    """Both learners at their best settings (TD with per-GVF step sizes), one task per trial and learner setting."""
+    td_run = {"learner": "td", "alpha_factors": sweep["td_alpha_factor_per_gvf"], "per_gvf": True}
+    tasks = []
+    for trial in range(n_trials):
+        td_coder = _coder(sweep["best_td"]["n"], sweep["best_td"]["eta"], trial)
+        tidbd_coder = _coder(sweep["best_tidbd"]["n"], sweep["best_tidbd"]["eta"], trial)
+        trial_source = source(config, data, trial, fault)
+        if td_coder == tidbd_coder:
+            tasks.append({"source": trial_source, "coder": td_coder, "runs": [td_run, _tidbd_run()]})
+        else:
+            tasks += [{"source": trial_source, "coder": td_coder, "runs": [td_run]},
+                      {"source": trial_source, "coder": tidbd_coder, "runs": [_tidbd_run()]}]
+    return tasks
+
+
+def summarise_trials(tasks: list[dict], results: list[list[dict]]) -> dict:
+    """Per-learner lists over trials: mean RMSEs, per-period RMSEs, step-size snapshots, cost."""
+    out = {"td": _empty_learner(), "tidbd": _empty_learner()}
+    for task, runs in zip(tasks, results):
+        for run_spec, result in zip(task["runs"], runs):
+            learner = out[run_spec["learner"]]
+            for subset, errors in result["blocks"][0].items():
+                for kind in ("paper", "normalised"):
+                    learner[subset][f"{kind}_mean"].append(errors[f"{kind}_mean"])
+                    for name, value in errors[f"{kind}_per_period"].items():
+                        learner[subset][f"{kind}_per_period"].setdefault(name, []).append(value)
+            learner["seconds_per_step"].append(result["seconds_per_step"])
+            if result["snapshots"]:
+                learner["snapshots"].append(result["snapshots"])
+                learner["snapshot_steps"] = result["snapshot_steps"]
+                learner["bins"] = result["bins"]
+    for learner in out.values():
+        if not learner["working"]["paper_mean"]:
+            del learner["working"]
+    return out
+
+
+def _empty_learner() -> dict:
+    errors = lambda: {"paper_mean": [], "normalised_mean": [], "paper_per_period": {}, "normalised_per_period": {}}  # noqa: E731
+    return {"all": errors(), "working": errors(), "seconds_per_step": [], "snapshots": []}
+
+
+def sensitivity_tasks(config: Config, data, sweep: dict) -> list[dict]:
+    """Experiment 4: initial step size x theta at TIDBD's best setting, trial 0 (TD beside it)."""
+    coder = _coder(sweep["best_tidbd"]["n"], sweep["best_tidbd"]["eta"], 0)
+    factors = list(config.sensitivity_factors)
+    runs = [{"learner": "td", "alpha_factors": factors}]
+    runs += [{"learner": "tidbd", "alpha_factors": factors, "theta": theta} for theta in config.thetas]
+    return [{"source": source(config, data, 0), "coder": coder, "runs": [run]} for run in runs]
+
+
+def summarise_sensitivity(config: Config, tasks, results) -> dict:
+    curves = {}
+    for task, (result,) in zip(tasks, results):
+        run = task["runs"][0]
+        label = "td" if run["learner"] == "td" else f"tidbd theta={run['theta']:g}"
+        curves[label] = {kind: [b["all"][f"{kind}_mean"] for b in result["blocks"]] for kind in ("paper", "normalised")}
+    return {"alpha_factors": list(config.sensitivity_factors), "thetas": list(config.thetas), "curves": curves}
+
+
+def run_all(config: Config, out_dir: Path, data: str | None = None, workers: int | None = None, log=sys.stderr,
+            criterion: str = "normalised") -> dict:
+    """All four experiments; returns the results dict (no report written).
+
+    ``criterion``: the error that picks the best settings and TD's per-GVF step sizes.
+    """
+    started = time.perf_counter()
+    config = replace(config, workers=workers or config.workers)
+    stream = load_stream(source(config, data, 0))
+    scheduler = Scheduler(out_dir, config.workers, stream.n_steps, log)
+    tasks = sweep_tasks(config, data)
+    sweep = summarise_sweep(config, tasks, scheduler.run("sweep", tasks), criterion)
+    phases = {
+        "experiment1": trial_tasks(config, data, sweep, None, config.n_trials),
+        "experiment2": trial_tasks(config, data, sweep, "stuck", config.fault_trials),
+        "experiment3": trial_tasks(config, data, sweep, "broken", config.fault_trials),
+        "experiment4": sensitivity_tasks(config, data, sweep),
+    }
+    everything = [task for tasks in phases.values() for task in tasks]
+    scheduler.run("trials, faults, sensitivity", everything)  # one pool for all, then collect per phase
+    results = {name: scheduler.run(name, tasks) for name, tasks in phases.items()}
+    return {
+        "config": dict(asdict(config), n_steps=stream.n_steps, data=data or "simulated MPL session"),
+        "periods": [asdict(p) for p in stream.periods],
+        "sensor_names": list(stream.sensor_names),
+        "elbow": elbow_indices(stream.sensor_names),
+        "sweep": sweep,
+        "experiment1": summarise_trials(phases["experiment1"], results["experiment1"]),
+        "experiment2": summarise_trials(phases["experiment2"], results["experiment2"]),
+        "experiment3": summarise_trials(phases["experiment3"], results["experiment3"]),
+        "experiment4": summarise_sensitivity(config, phases["experiment4"], results["experiment4"]),
+        "wall_seconds": time.perf_counter() - started,
+    }

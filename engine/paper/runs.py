@@ -1,0 +1,305 @@
+"""One task of the reproduction: a stream, its features, and every run (a learner setting) over them.
+
+A *task* is ``{"source": ..., "coder": {"n", "eta", "seed"}, "runs": [run, ...]}`` (the
+source: :mod:`engine.paper.streams`); a *run* is ``{"learner": "td" | "tidbd",
+"alpha_factors": [k, ...], "theta"?, "per_gvf"?, "snapshots"?}``. The worker
+(:func:`execute_task`) builds the stream and its features once, then learns each run.
+
+How a run learns, and what it shares with :class:`engine.pipeline.HordePipeline`
+---------------------------------------------------------------------------------
+The features are the pipeline's: :func:`task_pipeline` builds a ``HordePipeline`` whose
+ranges are the stream's own minima and maxima (the paper normalised offline, over the
+whole recording) and whose profile is the task's coder (``prototypes = n``,
+``active_ratio = eta``, ``seed``), and the stream is coded by that pipeline's
+``normalise`` and ``coder`` (in chunks, which :meth:`HordePipeline.learn_batch` proves
+equal to one reading at a time). :func:`learn_stream` then learns in the pipeline's order
+(reading *k* is the transition ``S_{k-1} -> S_k``, then every GVF predicts for ``S_k``).
+
+What ``HordePipeline.learn`` cannot do for the paper, so a run builds its own
+:class:`engine.horde.Horde` from the task's :class:`engine.profile.EngineProfile` exactly as the
+pipeline builds one (:func:`run_horde`), except in these four points:
+
+1. **Cumulants.** The paper's cumulants are the raw readings; the pipeline's are the
+   normalised ones (the GVFs of a device predict its normalised sensors).
+2. **Several step sizes in one Horde.** TD's sweep learns the 11 step sizes of Table 1 side
+   by side, one block of 108 GVFs per step size over the same features (the cumulants
+   tiled); TD's trials use one step size per GVF. The pipeline has one GVF per sensor and
+   the profile one scalar ``alpha``.
+3. **Step sizes above the profile's bound.** Table 1's grid reaches ``alpha = 1.024 / (n
+   eta)``; :class:`EngineProfile` refuses ``alpha > 1 / n_active`` (for a service that must not
+   diverge, right; the paper's sweep is there to show where TD does).
+4. **Meta step sizes above the profile's bound.** Experiment 4 runs TIDBD with ``theta`` up to
+   0.16; the profile stops at 0.1 (float32 step sizes underflow beyond it on long streams; the
+   paper's runs are float64 and 6,792 readings long). ``theta`` is taken from the run.
+
+Examples
+--------
+>>> from engine.mpl import MPLSession
+>>> stream = MPLSession(duration_s=30.0, seed=1).generate()
+>>> pipeline = task_pipeline(stream, {"n": 300, "eta": 0.05, "seed": 1})
+>>> features = encode(pipeline, stream.values)
+>>> features.shape, pipeline.profile.n_active
+((113, 15), 15)
+>>> horde = run_horde(pipeline, {"learner": "td", "alpha_factors": [0.5, 1.0]}, stream.n_sensors)
+>>> predictions, _, _ = learn_stream(horde, features, np.tile(stream.values, (1, 2)), set(), None)
+>>> predictions.shape, float(abs(predictions[0]).max())
+((113, 216), 0.0)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+
+import numpy as np
+
+from engine.datasets import SensorStream
+from engine.evaluation import discounted_returns, normalised_errors, per_period, relative_errors, rms_per_step
+from engine.horde import Horde
+from engine.paper.streams import elbow_indices, load_stream, snapshot_steps
+from engine.pipeline import HordePipeline
+from engine.profile import EngineProfile
+
+__all__ = ["GAMMA", "TAU", "THETA", "task_pipeline", "encode", "run_horde", "learn_stream", "execute_task", "load_run",
+           "run_key", "Scheduler"]
+
+GAMMA = 0.9
+TAU = 1e4
+#: TIDBD's meta step size where a run does not set one (the paper's).
+THETA = 0.01
+HISTOGRAM_BINS = 48
+#: Readings coded per matrix product (memory: chunk x n prototypes float64).
+_CODING_CELLS = 2_000_000
+
+
+# --------------------------------------------------------------------------- features and learning
+def task_pipeline(stream: SensorStream, coder: dict) -> HordePipeline:
+    """The pipeline whose normaliser and coder every run of a task learns from (see the module)."""
+    profile = EngineProfile(prototypes=coder["n"], active_ratio=coder["eta"], learner="td", gamma=GAMMA, lam=0.0,
+                            theta=THETA, tau=TAU, dtype="float64", seed=coder["seed"])
+    return HordePipeline(stream.values.min(axis=0), stream.values.max(axis=0), profile, stream.sensor_names)
+
+
+def encode(pipeline: HordePipeline, values: np.ndarray) -> np.ndarray:
+    """Every reading's active features, through the pipeline's normaliser and coder."""
+    chunk = max(1, _CODING_CELLS // pipeline.profile.prototypes)
+    return np.vstack([pipeline.coder.encode_batch(pipeline.normalise(values[i : i + chunk]))
+                      for i in range(0, values.shape[0], chunk)])
+
+
+def run_horde(pipeline: HordePipeline, run: dict, n_sensors: int) -> Horde:
+    """The run's Horde: built from the task's profile as ``HordePipeline`` builds its own, with the
+    run's learner and ``theta``, and one block of ``n_sensors`` GVFs per step size ``k / n_active``
+    (or one ``k`` per GVF)."""
+    profile = pipeline.profile.with_overrides(learner=run["learner"])
+    factors = np.asarray(run["alpha_factors"], dtype=np.float64)
+    alphas = factors / profile.n_active
+    n_gvfs = len(factors) if run.get("per_gvf") else n_sensors * len(factors)
+    alpha = alphas if run.get("per_gvf") else np.repeat(alphas, n_sensors)
+    return Horde(n_gvfs, pipeline.coder.n_features, learner=profile.learner, gamma=profile.gamma, lam=profile.lam,
+                 alpha=alpha, theta=run.get("theta", THETA), tau=profile.tau, dtype=np.dtype(profile.dtype))
+
+
+def learn_stream(horde: Horde, features: np.ndarray, cumulants: np.ndarray, snapshot_at: set, summarise):
+    """Learn a stream in :class:`HordePipeline`'s order; returns (predictions, snapshots, seconds per step).
+
+    Reading *k* (k >= 1) is the transition ``S_{k-1} -> S_k`` with cumulants ``C_k``; then every
+    GVF predicts for ``S_k`` (the prediction at ``S_k`` before ``S_k -> S_{k+1}``, the paper's).
+    After reading *k* (so after *k* updates), ``summarise(horde)`` is taken if ``k`` is in ``snapshot_at``.
+    """
+    n_steps = features.shape[0]
+    predictions = np.empty((n_steps, horde.n_gvfs))
+    taken = []
+    started = time.perf_counter()
+    for k in range(n_steps):
+        if k:
+            horde.update(features[k - 1], features[k], cumulants[k])
+        predictions[k] = horde.predict(features[k])
+        if k in snapshot_at:
+            taken.append(summarise(horde))
+    return predictions, taken, (time.perf_counter() - started) / max(1, n_steps - 1)
+
+
+def _step_size_summary(step_sizes: np.ndarray, updated: np.ndarray, elbow: list[int], bins: np.ndarray) -> dict:
+    """Histograms (updated / never-updated features) and statistics, all, elbow and other GVFs."""
+    other = [i for i in range(step_sizes.shape[0]) if i not in set(elbow)]
+    summary = {}
+    for group, rows in (("all", list(range(step_sizes.shape[0]))), ("elbow", elbow), ("other", other)):
+        block = step_sizes[rows]
+        learned, never = block[:, updated].ravel(), block[:, ~updated].ravel()
+        clipped = lambda values: np.clip(values, bins[0], bins[-1])  # noqa: E731 - edge bins hold the tails
+        summary[group] = {
+            "hist_updated": np.histogram(clipped(learned), bins)[0].tolist(),
+            "hist_never": np.histogram(clipped(never), bins)[0].tolist(),
+            "min": float(block.min()),
+            "max": float(block.max()),
+            "mean": float(block.mean()),
+            "mean_updated": float(learned.mean()) if learned.size else float("nan"),
+            "max_updated": float(learned.max()) if learned.size else float("nan"),
+            "min_updated": float(learned.min()) if learned.size else float("nan"),
+            "log_std_updated": float(np.log(learned).std()) if learned.size else float("nan"),
+        }
+    summary["n_updated_features"] = int(updated.sum())
+    return summary
+
+
+def _errors(returns: np.ndarray, predictions: np.ndarray, periods) -> dict:
+    """Per-step, per-period and per-GVF errors of one block of predictions (same columns as returns)."""
+    out = {}
+    for kind, errors in (("paper", relative_errors(returns, predictions)),
+                         ("normalised", normalised_errors(returns, predictions))):
+        per_step = rms_per_step(errors)
+        out[f"{kind}_per_step"] = per_step
+        out[f"{kind}_mean"] = float(np.nanmean(per_step))
+        out[f"{kind}_per_period"] = per_period(per_step, periods)
+        out[f"{kind}_per_gvf"] = np.nanmean(errors**2, axis=0)
+    return out
+
+
+def _execute_run(task: dict, run: dict, stream: SensorStream, pipeline: HordePipeline, features: np.ndarray,
+                 returns: np.ndarray) -> dict:
+    n_sensors = stream.n_sensors
+    horde = run_horde(pipeline, run, n_sensors)
+    n_blocks = horde.n_gvfs // n_sensors
+    alphas = np.asarray(run["alpha_factors"], dtype=np.float64) / pipeline.profile.n_active
+    elbow = elbow_indices(stream.sensor_names)
+    snapshots = set(snapshot_steps(stream)) if run.get("snapshots") else set()
+    bins = np.logspace(math.log10(alphas.min()) - 3, math.log10(alphas.max()) + 1.5, HISTOGRAM_BINS + 1)
+    summarise = lambda h: _step_size_summary(h.step_sizes(), h.updated_features(), elbow, bins)  # noqa: E731
+    cumulants = np.tile(stream.values, (1, n_blocks)) if n_blocks > 1 else stream.values
+    predictions, taken, seconds_per_step = learn_stream(horde, features, cumulants, snapshots, summarise)
+    working = [i for i in range(n_sensors) if i not in set(elbow)]
+    blocks = []
+    for b in range(n_blocks):
+        block_predictions = predictions[:, b * n_sensors : (b + 1) * n_sensors]
+        block = {"all": _errors(returns, block_predictions, stream.periods)}
+        if task["source"].get("fault"):
+            block["working"] = _errors(returns[:, working], block_predictions[:, working], stream.periods)
+        blocks.append(block)
+    return {"blocks": blocks, "snapshots": taken, "snapshot_steps": sorted(snapshots),
+            "bins": bins.tolist(), "seconds_per_step": seconds_per_step, "n_active": pipeline.profile.n_active}
+
+
+def execute_task(task: dict, runs_dir: str) -> list[str]:
+    """Worker: build the stream and the features once, then do every missing run of the task."""
+    stream = load_stream(task["source"])
+    pipeline = task_pipeline(stream, task["coder"])
+    features = encode(pipeline, stream.values)
+    returns = discounted_returns(stream.values, GAMMA)
+    done = []
+    for run in task["runs"]:
+        key = run_key(task, run)
+        path = Path(runs_dir) / f"{key}.npz"
+        if not path.exists():
+            _save(path, _execute_run(task, run, stream, pipeline, features, returns))
+        done.append(key)
+    return done
+
+
+# --------------------------------------------------------------------------- the runs cache
+def run_key(task: dict, run: dict) -> str:
+    """A stable key of one run's parameters (its file name under ``runs/``)."""
+    text = json.dumps({"source": task["source"], "coder": task["coder"], "run": run}, sort_keys=True)
+    label = f"{run['learner']}-{task['coder']['n']}-{task['coder']['eta']}-{task['source'].get('fault') or 'healthy'}"
+    return f"{label}-{hashlib.sha1(text.encode()).hexdigest()[:12]}"
+
+
+def _save(path: Path, result: dict) -> None:
+    """Arrays into the npz, everything else as JSON beside them; atomic rename."""
+    arrays: dict[str, np.ndarray] = {}
+    meta = _strip_arrays(result, arrays, "")
+    with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as handle:
+        np.savez_compressed(handle, __meta__=np.array(json.dumps(meta)), **arrays)
+    os.replace(handle.name, path)
+
+
+def _strip_arrays(value, arrays: dict, prefix: str):
+    if isinstance(value, np.ndarray):
+        arrays[prefix] = value
+        return {"__array__": prefix}
+    if isinstance(value, dict):
+        return {k: _strip_arrays(v, arrays, f"{prefix}/{k}") for k, v in value.items()}
+    if isinstance(value, list):
+        return [_strip_arrays(v, arrays, f"{prefix}/{i}") for i, v in enumerate(value)]
+    return value
+
+
+def load_run(path: Path) -> dict:
+    """A run saved by :func:`execute_task`."""
+    with np.load(path) as data:
+        return _restore(json.loads(str(data["__meta__"])), data)
+
+
+def _restore(value, data):
+    if isinstance(value, dict):
+        if set(value) == {"__array__"}:
+            return data[value["__array__"]]
+        return {k: _restore(v, data) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_restore(v, data) for v in value]
+    return value
+
+
+# --------------------------------------------------------------------------- scheduling
+def _task_cost(task: dict, n_steps: int) -> float:
+    """Relative cost for the ETA: steps x (active features x GVFs, plus coding)."""
+    n_active = task["coder"]["n"] * task["coder"]["eta"]
+    gvfs = sum((1 if run.get("per_gvf") else len(run["alpha_factors"])) * (3 if run["learner"] == "tidbd" else 1)
+               for run in task["runs"])
+    return n_steps * (n_active * gvfs + task["coder"]["n"] / 10)
+
+
+class Scheduler:
+    """Runs tasks on a process pool, skipping finished runs, with progress and ETA on stderr."""
+
+    def __init__(self, out_dir: Path, workers: int, n_steps: int, log=sys.stderr):
+        self.runs_dir = out_dir / "runs"
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        self.workers = workers
+        self.n_steps = n_steps
+        self.log = log
+
+    def missing(self, task: dict) -> dict | None:
+        runs = [run for run in task["runs"] if not (self.runs_dir / f"{run_key(task, run)}.npz").exists()]
+        return dict(task, runs=runs) if runs else None
+
+    def run(self, phase: str, tasks: list[dict]) -> list[list[dict]]:
+        """Execute ``tasks`` (skipping what is done); return each task's run results in order."""
+        todo = [t for t in (self.missing(task) for task in tasks) if t is not None]
+        total = sum(_task_cost(t, self.n_steps) for t in todo)
+        print(f"[{phase}] {len(tasks)} tasks, {len(tasks) - len(todo)} already done", file=self.log, flush=True)
+        if todo:
+            self._execute(phase, todo, total)
+        return [[load_run(self.runs_dir / f"{run_key(task, run)}.npz") for run in task["runs"]] for task in tasks]
+
+    def _execute(self, phase: str, todo: list[dict], total: float) -> None:
+        started, done_cost = time.perf_counter(), 0.0
+        if self.workers <= 1:
+            for i, task in enumerate(todo, 1):
+                execute_task(task, str(self.runs_dir))
+                done_cost += _task_cost(task, self.n_steps)
+                self._progress(phase, i, len(todo), done_cost, total, started)
+            return
+        with ProcessPoolExecutor(max_workers=self.workers) as pool:
+            pending = {pool.submit(execute_task, task, str(self.runs_dir)): task for task in todo}
+            finished = 0
+            while pending:
+                completed, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in completed:
+                    future.result()
+                    finished += 1
+                    done_cost += _task_cost(pending.pop(future), self.n_steps)
+                    self._progress(phase, finished, len(todo), done_cost, total, started)
+
+    def _progress(self, phase, finished, count, done_cost, total, started) -> None:
+        elapsed = time.perf_counter() - started
+        eta = elapsed * (total - done_cost) / done_cost if done_cost else float("nan")
+        print(f"[{phase}] {finished}/{count} tasks, {elapsed:6.0f} s elapsed, ETA {eta:6.0f} s",
+              file=self.log, flush=True)
