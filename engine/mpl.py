@@ -4,6 +4,12 @@ The paper's MPL recordings are not public; :class:`MPLSession` generates a strea
 the same layout, schedule and kinds of couplings, so that the paper's experiments (and
 the service's demo, tests and detection benchmark) can run on it.
 
+One file of about 530 lines, against the project's 400: the sensor layout, the movement
+pattern and the physics below are one model of one robot. The couplings index the layout
+(joint *j* owns sensors ``4j .. 4j+3``) and the layout's declared ranges bound what the
+physics produces (tests/test_mpl.py checks every reading against them), so each part is
+read against the others; about a fifth of the file is documentation.
+
 Sensors (108, in this order)
 ----------------------------
 * 0-67: for each of the 17 actuated joints, in the order of :data:`JOINTS`, four
