@@ -108,3 +108,44 @@ def test_reproduce_on_a_csv_file(tmp_path):
     results = json.loads((out / "results.json").read_text())
     assert results["config"]["data"] == str(data)
     assert [p["name"] for p in results["periods"]][0] == "rest 1"
+
+
+def _engine_imports():
+    """Every import (module- or function-level) of each core engine module, by module."""
+    import ast
+    from pathlib import Path
+
+    imports = {}
+    for path in sorted((Path(__file__).parent.parent / "engine").glob("*.py")):
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names.add(node.module)
+        imports["engine" if path.stem == "__init__" else f"engine.{path.stem}"] = names
+    return imports
+
+
+def test_core_engine_imports_nothing_but_numpy_numba_and_the_stdlib():
+    import sys
+
+    allowed = set(sys.stdlib_module_names) | {"numpy", "numba", "engine"}
+    imports = _engine_imports()
+    assert {(module, name) for module, names in imports.items() for name in names
+            if name.split(".")[0] not in allowed or name.startswith("engine.paper")} == set()
+    graph = {module: {name for name in names if name.startswith("engine.")} for module, names in imports.items()}
+
+    def reaches(start, target, seen):
+        return any(dep == target or (dep not in seen and not seen.add(dep) and reaches(dep, target, seen))
+                   for dep in graph.get(start, ()))
+
+    assert [module for module in graph if reaches(module, module, set())] == []  # no import cycle
+
+
+def test_importing_the_engine_loads_neither_the_paper_nor_plotly():
+    import subprocess
+    import sys
+
+    code = "import sys, engine; print(sorted(m for m in sys.modules if m.startswith(('plotly', 'engine.paper'))))"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "[]\n"

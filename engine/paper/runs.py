@@ -11,9 +11,11 @@ The features are the pipeline's: :func:`task_pipeline` builds a ``HordePipeline`
 ranges are the stream's own minima and maxima (the paper normalised offline, over the
 whole recording) and whose profile is the task's coder (``prototypes = n``,
 ``active_ratio = eta``, ``seed``), and the stream is coded by that pipeline's
-``normalise`` and ``coder`` (in chunks, which :meth:`HordePipeline.learn_batch` proves
-equal to one reading at a time). :func:`learn_stream` then learns in the pipeline's order
-(reading *k* is the transition ``S_{k-1} -> S_k``, then every GVF predicts for ``S_k``).
+``normalise`` and ``coder`` (in chunks: coding does not depend on the batch, as
+``tests/test_pipeline.py`` proves for ``learn_batch``). :func:`learn_stream` then learns in
+the pipeline's order (reading *k* is the transition ``S_{k-1} -> S_k``, then every GVF
+predicts for ``S_k``). Given the pipeline's cumulants, a run is bit for bit
+``HordePipeline.learn`` (the second example).
 
 What ``HordePipeline.learn`` cannot do for the paper, so a run builds its own
 :class:`engine.horde.Horde` from the task's :class:`engine.profile.EngineProfile` exactly as the
@@ -44,6 +46,15 @@ Examples
 >>> predictions, _, _ = learn_stream(horde, features, np.tile(stream.values, (1, 2)), set(), None)
 >>> predictions.shape, float(abs(predictions[0]).max())
 ((113, 216), 0.0)
+
+TD at ``k = 1`` with the pipeline's own (normalised) cumulants is the pipeline, bit for bit:
+
+>>> reference = task_pipeline(stream, {"n": 300, "eta": 0.05, "seed": 1})
+>>> learned = [reference.learn(t, values).predictions for t, values in zip(stream.times, stream.values)]
+>>> horde = run_horde(pipeline, {"learner": "td", "alpha_factors": [1.0]}, stream.n_sensors)
+>>> same, _, _ = learn_stream(horde, features, pipeline.normalise(stream.values), set(), None)
+>>> bool(np.array_equal(same, np.array(learned))), horde.steps == reference.steps
+(True, True)
 """
 
 from __future__ import annotations
