@@ -25,14 +25,17 @@ pipeline builds one (:func:`run_horde`), except in these four points:
    normalised ones (the GVFs of a device predict its normalised sensors).
 2. **Several step sizes in one Horde.** TD's sweep learns the 11 step sizes of Table 1 side
    by side, one block of 108 GVFs per step size over the same features (the cumulants
-   tiled); TD's trials use one step size per GVF. The pipeline has one GVF per sensor and
-   the profile one scalar ``alpha``.
+   tiled), and so do experiment 4's runs (one block per initial step size); TD's trials use
+   one step size per GVF. The pipeline has one GVF per sensor and the profile one scalar
+   ``alpha``.
 3. **Step sizes above the profile's bound.** Table 1's grid reaches ``alpha = 1.024 / (n
-   eta)``; :class:`EngineProfile` refuses ``alpha > 1 / n_active`` (for a service that must not
-   diverge, right; the paper's sweep is there to show where TD does).
+   eta)``; :class:`EngineProfile` refuses ``alpha`` above ``1 / n_active`` (TD: ``(1 - gamma
+   lam) / n_active``), which is right for a service whose learner must not diverge; the
+   paper's sweep is there to show where TD does.
 4. **Meta step sizes above the profile's bound.** Experiment 4 runs TIDBD with ``theta`` up to
-   0.16; the profile stops at 0.1 (float32 step sizes underflow beyond it on long streams; the
-   paper's runs are float64 and 6,792 readings long). ``theta`` is taken from the run.
+   0.16; the profile's bound on ``theta`` (0.1 when this was written) is for a service's
+   learner, float32 too, on a stream without end; the paper's runs are float64 and 6,792
+   readings long. ``theta`` is taken from the run.
 
 Examples
 --------
