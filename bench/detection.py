@@ -1,51 +1,54 @@
 """Detection benchmark: step-size divergence against two raw-reading baselines, same streams.
 
-Simulated MPL sessions (:class:`engine.mpl.MPLSession`) are learned exactly as the service
-learns a device (min-max normalised with the sensors' declared ranges, clipped to
-``[0, nextafter(1, 0)]``, selective Kanerva coding with 4,000 prototypes / 128 active /
-seed 0, a TIDBD Horde with gamma 0.9, lambda 0, alpha 1/128, theta 0.01, tau 1e4, float64).
-Every 100 steps a step-size snapshot (:func:`engine.detection.log_step_size_means`) goes to
-:class:`engine.detection.StepSizeDivergence`; snapshots before step 6,000 are warm-up and
-dropped, the baseline is fitted at step 10,000 (snapshots 6,000 .. 10,000), as the service does.
+Simulated MPL sessions (:class:`engine.mpl.MPLSession`) are learned by the service's own
+code, in memory: each device is an :class:`engine.monitoring.HordeMonitor` (the pipeline with
+the MPL's declared ranges, the baseline policy and detector, built by
+``app.monitoring.calibration.monitor_for`` as ``hordewatch calibrate`` builds them) and an
+:class:`engine.alerting.AlertBook` (the lifecycle ``app.alerts.service`` persists).
+:class:`BenchConfig`'s service-side fields default to :class:`app.config.Settings`' and become
+a ``Settings`` (:meth:`BenchConfig.settings`). ``tests/test_one_pipeline.py`` streams one
+recording through a real server and through :class:`MonitoredStream` and gets the same
+snapshots, baselines and alert transitions.
 
 Protocol
 --------
-* **Calibration** on separate healthy seeds: each method's threshold is set for the same
-  target, 1 false alarm per 8 hours (the step-size method and the variance rule with
-  :func:`engine.detection.calibrate_threshold`, ADWIN by choosing its ``delta`` from a grid).
-* **Evaluation** on other seeds: a healthy run per seed (false alarms per hour of healthy
-  streaming after the baseline) and fault runs branched from that run's state (the Horde's
-  ``state_dict`` deep-copied, the detector's and the alerts' state too) at random times
-  after the baseline, each continuing ``fault_minutes`` after onset: stuck and broken, in
+* **Calibration** on separate healthy seeds, for 1 false alarm per 8 hours (the step-size
+  method and the variance rule with :func:`engine.detection.calibrate_threshold`, ADWIN by
+  choosing its ``delta`` from a grid).
+* **Evaluation** on other seeds: a healthy run per seed (false alarms per hour after the
+  baseline) and fault runs branched from it (the HordeMonitor and AlertBook deep-copied) at
+  random times after the baseline, each continuing ``fault_minutes``: stuck and broken, in
   the elbow group and in another random joint group.
-* **Faults**, relative to each sensor's declared range (:meth:`engine.faults.Broken.relative_to_range`):
-  broken = N(centre, 3 x range) (the paper's N(0, 10) on sensors of range about 3: noise far
-  beyond the range, clipped by the normaliser); stuck = N(low + u x range, 0.005 x range),
-  u ~ U(0.05, 0.95) drawn per fault instance.
-* **Alerts** as the service's lifecycle makes them (``app.alerts.service.observe_conditions``):
-  one condition per (kind, sensor); it fires once it has held for ``pending_s`` of device
-  time and resolves once absent for ``resolve_s``. A fault is detected when an alert that
+* **Learned once, judged many times.** Every run is learned live with the service's shipped
+  detector settings and records each snapshot's per-GVF log step-size means. The calibrated
+  threshold, the sweep and ``--from-records`` re-run the same policy (``policy_from_settings``)
+  and AlertBook over the recorded means (they do not depend on threshold, window or
+  attribution); every run checks that re-running the shipped settings gives the live alerts.
+* **Faults**, relative to each sensor's declared range: broken = N(centre, 3 x range) (the
+  paper's N(0, 10) on sensors of range about 3, clipped by the normaliser); stuck =
+  N(low + u x range, 0.005 x range), u ~ U(0.05, 0.95) per fault instance.
+* **Alerts**: one condition per (kind, sensor), firing once held for ``pending_s`` of device
+  time, resolved once absent for ``resolve_s``. A fault is detected when an alert that
   implicates one of its sensors starts firing within 60 min of onset.
 
-Baselines, on the same normalised readings
-------------------------------------------
-* ``variance``: per sensor, the log standard deviation of the readings of each 100-step block
-  (the snapshot interval), against that sensor's healthy [0.1 %, 99.9 %] quantiles from the
-  calibration runs; beyond them, in units of the sensor's healthy spread, too low = stuck-like
-  ("rising"), too high = broken-like ("falling"). The margin is calibrated like the
-  step-size threshold.
-* ``adwin``: River's ADWIN per sensor on the log10 mean absolute increment ``|x_t - x_{t-1}|``
-  of each ``adwin_block``-step block, mapped to [0, 1] (a variance proxy on the scale ADWIN's
-  bound is made for); ``delta`` from a grid; a detected drift is an alert at once
-  (no pending time: a drift is an event, not a state); kind from whether ADWIN's estimate
-  went down (stuck-like, "rising") or up ("falling").
+Baselines, on the pipeline's normalised readings (``HordePipeline.normalise``):
+
+* ``variance``: per sensor, the log std of each snapshot interval's readings against that
+  sensor's healthy [0.1 %, 99.9 %] quantiles, in units of its healthy spread: too low =
+  stuck-like ("rising"), too high = broken-like ("falling"); the margin calibrated as above.
+* ``adwin``: River's ADWIN per sensor on the log10 mean absolute increment of each
+  ``adwin_block``-step block, mapped to [0, 1]; a drift is an alert at once (no pending
+  time); kind from whether the level went down ("rising") or up ("falling").
+
+One file over 400 lines: a script run on its own whose parts (fault drawing, the two
+baselines, judging, scoring, tables) only this benchmark uses.
 
 Usage::
 
-    python bench/detection.py --quick            # about 1-2 minutes on one core
+    python bench/detection.py --quick            # a few minutes on one core
     python bench/detection.py --jobs 2 --out /tmp/detection
 
-Writes ``DIR/results.json`` and ``DIR/results.md`` and prints the markdown table.
+Writes ``DIR/results.json``, ``DIR/results.md`` and ``DIR/records.pkl``; prints the markdown table.
 """
 
 from __future__ import annotations
@@ -71,15 +74,21 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from engine.coding import SelectiveKanervaCoder  # noqa: E402
-from engine.detection import StepSizeDivergence, calibrate_threshold, log_step_size_means  # noqa: E402
+from app.config import Settings  # noqa: E402
+from app.monitoring.calibration import monitor_for  # noqa: E402
+from app.monitoring.detection import policy_from_settings  # noqa: E402
+from engine.alerting import AlertBook, Condition, Transition  # noqa: E402
+from engine.detection import TailCalibration, calibrate_threshold  # noqa: E402
 from engine.faults import Broken, Stuck  # noqa: E402
-from engine.horde import Horde  # noqa: E402
+from engine.monitoring import DETECTOR_KINDS, HordeMonitor  # noqa: E402
 from engine.mpl import JOINTS, MPL_SENSORS, SENSOR_GROUPS, SENSOR_NAMES, STEP_SECONDS, MPLSession  # noqa: E402
+from engine.profile import EngineProfile  # noqa: E402
 
 LOW = np.array([spec.low for spec in MPL_SENSORS])
 HIGH = np.array([spec.high for spec in MPL_SENSORS])
-JUST_BELOW_ONE = np.nextafter(1.0, 0.0)
+SENSOR_INDEX = {name: index for index, name in enumerate(SENSOR_NAMES)}
+#: The MPL's sensors as a device's sensor spec (name and declared range).
+MPL_SENSOR_SPECS = [{"name": spec.name, "low": spec.low, "high": spec.high} for spec in MPL_SENSORS]
 FAULT_KINDS = ("stuck", "broken")
 PLACES = ("elbow", "other")
 #: The alert kind each fault should raise.
@@ -89,25 +98,37 @@ OTHER_GROUPS = tuple(joint.name for joint in JOINTS if joint.name != "elbow")
 METHODS = ("step_size", "variance", "adwin")
 
 
+def _service(name: str):
+    """The service's default for a setting (app.config.Settings), never the environment's."""
+    return Settings.model_fields[name].default
+
+
+#: The shipped calibration (app/config.py): what the live runs are learned with.
+SHIPPED_CALIBRATION = {name: _service(name) for name in (
+    "detection_threshold", "detection_tail_level", "detection_tail_scale",
+    "detection_tail_excursions_per_hour", "detection_tail_snapshots_per_hour")}
+
+
 @dataclass(frozen=True)
 class BenchConfig:
-    """Everything a benchmark run depends on (the defaults: the service's engine profile)."""
+    """Everything a benchmark run depends on.
 
-    n_prototypes: int = 4000
-    n_active: int = 128
-    coder_seed: int = 0
-    gamma: float = 0.9
-    lam: float = 0.0
-    alpha: float = 1 / 128
-    theta: float = 0.01
-    tau: float = 1e4
-    snapshot_every: int = 100
-    warmup_steps: int = 6000
-    baseline_steps: int = 10000
-    window: int = 10
-    attribution_ratio: float = 0.5
-    pending_s: float = 60.0
-    resolve_s: float = 120.0
+    The first block is the service's side, each defaulting to the service's setting
+    (``profile``: :class:`engine.profile.EngineProfile`'s defaults, which are the service's
+    ``Settings().engine_profile()``); :meth:`settings` turns it into the ``Settings`` a server
+    would run with. The rest is the benchmark's own.
+    """
+
+    profile: EngineProfile = EngineProfile()
+    snapshot_every: int = _service("histogram_every_steps")
+    warmup_steps: int = _service("baseline_warmup_steps")
+    span_steps: int = _service("baseline_span_steps")
+    window: int = _service("detection_window_snapshots")
+    attribution_ratio: float = _service("detection_attribution_ratio")
+    critical_factor: float = _service("detection_critical_factor")
+    pending_s: float = _service("alert_pending_seconds")
+    resolve_s: float = _service("alert_resolve_seconds")
+
     false_alarms_per_hour: float = 1 / 8
     detect_within_s: float = 3600.0
     calibration_seeds: tuple[int, ...] = (101, 102, 103)
@@ -126,9 +147,31 @@ class BenchConfig:
     step_s: float = STEP_SECONDS
 
     @property
+    def baseline_steps(self) -> int:
+        """The learning step at which the automatic baseline is fitted (warm-up + span)."""
+        return self.warmup_steps + self.span_steps
+
+    @property
     def pending_snapshots(self) -> int:
         """The pending time in snapshot intervals (60 s / 26.5 s -> 3)."""
         return math.ceil(self.pending_s / (self.snapshot_every * self.step_s))
+
+    def settings(self, window: int | None = None, attribution_ratio: float | None = None,
+                 tail: TailCalibration | None = None) -> Settings:
+        """The service's settings for this configuration (optionally another window, attribution
+        ratio or calibration; without ``tail``, the shipped calibration). Every setting the
+        detector and the alerts read is given, so the environment changes none of them."""
+        calibration = SHIPPED_CALIBRATION if tail is None else {
+            "detection_threshold": tail.threshold, "detection_tail_level": tail.level,
+            "detection_tail_scale": tail.scale, "detection_tail_excursions_per_hour": tail.excursions_per_hour,
+            "detection_tail_snapshots_per_hour": tail.snapshots_per_hour}
+        return Settings(
+            _env_file=None, histogram_every_steps=self.snapshot_every, baseline_warmup_steps=self.warmup_steps,
+            baseline_span_steps=self.span_steps,
+            detection_window_snapshots=self.window if window is None else window,
+            detection_attribution_ratio=self.attribution_ratio if attribution_ratio is None else attribution_ratio,
+            detection_critical_factor=self.critical_factor, alert_pending_seconds=self.pending_s,
+            alert_resolve_seconds=self.resolve_s, **calibration)
 
 
 QUICK = dict(calibration_seeds=(101, 102), calibration_hours=2.0, eval_seeds=(1,), healthy_hours=3.0,
@@ -178,11 +221,6 @@ def draw_faults(config: BenchConfig, seed: int, n_healthy: int) -> list[FaultSpe
     return sorted(faults, key=lambda fault: fault.onset)
 
 
-def normalise(values: np.ndarray) -> np.ndarray:
-    """As the service: min-max with the declared ranges, clipped to [0, nextafter(1, 0)]."""
-    return np.clip((values - LOW) / (HIGH - LOW), 0.0, JUST_BELOW_ONE)
-
-
 # ---------------------------------------------------------------------------- learning
 def adwin_input(mean_increments: np.ndarray) -> np.ndarray:
     """What ADWIN is fed: the block's log10 mean absolute increment, mapped from [-9, 0] to [0, 1].
@@ -194,88 +232,41 @@ def adwin_input(mean_increments: np.ndarray) -> np.ndarray:
     return np.clip((np.log10(mean_increments + 1e-9) + 9.0) / 9.0, 0.0, 1.0)
 
 
+class RawBaselines:
+    """The raw-reading baselines' state, fed the pipeline's normalised readings one at a time:
+    the current block of readings (variance rule) and one ADWIN per delta and sensor."""
 
-class StreamLearner:
-    """One device's learning plus what the benchmark records, branchable at any reading.
-
-    Records, at every snapshot (reading index a multiple of ``snapshot_every``): the
-    per-GVF mean log step size, and per sensor the log std of the block's normalised
-    readings; and every ADWIN drift (reading index, delta index, sensor, direction).
-    """
-
-    def __init__(self, config: BenchConfig, coder: SelectiveKanervaCoder, n_sensors: int = 108):
+    def __init__(self, config: BenchConfig, n_sensors: int):
         from river.drift import ADWIN
 
         self.config = config
-        self.coder = coder
-        self.horde = Horde(n_gvfs=n_sensors, n_features=coder.n_features, learner="tidbd", gamma=config.gamma,
-                           lam=config.lam, alpha=config.alpha, theta=config.theta, tau=config.tau,
-                           dtype=np.float64)
-        self.index = 0  # next reading's index
-        self.last_active: np.ndarray | None = None
-        self.previous: np.ndarray | None = None
         self.block = np.zeros((config.snapshot_every, n_sensors))
         self.block_fill = 0
+        self.previous: np.ndarray | None = None
         self.increment_sum = np.zeros(n_sensors)
         self.increment_count = 0
         self.adwin_fast = self.adwin_slow = np.zeros(n_sensors)
         self.adwin_fed = False
         self.adwins = [[ADWIN(delta=delta, clock=config.adwin_clock) for _ in range(n_sensors)]
                        for delta in config.adwin_deltas]
-        self.snapshot_index: list[int] = []
-        self.features: np.ndarray | None = None  # see _step
-        self.log_means: list[np.ndarray] = []
-        self.block_log_std: list[np.ndarray] = []
-        self.adwin_events: list[tuple[int, int, int, int]] = []
+        self.events: list[tuple[int, int, int, int]] = []  # (reading index, delta index, sensor, direction)
 
-    def clone(self) -> "StreamLearner":
-        """A deep copy that continues from here, with empty records."""
-        other = copy.copy(self)
-        other.horde = Horde.from_state_dict(copy.deepcopy(self.horde.state_dict()))
-        other.block = self.block.copy()
-        other.increment_sum = self.increment_sum.copy()
-        other.adwins = copy.deepcopy(self.adwins)
-        other.snapshot_index, other.log_means, other.block_log_std, other.adwin_events = [], [], [], []
-        return other
-
-    def learn(self, normalised: np.ndarray, chunk: int = 2048) -> None:
-        for start in range(0, len(normalised), chunk):
-            rows = normalised[start:start + chunk]
-            # Batch coding gives the same features as one reading at a time (the coder's float64
-            # ranking is exact; tests/test_bench_detection.py checks it).
-            for observation, active in zip(rows, self.coder.encode_batch(rows)):
-                self._step(observation, active)
-
-    def _step(self, observation: np.ndarray, active: np.ndarray) -> None:
-        config = self.config
-        if self.last_active is not None:
-            self.horde.update(self.last_active, active, observation)
-        self.last_active = active
+    def see(self, index: int, observation: np.ndarray) -> None:
         self.block[self.block_fill] = observation
-        self.block_fill = (self.block_fill + 1) % config.snapshot_every
+        self.block_fill = (self.block_fill + 1) % self.config.snapshot_every
         if self.previous is not None:
             self.increment_sum += np.abs(observation - self.previous)
             self.increment_count += 1
-            if self.increment_count == config.adwin_block:
-                self._feed_adwin(adwin_input(self.increment_sum / self.increment_count))
+            if self.increment_count == self.config.adwin_block:
+                self._feed_adwin(index, adwin_input(self.increment_sum / self.increment_count))
                 self.increment_sum[:] = 0.0
                 self.increment_count = 0
         self.previous = observation
-        index = self.index
-        self.index += 1
-        if index > 0 and index % config.snapshot_every == 0:
-            self.snapshot_index.append(index)
-            # As the service does (engine.detection, "Over the same features"): the means are
-            # over the features updated when the healthy sample began (the first snapshot after
-            # the warm-up), fixed from then on; the fault branches start after it, so they share it.
-            updated = self.horde.updated_features()
-            if index > config.warmup_steps and self.features is None:
-                self.features = updated.copy()
-            features = self.features if self.features is not None else updated
-            self.log_means.append(log_step_size_means(self.horde.step_sizes(), features))
-            self.block_log_std.append(np.log(self.block.std(axis=0) + 1e-12))
 
-    def _feed_adwin(self, values: np.ndarray) -> None:
+    def block_log_std(self) -> np.ndarray:
+        return np.log(self.block.std(axis=0) + 1e-12)
+
+    def _feed_adwin(self, index: int, values: np.ndarray) -> None:
         # A drift's direction: the recent level (a fast running mean, this block included)
         # against the level before (a slow one). ADWIN's own estimate is no use for it: after
         # a cut it still averages mostly the old regime.
@@ -288,16 +279,105 @@ class StreamLearner:
             for sensor, detector in enumerate(bank):
                 detector.update(inputs[sensor])
                 if detector.drift_detected:
-                    self.adwin_events.append((self.index, d, sensor, 1 if rising[sensor] else -1))
+                    self.events.append((index, d, sensor, 1 if rising[sensor] else -1))
         self.adwin_slow = self.adwin_slow + (values - self.adwin_slow) / 64
 
+
+class MonitoredStream:
+    """One device as the service runs it, in memory: a HordeMonitor and its AlertBook, fed raw
+    readings; what it records; branchable (:meth:`clone`) at any reading.
+
+    At every snapshot it records the step, device time, per-GVF log means, the device
+    statistic, threshold and baseline version (as the service's ``step_size_snapshots`` row),
+    and with ``keep_statistics`` the per-sensor statistics; each fitted baseline (version,
+    steps and times of its sample, scales); every alert transition, and the snapshots at which
+    alerts started firing. ``raw`` (optional) also feeds the raw-reading baselines.
+    """
+
+    def __init__(self, monitor: HordeMonitor, book: AlertBook, raw: RawBaselines | None = None,
+                 keep_statistics: bool = False, chunk: int = 2048):
+        self.monitor, self.book, self.raw = monitor, book, raw
+        self.keep_statistics, self.chunk = keep_statistics, chunk
+        self.index = 0  # next reading's index in the stream
+        self._empty_records()
+
+    @classmethod
+    def for_benchmark(cls, config: BenchConfig, raw: bool = True) -> "MonitoredStream":
+        settings = config.settings()
+        return cls(monitor_for(MPL_SENSOR_SPECS, settings, config.profile),
+                   AlertBook(settings.alert_pending_seconds, settings.alert_resolve_seconds),
+                   RawBaselines(config, len(SENSOR_NAMES)) if raw else None)
+
+    def _empty_records(self) -> None:
+        self.snapshots: list[tuple[int, float, float | None, float | None, int | None]] = []
+        self.log_means: list[np.ndarray] = []
+        self.statistics: list[np.ndarray | None] = []
+        self.block_log_std: list[np.ndarray] = []
+        self.baselines: list[dict] = []
+        self.transitions: list[Transition] = []
+        self.fired: list[tuple[int, list[tuple[str, int]]]] = []
+        self._events_from = 0 if self.raw is None else len(self.raw.events)
+
+    def clone(self) -> "MonitoredStream":
+        """A deep copy (HordeMonitor, AlertBook, raw baselines) that continues from here, with empty records."""
+        other = copy.copy(self)
+        other.monitor, other.book, other.raw = copy.deepcopy((self.monitor, self.book, self.raw))
+        other._empty_records()
+        return other
+
+    def learn(self, times, values) -> None:
+        """Learn raw readings (``n x n_sensors``) taken at device times ``times``."""
+        times, values = np.asarray(times, dtype=np.float64), np.asarray(values, dtype=np.float64)
+        pipeline, policy = self.monitor.pipeline, self.monitor.policy
+        for start in range(0, len(values), self.chunk):
+            rows = values[start:start + self.chunk]
+            normalised = pipeline.normalise(rows) if self.raw is not None else None
+            for k, reading in enumerate(self.monitor.learn_batch(times[start:start + self.chunk], rows)):
+                if self.raw is not None:
+                    self.raw.see(self.index, normalised[k])
+                self.index += 1
+                observation = reading.observation
+                if observation is None:
+                    continue
+                score = observation.score
+                if observation.fitted is not None:
+                    (step_from, t_from), fitted = observation.sample_from, observation.fitted
+                    self.baselines.append({"version": policy.baseline_version, "step_from": step_from,
+                                           "t_from": t_from, "step_to": observation.step, "t_to": observation.t,
+                                           "n_snapshots": fitted.n_snapshots, "scales": fitted.scales.copy()})
+                self.snapshots.append((observation.step, observation.t,
+                                       None if score is None else score.device_statistic,
+                                       None if score is None else score.threshold,
+                                       None if score is None else policy.baseline_version))
+                self.log_means.append(observation.log_means)
+                if self.keep_statistics:
+                    self.statistics.append(None if score is None else score.statistics.copy())
+                if self.raw is not None:
+                    self.block_log_std.append(self.raw.block_log_std())
+                if score is not None:  # as the learner: the lifecycle runs at every scored snapshot
+                    made = self.book.observe(policy.conditions(score), DETECTOR_KINDS, observation.t)
+                    self.transitions.extend(made)
+                    keys = firing_keys(made)
+                    if keys:
+                        self.fired.append((observation.step, keys))
+
     def records(self) -> dict:
+        n = len(self.snapshots)
+        events = [] if self.raw is None else self.raw.events[self._events_from:]
         return {
-            "snapshot_index": np.asarray(self.snapshot_index, dtype=np.int64),
-            "log_means": np.asarray(self.log_means, dtype=np.float64).reshape(len(self.log_means), -1),
+            "snapshot_index": np.array([s[0] for s in self.snapshots], dtype=np.int64),
+            "snapshot_t": np.array([s[1] for s in self.snapshots], dtype=np.float64),
+            "log_means": np.asarray(self.log_means, dtype=np.float64).reshape(n, -1),
             "block_log_std": np.asarray(self.block_log_std).reshape(len(self.block_log_std), -1),
-            "adwin_events": np.asarray(self.adwin_events, dtype=np.int64).reshape(-1, 4),
+            "adwin_events": np.asarray(events, dtype=np.int64).reshape(-1, 4),
+            "baselines": self.baselines,
+            "fired": self.fired,
         }
+
+
+def firing_keys(transitions: list[Transition]) -> list[tuple[str, int]]:
+    """The (kind, sensor index) of the alerts that started firing, sorted."""
+    return sorted((t.kind, SENSOR_INDEX[name]) for t in transitions if t.new_state == "firing" for name in t.sensors)
 
 
 def run_session(config: BenchConfig, seed: int, hours: float, faults: list[FaultSpec]) -> dict:
@@ -305,24 +385,23 @@ def run_session(config: BenchConfig, seed: int, hours: float, faults: list[Fault
     started = time.perf_counter()
     n_healthy = int(math.floor(hours * 3600 / config.step_s + 1e-9))
     n_total = max([n_healthy] + [fault.onset + fault.duration for fault in faults])
-    raw = MPLSession(duration_s=(n_total + 0.5) * config.step_s, seed=seed).generate().values
-    coder = SelectiveKanervaCoder(n_dims=raw.shape[1], n_prototypes=config.n_prototypes,
-                                  n_active=config.n_active, seed=config.coder_seed)
-    learner = StreamLearner(config, coder, raw.shape[1])
+    stream = MPLSession(duration_s=(n_total + 0.5) * config.step_s, seed=seed).generate()
+    times, values = stream.times, stream.values
+    device = MonitoredStream.for_benchmark(config)
     branches, steps, position = [], 0, 0
     for fault in sorted(faults, key=lambda fault: fault.onset):
-        learner.learn(normalise(raw[position:fault.onset]))
+        device.learn(times[position:fault.onset], values[position:fault.onset])
         position = fault.onset
-        branch = learner.clone()
-        injected = fault.build()
+        branch = device.clone()
         stop = fault.onset + fault.duration
-        faulty = np.array([injected(step, raw[step]) for step in range(fault.onset, stop)])
-        branch.learn(normalise(faulty))
+        injected = fault.build()
+        branch.learn(times[fault.onset:stop], np.array([injected(step, values[step])
+                                                        for step in range(fault.onset, stop)]))
         steps += fault.duration
         branches.append({"fault": asdict(fault), **branch.records()})
-    learner.learn(normalise(raw[position:n_healthy]))
+    device.learn(times[position:n_healthy], values[position:n_healthy])
     steps += n_healthy
-    return {"seed": seed, "hours": hours, "n_steps": n_healthy, "healthy": learner.records(),
+    return {"seed": seed, "hours": hours, "n_steps": n_healthy, "healthy": device.records(),
             "branches": branches, "steps_learned": steps, "seconds": time.perf_counter() - started}
 
 
@@ -330,61 +409,32 @@ def _run_task(task):
     return run_session(*task)
 
 
-# ---------------------------------------------------------------------------- alerts
-class AlertBook:
-    """The service's alert lifecycle for one device, per (kind, sensor), in device time.
-
-    Mirrors ``app.alerts.service.observe_conditions``: a new condition opens a pending alert
-    (firing at once when ``pending_s <= 0``); a pending alert seen again fires once
-    ``t - started_t >= pending_s``; an open alert absent for ``resolve_s`` resolves.
-    """
-
-    def __init__(self, pending_s: float, resolve_s: float):
-        self.pending_s, self.resolve_s = pending_s, resolve_s
-        self.open: dict[tuple[str, int], dict] = {}
-
-    def observe(self, t: float, conditions) -> list[tuple[str, int]]:
-        """One evaluation; returns the (kind, sensor) alerts that started firing at ``t``."""
-        fired = []
-        for key in conditions:
-            alert = self.open.get(key)
-            if alert is None:
-                firing = self.pending_s <= 0
-                self.open[key] = {"started_t": t, "last_seen_t": t, "firing": firing}
-                if firing:
-                    fired.append(key)
-                continue
-            alert["last_seen_t"] = t
-            if not alert["firing"] and t - alert["started_t"] >= self.pending_s:
-                alert["firing"] = True
-                fired.append(key)
-        for key in [key for key in self.open if key not in conditions]:
-            if t - self.open[key]["last_seen_t"] >= self.resolve_s:
-                del self.open[key]
-        return fired
+# ---------------------------------------------------------------------------- judging again
+def _condition(kind: str, sensor: int, statistic: float = 1.0, threshold: float = 1.0) -> Condition:
+    return Condition(kind, (SENSOR_NAMES[sensor],), "warning", float(statistic), float(threshold))
 
 
-# ---------------------------------------------------------------------------- methods
-def step_size_detector(config: BenchConfig, window: int, threshold: float = math.inf,
-                       ratio: float | None = None, tail=None) -> StepSizeDivergence:
-    return StepSizeDivergence(window=window, threshold=threshold,
-                              attribution_ratio=config.attribution_ratio if ratio is None else ratio, tail=tail)
+class StepSizeMethod:
+    """The service's baseline policy and detector (``policy_from_settings``) over a run's
+    recorded log means: what the live HordeMonitor's policy would have decided."""
 
+    name = "step_size"
 
-def feed_step_size(config: BenchConfig, detector: StepSizeDivergence, index: int, log_means: np.ndarray):
-    """The service's baseline protocol around one snapshot; the score (or None)."""
-    if index == config.warmup_steps:
-        detector.set_baseline(None)  # what came before was warm-up
-    score = detector.update(log_means)
-    if index == config.baseline_steps:
-        detector.fit_baseline()
-    return score
+    def __init__(self, config: BenchConfig, settings: Settings):
+        self.config, self.settings = config, settings
 
+    def start(self, session):
+        return policy_from_settings(list(SENSOR_NAMES), self.settings)
 
-def step_size_conditions(score) -> set[tuple[str, int]]:
-    if score is None:
-        return set()
-    return {("rising", int(i)) for i in score.rising} | {("falling", int(i)) for i in score.falling}
+    def save(self, policy):
+        return copy.deepcopy(policy)
+
+    def conditions(self, policy, session, records, k, position):
+        observation = policy.observe(int(records["snapshot_index"][k]), float(records["snapshot_t"][k]),
+                                     records["log_means"][k])
+        if observation.fitted is not None:  # HordeMonitor's numbering: the first baseline is version 1
+            policy.baseline_version = (policy.baseline_version or 0) + 1
+        return None if observation.score is None else policy.conditions(observation.score)
 
 
 @dataclass
@@ -409,14 +459,33 @@ class VarianceRule:
         above = np.maximum(block_log_std - self.high, 0.0)
         return (below - above) / self.spread
 
-    def conditions(self, block_log_std: np.ndarray) -> set[tuple[str, int]]:
+    def conditions(self, block_log_std: np.ndarray) -> list[Condition]:
         stats = self.statistics(block_log_std)
-        return ({("rising", int(i)) for i in np.flatnonzero(stats >= self.threshold)}
-                | {("falling", int(i)) for i in np.flatnonzero(-stats >= self.threshold)})
+        return ([_condition("rising", i, stats[i], self.threshold) for i in np.flatnonzero(stats >= self.threshold)]
+                + [_condition("falling", i, stats[i], self.threshold)
+                   for i in np.flatnonzero(-stats >= self.threshold)])
+
+
+class VarianceMethod:
+    name = "variance"
+
+    def __init__(self, config: BenchConfig, rule: VarianceRule):
+        self.config, self.rule = config, rule
+
+    def start(self, session):
+        return None
+
+    def save(self, state):
+        return None
+
+    def conditions(self, state, session, records, k, position):
+        if records["snapshot_index"][k] < self.config.baseline_steps:
+            return None
+        return self.rule.conditions(records["block_log_std"][k])
 
 
 def adwin_conditions_by_snapshot(events: np.ndarray, delta_index: int, snapshot_index: np.ndarray,
-                                 after: int = -1) -> list[set[tuple[str, int]]]:
+                                 after: int = -1) -> list[list[Condition]]:
     """Per snapshot, the ADWIN drifts (of one delta) since the previous snapshot, as conditions.
 
     ``after``: only events at reading index > after count for the first snapshot's interval
@@ -427,15 +496,86 @@ def adwin_conditions_by_snapshot(events: np.ndarray, delta_index: int, snapshot_
     previous = after
     for index in snapshot_index:
         mask = (chosen[:, 0] > previous) & (chosen[:, 0] <= index) if len(chosen) else np.zeros(0, bool)
-        conditions = {}
+        kinds = {}
         for _, _, sensor, direction in chosen[mask]:
-            conditions[int(sensor)] = "rising" if direction < 0 else "falling"
-        out.append({(kind, sensor) for sensor, kind in conditions.items()})
+            kinds[int(sensor)] = "rising" if direction < 0 else "falling"
+        out.append([_condition(kind, sensor) for sensor, kind in sorted(kinds.items())])
         previous = index
     return out
 
 
-# ---------------------------------------------------------------------------- evaluation
+class AdwinMethod:
+    name = "adwin"
+
+    def __init__(self, config: BenchConfig, delta_index: int):
+        self.config, self.delta_index = config, delta_index
+
+    def start(self, session):
+        healthy = session["healthy"]
+        return adwin_conditions_by_snapshot(healthy["adwin_events"], self.delta_index, healthy["snapshot_index"])
+
+    def save(self, state):
+        return state
+
+    def conditions(self, state, session, records, k, position):
+        if records is session["healthy"]:
+            by_snapshot = state
+        else:
+            if k == 0:
+                # Healthy drifts between the last snapshot before onset and onset, then the branch's.
+                healthy = session["healthy"]
+                before = int(healthy["snapshot_index"][position - 1]) if position > 0 else -1
+                events = healthy["adwin_events"]
+                events = events[events[:, 0] < records["fault"]["onset"]] if len(events) else events
+                merged = np.concatenate([events, records["adwin_events"]]) if len(events) else records["adwin_events"]
+                self._branch = adwin_conditions_by_snapshot(merged, self.delta_index, records["snapshot_index"],
+                                                            before)
+            by_snapshot = self._branch
+        if records["snapshot_index"][k] < self.config.baseline_steps:
+            return None
+        return by_snapshot[k]
+
+
+def alert_runs(config: BenchConfig, sessions: list[dict], method) -> list[dict]:
+    """Run ``method``'s conditions through an AlertBook per run: per session, the snapshots at
+    which alerts started firing in the healthy run and in each branch (branched, with the
+    method's state and the AlertBook deep-copied, where the learning branched)."""
+    pending = 0.0 if method.name == "adwin" else config.pending_s
+    runs = []
+    for session in sessions:
+        healthy = session["healthy"]
+        onsets = sorted((branch["fault"]["onset"], b) for b, branch in enumerate(session["branches"]))
+        book, state, saved, next_onset = AlertBook(pending, config.resolve_s), method.start(session), {}, 0
+        fired_healthy = []
+        for position, index in enumerate(healthy["snapshot_index"]):
+            while next_onset < len(onsets) and onsets[next_onset][0] <= index:
+                saved[onsets[next_onset][1]] = (copy.deepcopy(book), method.save(state), position)
+                next_onset += 1
+            fired_healthy += _judge(method, book, state, session, healthy, position, position)
+        branches = []
+        for b, branch in enumerate(session["branches"]):
+            book, branch_state, position = saved[b]
+            branches.append([fired for k in range(len(branch["snapshot_index"]))
+                             for fired in _judge(method, book, branch_state, session, branch, k, position)])
+        runs.append({"healthy": fired_healthy, "branches": branches})
+    return runs
+
+
+def _judge(method, book, state, session, records, k, position) -> list:
+    conditions = method.conditions(state, session, records, k, position)
+    if conditions is None:
+        return []
+    keys = firing_keys(book.observe(conditions, DETECTOR_KINDS, float(records["snapshot_t"][k])))
+    return [(int(records["snapshot_index"][k]), keys)] if keys else []
+
+
+def live_runs(sessions: list[dict]) -> list[dict]:
+    """The alerts the live runs (learned with the shipped settings) fired."""
+    return [{"healthy": list(s["healthy"]["fired"]), "branches": [list(b["fired"]) for b in s["branches"]]}
+            for s in sessions]
+
+
+# ---------------------------------------------------------------------------- scoring
 @dataclass
 class Outcome:
     """What one method did on one fault run."""
@@ -476,49 +616,17 @@ def judge_fault(fault: dict, fired_at: list[tuple[int, list[tuple[str, int]]]], 
     return outcome
 
 
-def evaluate(config: BenchConfig, sessions: list[dict], method) -> dict:
-    """Healthy false alarms and fault outcomes of one method on the evaluation sessions.
-
-    ``method``: ``start(session)`` gives a per-run state; ``healthy_conditions(state, session,
-    position)`` the conditions at the healthy run's snapshot ``position``; ``save(state)`` a
-    copy of the state to branch from; ``branch_conditions(state, session, branch, k,
-    position)`` the conditions at the branch's snapshot ``k`` (``position``: where in the
-    healthy run the branch left it).
-    """
+def evaluate(config: BenchConfig, sessions: list[dict], runs: list[dict]) -> dict:
+    """Healthy false alarms and fault outcomes from the alerts of :func:`alert_runs`."""
     false_alarms, hours, outcomes, alarms = 0, 0.0, [], []
-    baseline_t = config.baseline_steps * config.step_s
-    pending = 0.0 if method.name == "adwin" else config.pending_s
-    for session in sessions:
-        healthy = session["healthy"]
-        onsets = sorted(((branch["fault"]["onset"], b) for b, branch in enumerate(session["branches"])))
-        book = AlertBook(pending, config.resolve_s)
-        state = method.start(session)
-        saved = {}
-        next_onset = 0
-        for position, index in enumerate(healthy["snapshot_index"]):
-            while next_onset < len(onsets) and onsets[next_onset][0] <= index:
-                b = onsets[next_onset][1]
-                saved[b] = (copy.deepcopy(book), method.save(state), position)
-                next_onset += 1
-            conditions = method.healthy_conditions(state, session, position)
-            if index < config.baseline_steps:
-                continue
-            fired = book.observe(index * config.step_s, conditions)
-            false_alarms += len(fired)
+    for session, run in zip(sessions, runs):
+        for index, keys in run["healthy"]:
+            false_alarms += len(keys)
             alarms.extend({"seed": session["seed"], "step": int(index), "kind": kind, "sensor": SENSOR_NAMES[sensor]}
-                          for kind, sensor in fired)
-        hours += (session["n_steps"] - config.baseline_steps) * config.step_s / 3600
-        for b, branch in enumerate(session["branches"]):
-            book, branch_state, position = saved[b]
-            fired_at = []
-            for k, index in enumerate(branch["snapshot_index"]):
-                conditions = method.branch_conditions(branch_state, session, branch, k, position)
-                if index * config.step_s < baseline_t:
-                    continue
-                fired = book.observe(index * config.step_s, conditions)
-                if fired:
-                    fired_at.append((int(index), sorted(fired)))
-            outcomes.append(judge_fault(branch["fault"], fired_at, config))
+                          for kind, sensor in keys)
+        hours += post_baseline_hours(config, session)
+        outcomes.extend(judge_fault(branch["fault"], fired, config)
+                        for branch, fired in zip(session["branches"], run["branches"]))
     summary = summarise(config, false_alarms, hours, outcomes)
     summary["healthy"]["alarms"] = alarms
     # Episodes: alarms of one seed less than resolve_s apart count once (what an operator
@@ -534,81 +642,8 @@ def evaluate(config: BenchConfig, sessions: list[dict], method) -> dict:
     return summary
 
 
-class StepSizeMethod:
-    name = "step_size"
-
-    def __init__(self, config, window, threshold, ratio, tail=None):
-        self.config, self.window, self.threshold, self.ratio, self.tail = config, window, threshold, ratio, tail
-
-    def start(self, session):
-        return {"detector": step_size_detector(self.config, self.window, self.threshold, self.ratio, self.tail)}
-
-    def save(self, state):
-        # The detector's own saved form, deep-copied: what the service would checkpoint.
-        return {"detector": StepSizeDivergence.from_state_dict(copy.deepcopy(state["detector"].state_dict()))}
-
-    def healthy_conditions(self, state, session, position):
-        return self._conditions(state, session["healthy"], position)
-
-    def _conditions(self, state, records, position):
-        score = feed_step_size(self.config, state["detector"], int(records["snapshot_index"][position]),
-                               records["log_means"][position])
-        return step_size_conditions(score)
-
-    def branch_conditions(self, state, session, branch, k, position):
-        return self._conditions(state, branch, k)
-
-
-class VarianceMethod:
-    name = "variance"
-
-    def __init__(self, rule: VarianceRule):
-        self.rule = rule
-
-    def start(self, session):
-        return None
-
-    def save(self, state):
-        return None
-
-    def healthy_conditions(self, state, session, position):
-        return self.rule.conditions(session["healthy"]["block_log_std"][position])
-
-    def branch_conditions(self, state, session, branch, k, position):
-        return self.rule.conditions(branch["block_log_std"][k])
-
-
-class AdwinMethod:
-    name = "adwin"
-
-    def __init__(self, delta_index: int):
-        self.delta_index = delta_index
-
-    def start(self, session):
-        healthy = session["healthy"]
-        return adwin_conditions_by_snapshot(healthy["adwin_events"], self.delta_index, healthy["snapshot_index"])
-
-    def save(self, state):
-        return state
-
-    def healthy_conditions(self, state, session, position):
-        return state[position]
-
-    def branch_conditions(self, state, session, branch, k, position):
-        if k == 0:
-            # Healthy drifts between the last snapshot before onset and onset, then the branch's.
-            healthy = session["healthy"]
-            before = int(healthy["snapshot_index"][position - 1]) if position > 0 else -1
-            onset = branch["fault"]["onset"]
-            events = healthy["adwin_events"]
-            events = events[events[:, 0] < onset] if len(events) else events
-            merged = np.concatenate([events, branch["adwin_events"]]) if len(events) else branch["adwin_events"]
-            self._branch = adwin_conditions_by_snapshot(merged, self.delta_index, branch["snapshot_index"], before)
-        return self._branch[k]
-
-
 def run_method(config, sessions, method) -> dict:
-    return evaluate(config, sessions, method)
+    return evaluate(config, sessions, alert_runs(config, sessions, method))
 
 
 def _rate(values) -> float | None:
@@ -655,12 +690,13 @@ def summarise(config, false_alarms, hours, outcomes) -> dict:
 
 
 # ---------------------------------------------------------------------------- calibration
-def step_size_device_statistics(config, session, window) -> np.ndarray:
-    detector = step_size_detector(config, window)
+def step_size_device_statistics(config: BenchConfig, session: dict, window: int) -> np.ndarray:
+    """The device statistic at every scored snapshot of a healthy run, under window ``window``."""
+    policy = policy_from_settings(list(SENSOR_NAMES), config.settings(window=window))
     healthy = session["healthy"]
     stats = []
-    for index, log_means in zip(healthy["snapshot_index"], healthy["log_means"]):
-        score = feed_step_size(config, detector, int(index), log_means)
+    for index, t, log_means in zip(healthy["snapshot_index"], healthy["snapshot_t"], healthy["log_means"]):
+        score = policy.observe(int(index), float(t), log_means).score
         if score is not None:
             stats.append(score.device_statistic)
     return np.asarray(stats)
@@ -670,7 +706,7 @@ def post_baseline_hours(config, session) -> float:
     return (session["n_steps"] - config.baseline_steps) * config.step_s / 3600
 
 
-def calibrate_step_size(config, calibration, window):
+def calibrate_step_size(config, calibration, window) -> TailCalibration:
     runs = [step_size_device_statistics(config, session, window) for session in calibration]
     hours = sum(post_baseline_hours(config, session) for session in calibration)
     return calibrate_threshold(runs, hours=hours, false_alarms_per_hour=config.false_alarms_per_hour)
@@ -693,7 +729,7 @@ def calibrate_adwin(config, calibration):
     """The largest delta (most sensitive) whose calibration alerts stay within the target."""
     grid = []
     for d, delta in enumerate(config.adwin_deltas):
-        summary = run_method(config, calibration, AdwinMethod(d))["healthy"]
+        summary = run_method(config, calibration, AdwinMethod(config, d))["healthy"]
         grid.append({"delta": delta, "false_alarms": summary["false_alarms"], "per_hour": summary["per_hour"]})
     meeting = [d for d, row in enumerate(grid) if row["per_hour"] <= config.false_alarms_per_hour]
     if meeting:
@@ -726,28 +762,37 @@ def learn_sessions(config: BenchConfig, jobs: int = 1, log=print) -> list[dict]:
     return results
 
 
-def run_benchmark(config: BenchConfig, jobs: int = 1, log=print, sessions: list[dict] | None = None) -> dict:
-    """Learn (or take ``sessions`` from :func:`learn_sessions`), calibrate, evaluate, sweep."""
+def run_benchmark(config: BenchConfig, jobs: int = 1, log=print, sessions: list[dict] | None = None,
+                  live_config: BenchConfig | None = None) -> dict:
+    """Learn (or take ``sessions`` from :func:`learn_sessions`, learned under ``live_config``),
+    calibrate, evaluate, sweep."""
     started = time.perf_counter()
     results = learn_sessions(config, jobs, log) if sessions is None else sessions
     learned = time.perf_counter()
     calibration = results[:len(config.calibration_seeds)]
     sessions = results[len(config.calibration_seeds):]
 
+    # The re-run with the shipped settings must give the live runs' alerts, or the figures
+    # below would not be the service's.
+    live_config = config if live_config is None else live_config
+    shipped = alert_runs(live_config, sessions, StepSizeMethod(live_config, live_config.settings()))
+    if shipped != live_runs(sessions):
+        raise AssertionError("re-judging the recorded snapshots with the shipped settings did not give "
+                             "the live runs' alerts")
     tail = calibrate_step_size(config, calibration, config.window)
     rule, variance_tail = calibrate_variance(config, calibration)
     delta_index, adwin_calibration = calibrate_adwin(config, calibration)
     methods = {
-        "step_size": run_method(config, sessions, StepSizeMethod(config, config.window, tail.threshold,
-                                                                 config.attribution_ratio, tail)),
-        "variance": run_method(config, sessions, VarianceMethod(rule)),
-        "adwin": run_method(config, sessions, AdwinMethod(delta_index)),
+        "step_size": run_method(config, sessions, StepSizeMethod(config, config.settings(tail=tail))),
+        "variance": run_method(config, sessions, VarianceMethod(config, rule)),
+        "adwin": run_method(config, sessions, AdwinMethod(config, delta_index)),
     }
     sweep = []
     for window in config.sweep_windows:
         window_tail = tail if window == config.window else calibrate_step_size(config, calibration, window)
         for ratio in config.sweep_ratios:
-            summary = run_method(config, sessions, StepSizeMethod(config, window, window_tail.threshold, ratio))
+            settings = config.settings(window=window, attribution_ratio=ratio, tail=window_tail)
+            summary = run_method(config, sessions, StepSizeMethod(config, settings))
             sweep.append({"window": window, "attribution_ratio": ratio, "threshold": window_tail.threshold,
                           "per_8h": summary["healthy"]["per_8h"],
                           **{f"{c}:{key}": summary["faults"][c][key]
@@ -757,8 +802,11 @@ def run_benchmark(config: BenchConfig, jobs: int = 1, log=print, sessions: list[
     evaluated = time.perf_counter()
     steps = sum(r["steps_learned"] for r in results)
     worker_seconds = sum(r["seconds"] for r in results)
+    shipped_summary = evaluate(live_config, sessions, shipped)
     return {
-        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()},
+        "config": {k: (list(v) if isinstance(v, tuple) else v.to_dict() if isinstance(v, EngineProfile) else v)
+                   for k, v in ((f, getattr(config, f)) for f in config.__dataclass_fields__)},
+        "baseline_steps": config.baseline_steps,
         "pending_snapshots": config.pending_snapshots,
         "fault_definitions": {
             "broken": "N(low + 0.5 x range, 3 x range) per sensor, clipped by the normaliser",
@@ -772,6 +820,7 @@ def run_benchmark(config: BenchConfig, jobs: int = 1, log=print, sessions: list[
             "adwin": adwin_calibration,
         },
         "methods": methods,
+        "shipped": {"threshold": SHIPPED_CALIBRATION["detection_threshold"], **shipped_summary},
         "sweep": sweep,
         "sessions": results,
         "timing": {
@@ -820,6 +869,10 @@ def markdown(results: dict) -> str:
     lines.append("")
     tail = results["calibration"]["step_size"]
     lines.append("Step-size calibration: " + ", ".join(f"{k}={v:.4g}" for k, v in tail.items()))
+    shipped = results["shipped"]
+    lines.append(f"Live runs, with the service's shipped threshold {shipped['threshold']:.4g}: "
+                 f"{shipped['faults']['all']['detected']}/{shipped['faults']['all']['n_faults']} faults detected, "
+                 f"{shipped['healthy']['false_alarms']} false alarms in {shipped['healthy']['hours']:.1f} h healthy")
     variance = results["calibration"]["variance"]
     lines.append(f"Variance rule: margin threshold {variance['threshold']:.4g} healthy spreads beyond the "
                  f"per-sensor {variance['quantiles']} quantiles of the block log std")
@@ -870,19 +923,20 @@ def main(argv=None) -> int:
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
     if set(config.eval_seeds) & set(config.calibration_seeds):
         parser.error("evaluation and calibration seeds must differ")
-    print(f"learning {len(config.calibration_seeds)} calibration + {len(config.eval_seeds)} evaluation sessions "
-          f"with {args.jobs} job(s)", flush=True)
-    sessions = None
+    sessions, live_config = None, None
     if args.from_records:
         with open(args.out / "records.pkl", "rb") as file:
             saved = pickle.load(file)
-        if saved["config"] != replace(config, window=saved["config"].window,
-                                      attribution_ratio=saved["config"].attribution_ratio,
-                                      pending_s=saved["config"].pending_s, resolve_s=saved["config"].resolve_s):
+        live_config = saved["config"]
+        if live_config != replace(config, window=live_config.window, attribution_ratio=live_config.attribution_ratio,
+                                  pending_s=live_config.pending_s, resolve_s=live_config.resolve_s):
             parser.error("records.pkl was learned with another configuration")
         sessions = saved["sessions"]
+    else:
+        print(f"learning {len(config.calibration_seeds)} calibration + {len(config.eval_seeds)} evaluation sessions "
+              f"with {args.jobs} job(s)", flush=True)
     results = run_benchmark(config, jobs=args.jobs, log=lambda message: print(message, flush=True),
-                            sessions=sessions)
+                            sessions=sessions, live_config=live_config)
     sessions = results.pop("sessions")
     text = markdown(results)
     print(text)

@@ -2,20 +2,25 @@
 
 Short sessions and a small coder, so that it runs in seconds; the figures it produces are
 not the benchmark's, but the checks could fail: a broken fault must be detected (and named)
-by the step-size method, a healthy run must raise fewer alerts than the fault runs.
+by the step-size method, a healthy run must raise fewer alerts than the fault runs, and the
+re-judging of recorded snapshots must be the live HordeMonitor + AlertBook exactly.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from engine.coding import SelectiveKanervaCoder
-from engine.mpl import SENSOR_GROUPS, MPLSession
+from app.config import Settings
+from engine.alerting import AlertBook
+from engine.monitoring import HordeMonitor
+from engine.mpl import MPLSession
+from engine.profile import EngineProfile
 
 BENCH = Path(__file__).resolve().parents[1] / "bench" / "detection.py"
 
@@ -31,7 +36,7 @@ def _load_bench():
 bench = _load_bench()
 
 TINY = bench.BenchConfig(
-    n_prototypes=400, n_active=24, snapshot_every=25, warmup_steps=500, baseline_steps=1500,
+    profile=EngineProfile(prototypes=400, active_ratio=0.06), snapshot_every=25, warmup_steps=500, span_steps=1000,
     window=5, pending_s=20.0, resolve_s=40.0, detect_within_s=600.0,
     calibration_seeds=(101, 102), calibration_hours=0.4, eval_seeds=(1,), healthy_hours=0.4,
     faults_per_category=1, fault_minutes=8.0, sweep_windows=(5,), sweep_ratios=(0.5,),
@@ -40,8 +45,34 @@ TINY = bench.BenchConfig(
 
 
 @pytest.fixture(scope="module")
-def results():
-    return bench.run_benchmark(TINY, jobs=1, log=lambda message: None)
+def sessions():
+    return bench.learn_sessions(TINY, jobs=1, log=lambda message: None)
+
+
+@pytest.fixture(scope="module")
+def results(sessions):
+    return bench.run_benchmark(TINY, jobs=1, log=lambda message: None, sessions=sessions)
+
+
+def test_the_benchmark_runs_the_services_settings():
+    config = bench.BenchConfig()
+    service = Settings(_env_file=None)
+    assert config.profile == service.engine_profile() and config.profile.n_active == 128
+    settings = config.settings()
+    for name in ("histogram_every_steps", "baseline_warmup_steps", "baseline_span_steps",
+                 "detection_window_snapshots", "detection_attribution_ratio", "detection_critical_factor",
+                 "detection_threshold", "detection_tail_level", "detection_tail_scale",
+                 "detection_tail_excursions_per_hour", "detection_tail_snapshots_per_hour",
+                 "alert_pending_seconds", "alert_resolve_seconds"):
+        assert getattr(settings, name) == Settings.model_fields[name].default, name
+    assert config.baseline_steps == 10_000
+    device = bench.MonitoredStream.for_benchmark(TINY)
+    assert isinstance(device.monitor, HordeMonitor) and isinstance(device.book, AlertBook)
+    assert device.monitor.pipeline.profile == TINY.profile and device.monitor.pipeline.snapshot_every == 25
+    assert device.monitor.policy.warmup_steps == 500 and device.monitor.policy.span_steps == 1000
+    # No second copy of the pipeline's parts: the benchmark's own normaliser and alert book are gone.
+    assert not hasattr(bench, "normalise") and not hasattr(bench, "StreamLearner")
+    assert bench.AlertBook is AlertBook
 
 
 def test_report_has_every_figure_for_every_method(results):
@@ -57,7 +88,8 @@ def test_report_has_every_figure_for_every_method(results):
         assert result["faults"]["all"]["n_faults"] == 4
     assert {"threshold", "level", "scale", "excursions_per_hour"} <= set(results["calibration"]["step_size"])
     assert results["timing"]["steps_learned"] > 0
-    assert "| step_size | broken/elbow |" in bench.markdown(results)
+    text = bench.markdown(results)
+    assert "| step_size | broken/elbow |" in text and "shipped threshold" in text
 
 
 def test_broken_fault_detected_by_step_sizes_and_healthy_quieter(results):
@@ -76,6 +108,20 @@ def test_broken_fault_detected_by_step_sizes_and_healthy_quieter(results):
             assert first["detected"] and first["delay_steps"] > 0
 
 
+def test_rejudging_the_recorded_snapshots_is_the_live_monitor_and_alert_book(sessions):
+    evaluation = sessions[len(TINY.calibration_seeds):]
+    live = bench.live_runs(evaluation)
+    assert sum(len(fired) for run in live for fired in run["branches"]) > 0  # not vacuous: the faults fired
+    assert bench.alert_runs(TINY, evaluation, bench.StepSizeMethod(TINY, TINY.settings())) == live
+    # Another window gives other alerts: the re-judging does depend on the settings it is given.
+    other = bench.alert_runs(TINY, evaluation, bench.StepSizeMethod(TINY, TINY.settings(window=3)))
+    assert other != live
+    healthy = evaluation[0]["healthy"]
+    (baseline,) = healthy["baselines"]
+    assert (baseline["version"], baseline["step_to"], baseline["step_from"]) == (1, 1500, 525)
+    assert baseline["n_snapshots"] == 40  # 525 .. 1500: the snapshots after the warm-up, as the service
+
+
 def test_faults_relative_to_range_and_branching_continue_the_healthy_run():
     faults = bench.draw_faults(TINY, seed=1, n_healthy=5000)
     assert [f.category for f in faults].count("stuck/elbow") == 1
@@ -83,40 +129,20 @@ def test_faults_relative_to_range_and_branching_continue_the_healthy_run():
     stuck = next(f for f in faults if f.kind == "stuck")
     assert 0.05 <= stuck.level <= 0.95
     injected = stuck.build()
-    raw = MPLSession(duration_s=60.0, seed=1).generate().values
-    row = injected(stuck.onset, raw[0])
+    stream = MPLSession(duration_s=60.0, seed=1).generate()
+    row = injected(stuck.onset, stream.values[0])
     low, high = bench.LOW[list(stuck.sensors)], bench.HIGH[list(stuck.sensors)]
     assert np.all(np.abs(row[list(stuck.sensors)] - (low + stuck.level * (high - low))) < 0.05 * (high - low))
 
-    # A branch learns the same as the run it left, until the fault.
-    coder = SelectiveKanervaCoder(n_dims=108, n_prototypes=200, n_active=12, seed=0)
-    normalised = bench.normalise(raw)
-    learner = bench.StreamLearner(TINY, coder)
-    learner.learn(normalised[:100])
-    branch = learner.clone()
-    learner.learn(normalised[100:200])
-    branch.learn(normalised[100:200])
-    assert np.array_equal(learner.horde.step_sizes(), branch.horde.step_sizes())
-    assert np.array_equal(np.asarray(learner.log_means[-1]), np.asarray(branch.log_means[-1]))
-
-
-def test_batch_coding_equals_one_reading_at_a_time():
-    # The service codes one reading at a time; the benchmark codes in batches for speed.
-    coder = SelectiveKanervaCoder(n_dims=108, n_prototypes=4000, n_active=128, seed=0)
-    normalised = bench.normalise(MPLSession(duration_s=60.0, seed=3).generate().values)[:64]
-    batch = coder.encode_batch(normalised)
-    assert all(np.array_equal(batch[k], coder.encode(row)) for k, row in enumerate(normalised))
-
-
-def test_alert_book_follows_the_service_lifecycle():
-    book = bench.AlertBook(pending_s=60.0, resolve_s=120.0)
-    key = ("falling", SENSOR_GROUPS["elbow"][0])
-    assert book.observe(0.0, {key}) == []          # pending
-    assert book.observe(26.5, {key}) == []
-    assert book.observe(53.0, {key}) == []         # held 53 s < 60 s
-    assert book.observe(79.5, {key}) == [key]      # fires
-    assert book.observe(106.0, {key}) == []        # already firing
-    book.observe(200.0, set())                     # absent 94 s: still open
-    assert key in book.open
-    book.observe(226.5, set())                     # absent 120.5 s: resolved
-    assert key not in book.open
+    # A branch (deep copies of the HordeMonitor, AlertBook and raw baselines) learns the same
+    # as the run it left, until the fault.
+    small = replace(TINY, profile=EngineProfile(prototypes=200, active_ratio=0.06))
+    device = bench.MonitoredStream.for_benchmark(small)
+    device.learn(stream.times[:110], stream.values[:110])
+    branch = device.clone()
+    assert branch.monitor is not device.monitor and branch.book is not device.book
+    device.learn(stream.times[110:220], stream.values[110:220])
+    branch.learn(stream.times[110:220], stream.values[110:220])
+    assert device.monitor.pipeline.digest() == branch.monitor.pipeline.digest()
+    assert np.array_equal(device.records()["log_means"][-4:], branch.records()["log_means"])
+    assert np.array_equal(device.records()["block_log_std"][-4:], branch.records()["block_log_std"])
