@@ -99,6 +99,11 @@ class HordePipeline:
         Optional, for error messages.
     snapshot_every
         Learning steps between step-size snapshots.
+    horde
+        A Horde built elsewhere, over this pipeline's features, to learn instead of the
+        profile's (a research run with settings a profile does not express: one step size per
+        GVF, several GVFs per sensor, a meta step size beyond the service's bound). The
+        profile still sets the coder.
 
     Examples
     --------
@@ -117,7 +122,7 @@ class HordePipeline:
     """
 
     def __init__(self, low: Sequence[float], high: Sequence[float], profile: EngineProfile | None = None,
-                 sensor_names: Sequence[str] | None = None, snapshot_every: int = 100):
+                 sensor_names: Sequence[str] | None = None, snapshot_every: int = 100, horde: Horde | None = None):
         self.profile = EngineProfile() if profile is None else profile
         if int(snapshot_every) < 1:
             raise ValueError(f"snapshot_every must be >= 1, got {snapshot_every}")
@@ -126,9 +131,13 @@ class HordePipeline:
         n_sensors = self.normaliser.n_sensors
         self.coder = SelectiveKanervaCoder(n_dims=n_sensors, n_prototypes=self.profile.prototypes,
                                            n_active=self.profile.n_active, seed=self.profile.seed)
-        self.horde = Horde(n_gvfs=n_sensors, n_features=self.coder.n_features, learner=self.profile.learner,
-                           gamma=self.profile.gamma, lam=self.profile.lam, alpha=self.profile.initial_alpha,
-                           theta=self.profile.theta, tau=self.profile.tau, dtype=np.dtype(self.profile.dtype))
+        if horde is None:
+            horde = Horde(n_gvfs=n_sensors, n_features=self.coder.n_features, learner=self.profile.learner,
+                          gamma=self.profile.gamma, lam=self.profile.lam, alpha=self.profile.initial_alpha,
+                          theta=self.profile.theta, tau=self.profile.tau, dtype=np.dtype(self.profile.dtype))
+        elif horde.n_features != self.coder.n_features:
+            raise ValueError(f"the Horde has {horde.n_features} features, the coder {self.coder.n_features}")
+        self.horde = horde
         self.last_active: np.ndarray | None = None
 
     @property
@@ -144,22 +153,28 @@ class HordePipeline:
         """Readings (one, or ``n x n_sensors``) mapped into [0, 1) as the coder takes them."""
         return self.normaliser.transform(np.asarray(values, dtype=np.float64), count_clipped=False)
 
-    def learn(self, t: float, values) -> LearnedReading:
-        """Learn one raw reading taken at device time ``t``."""
-        observation = self.normalise(values)
-        return self._learn_features(float(t), observation, self.coder.encode(observation))
+    def learn(self, t: float, values, cumulants=None) -> LearnedReading:
+        """Learn one raw reading taken at device time ``t``.
 
-    def learn_batch(self, times, values) -> list[LearnedReading]:
+        ``cumulants``: what the GVFs predict the discounted sum of (one per GVF); default, as
+        the service learns, the normalised reading (GVF i predicts sensor i).
+        """
+        observation = self.normalise(values)
+        return self._learn_features(float(t), self.coder.encode(observation),
+                                    observation if cumulants is None else cumulants)
+
+    def learn_batch(self, times, values, cumulants=None) -> list[LearnedReading]:
         """Learn many readings in order; the same model as :meth:`learn` one at a time."""
         observations = self.normalise(np.atleast_2d(values))
         features = self.coder.encode_batch(observations)
-        return [self._learn_features(float(t), observation, active)
-                for t, observation, active in zip(times, observations, features)]
+        cumulants = observations if cumulants is None else cumulants
+        return [self._learn_features(float(t), active, cumulant)
+                for t, active, cumulant in zip(times, features, cumulants)]
 
-    def _learn_features(self, t: float, observation: np.ndarray, active: np.ndarray) -> LearnedReading:
+    def _learn_features(self, t: float, active: np.ndarray, cumulants) -> LearnedReading:
         td_errors = None
         if self.last_active is not None:
-            td_errors = self.horde.update(self.last_active, active, observation)
+            td_errors = self.horde.update(self.last_active, active, cumulants)
         self.last_active = active
         snapshot = None
         if td_errors is not None and self.horde.steps % self.snapshot_every == 0:
@@ -173,7 +188,7 @@ class HordePipeline:
     def predict(self) -> np.ndarray:
         """Every GVF's prediction for the last reading's state (zeros before the first)."""
         if self.last_active is None:
-            return np.zeros(self.n_sensors)
+            return np.zeros(self.horde.n_gvfs)
         return self.horde.predict(self.last_active)
 
     # ------------------------------------------------------------------ saving
@@ -197,9 +212,9 @@ class HordePipeline:
     def load_learning_state(self, horde_state: dict[str, Any], last_active: np.ndarray | None) -> None:
         """Continue from a saved Horde state and last features (the rest is this pipeline's)."""
         horde = Horde.from_state_dict(horde_state)
-        if horde.n_gvfs != self.n_sensors or horde.n_features != self.coder.n_features:
-            raise ValueError(f"saved Horde is {horde.n_gvfs} GVFs x {horde.n_features} features, this "
-                             f"pipeline needs {self.n_sensors} x {self.coder.n_features}")
+        if horde.n_features != self.coder.n_features:
+            raise ValueError(f"saved Horde has {horde.n_features} features, this pipeline's coder "
+                             f"{self.coder.n_features}")
         self.horde = horde
         self.last_active = None if last_active is None else np.asarray(last_active)
 
