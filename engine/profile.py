@@ -4,21 +4,45 @@ Every consumer derives from :data:`PROFILE_FIELDS`: the service's settings
 (``HORDEWATCH_ENGINE_*``), the REST device profile and its overrides (pydantic models built
 from these fields, so a request outside a bound is a 422 naming the field), the detection
 benchmark and ``hordewatch calibrate``. A bound is where a learner stops being one that
-runs: each was found by the property test ``tests/test_engine_profile.py``, which draws
-profiles at and beyond every bound and checks that an accepted one learns 1,000 readings.
+runs: the property test ``tests/test_engine_profile.py`` draws profiles at and beyond every
+bound and checks that each is refused naming the setting or learns 1,000 readings, and that
+the learners just beyond the bounds found below die.
 
-Why each bound:
+Why each bound (found by running the pipeline on MPL and on random readings):
 
-* ``prototypes`` <= 200,000 and ``n_active`` >= 1: above that a Horde of a few hundred
-  sensors no longer fits in memory (the state is four ``prototypes x sensors`` float arrays);
-  :func:`state_bytes` is checked against the service's limit for the device's own sensors.
-* ``gamma`` < 1: a continuing GVF with gamma = 1 predicts an unbounded sum.
-* ``alpha`` <= 1 / n_active: the initial (TIDBD) or fixed (TD) step size times the number of
-  active binary features is the size of the first update relative to the TD error; above 1
-  TD overshoots and diverges.
-* ``theta`` <= 1, ``tau`` in [1, 1e9]: TIDBD's meta step size and the AutoStep normaliser's
-  decay time; the paper uses 0.01 and 1e4.
-* ``seed`` in [0, 2**63 - 1]: what numpy's generator and the databases' integers take.
+* ``prototypes`` in [1, 200,000], ``active_ratio`` in (0, 1]: ``n_active = max(1,
+  round(prototypes * active_ratio))`` lies in [1, prototypes], and 1 prototype learns. At
+  200,000 the MPL's 108 sensors already need 0.7 GB of TIDBD state (four ``prototypes x
+  sensors`` float64 arrays), checkpointed whole; within the bound, :func:`state_bytes` for the
+  device's own sensors is checked at device creation against the service's ``max_model_bytes``.
+* ``gamma`` in [0, 1): a continuing GVF with gamma = 1 predicts a sum that grows with time
+  and never converges (it does not crash within 1,000 readings: predictions grow linearly).
+  Gamma just below 1 learns (predictions approach 1 / (1 - gamma); float32 rounds gamma to 1).
+* ``alpha`` in [1e-9, 1 / n_active] (TIDBD), [1e-9, (1 - gamma * lam) / n_active] (TD):
+  a binary feature vector has ``n_active`` ones, so ``alpha * n_active`` is the first update's
+  size relative to the TD error. TD with lambda = 0 learns at 1 / n_active and diverges at
+  2 / n_active (predictions of 281 after 1,000 random readings whose returns are below 10;
+  4e17 at 4 / n_active). With lambda > 0 an accumulating trace of a feature active at every
+  step reaches 1 / (1 - gamma * lam): TD at alpha = 1 / n_active with gamma = 0.99, lam = 1
+  reached 1e20 and with gamma = 0.999999 overflowed to inf within 1,000 readings, so TD's
+  bound (and its default) is ``(1 - gamma * lam) / n_active``, the paper's 1 / n_active at
+  lambda = 0. TIDBD bounds its own effective step (AutoStep's overshoot guard), so it survived
+  even alpha = 1e308, but an initial step size above 1 / n_active means nothing. Below
+  1e-9 a prediction moves by a billionth of its error per reading (nothing is learned in a
+  device's lifetime); TD in float32 at alpha = 1e-300 rounds every step size to 0.
+* ``theta`` in (0, 0.1]: TIDBD's meta step multiplies a step size by at most exp(theta) per
+  reading, and on unpredictable readings it shrinks them steadily. At theta = 1 float32 step
+  sizes underflowed to 0 (a dead learner: the detector's log step sizes are -inf) within 300
+  readings (all prototypes active, tau = 1, gamma near 1, lam = 1) and within 4,000 random
+  readings with the defaults otherwise; theta = 0.3 reached 6e-37 in 20,000; theta = 0.1
+  (10x the paper's 0.01) survived 20,000 readings of every combination tried.
+* ``tau`` in [1, 1e9]: the AutoStep normaliser's decay time in readings (paper: 1e4). Below 1
+  reading it is not a decay time; above 1e9 readings (8 years at 4 Hz) it never acts. Both
+  ends learned in the test.
+* ``lam`` in [0, 1]: the trace-decay rate (the Horde refuses others).
+* ``seed`` in [0, 2**63 - 1]: numpy's generator refuses negative seeds (the learner died with
+  "expected non-negative integer") and the databases hold 64-bit integers.
+* Every float must be finite (NaN compares false with every bound).
 """
 
 from __future__ import annotations
@@ -27,7 +51,8 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-__all__ = ["EngineProfile", "ProfileError", "ProfileField", "PROFILE_FIELDS", "MAX_SEED", "state_bytes"]
+__all__ = ["EngineProfile", "ProfileError", "ProfileField", "PROFILE_FIELDS", "FIELDS_BY_NAME", "MAX_SEED",
+           "ALPHA_MIN", "state_bytes"]
 
 MAX_SEED = 2**63 - 1
 
@@ -85,14 +110,16 @@ PROFILE_FIELDS: tuple[ProfileField, ...] = (
     ProfileField("gamma", float, 0.9, "Discount rate of every GVF.", ge=0, lt=1),
     ProfileField("lam", float, 0.0, "Trace-decay rate lambda.", ge=0, le=1),
     ProfileField("alpha", float, None, "Initial (TIDBD) or fixed (TD) step size; default and upper "
-                 "bound 1 / n_active (the paper's).", gt=0, le=1, optional=True),
-    ProfileField("theta", float, 0.01, "TIDBD meta step size (paper: 0.01).", gt=0, le=1),
+                 "bound 1 / n_active (the paper's), for TD (1 - gamma * lam) / n_active.", ge=1e-9, le=1,
+                 optional=True),
+    ProfileField("theta", float, 0.01, "TIDBD meta step size (paper: 0.01).", gt=0, le=0.1),
     ProfileField("tau", float, 1e4, "AutoStep normaliser decay (paper: 1e4).", ge=1, le=1e9),
     ProfileField("dtype", str, "float64", "Floating-point type of the learner's state.",
                  choices=("float64", "float32")),
     ProfileField("seed", int, 0, "Seed of the Kanerva prototypes.", ge=0, le=MAX_SEED),
 )
 FIELDS_BY_NAME = {spec.name: spec for spec in PROFILE_FIELDS}
+ALPHA_MIN = FIELDS_BY_NAME["alpha"].ge
 
 
 class ProfileError(ValueError):
@@ -148,17 +175,34 @@ class EngineProfile:
             problem = spec.check(getattr(self, spec.name))
             if problem is not None:
                 raise ProfileError(spec.name, problem)
-        if self.alpha is not None and self.alpha * self.n_active > 1:
-            raise ProfileError("alpha", f"must be at most 1 / n_active = {1 / self.n_active:.6g} "
+        if self.alpha is not None and self.alpha > self.max_alpha:
+            raise ProfileError("alpha", f"must be at most {self._max_alpha_rule} = {self.max_alpha:.6g} "
                                f"({self.n_active} active features), got {self.alpha!r}")
+        if self.max_alpha < ALPHA_MIN:
+            raise ProfileError("alpha", f"no step size is left: {self._max_alpha_rule} = {self.max_alpha:.3g} "
+                               f"is below the smallest allowed, {ALPHA_MIN:g} (lower gamma or lam, or fewer "
+                               "active prototypes)")
 
     @property
     def n_active(self) -> int:
         return max(1, round(self.prototypes * self.active_ratio))
 
     @property
+    def max_alpha(self) -> float:
+        """The largest allowed ``alpha``: 1 / n_active (TIDBD), (1 - gamma * lam) / n_active (TD)."""
+        if self.learner == "td":
+            return (1.0 - self.gamma * self.lam) / self.n_active
+        return 1.0 / self.n_active
+
+    @property
+    def _max_alpha_rule(self) -> str:
+        return "(1 - gamma * lam) / n_active (TD)" if self.learner == "td" else "1 / n_active"
+
+    @property
     def initial_alpha(self) -> float:
-        return self.alpha if self.alpha is not None else 1.0 / self.n_active
+        """``alpha``, or its default: the largest allowed (the paper's 1 / n_active; TD with lambda > 0:
+        (1 - gamma * lam) / n_active, which does not diverge with traces)."""
+        return self.alpha if self.alpha is not None else self.max_alpha
 
     def with_overrides(self, **overrides: Any) -> "EngineProfile":
         """This profile with the given settings changed (None leaves a setting as it is)."""
