@@ -8,12 +8,62 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import (Field, SecretStr, ValidationError, ValidatorFunctionWrapHandler, create_model, field_validator,
+                      model_validator)
+from pydantic.fields import FieldInfo
+from pydantic_core import PydanticCustomError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from engine.profile import EngineProfile
+from engine.profile import PROFILE_FIELDS, EngineProfile, ProfileError, ProfileField
+
+ENV_PREFIX = "HORDEWATCH_"
+
+
+# --- the engine profile's settings, derived from engine.profile.PROFILE_FIELDS ------------------
+# PROFILE_FIELDS is the one place the engine's defaults, bounds and meanings live. The settings
+# below (HORDEWATCH_ENGINE_*) and the REST device profile and overrides (app/devices/schemas.py)
+# are built from it with these helpers, so that a bound is never spelled twice.
+
+def engine_setting_name(name: str) -> str:
+    """The Settings field of a profile setting: ``engine_<name>`` (``lam`` is ``engine_lambda``)."""
+    return "engine_lambda" if name == "lam" else f"engine_{name}"
+
+
+def engine_env_name(name: str) -> str:
+    """The environment variable of a profile setting, e.g. ``HORDEWATCH_ENGINE_LAMBDA`` for ``lam``."""
+    return ENV_PREFIX + engine_setting_name(name).upper()
+
+
+def profile_annotation(spec: ProfileField, optional: bool = False) -> Any:
+    """The pydantic type of a profile setting: its type, a Literal of its choices, ``| None`` if optional."""
+    annotation: Any = Literal[spec.choices] if spec.choices is not None else spec.type
+    return annotation | None if optional or spec.optional else annotation
+
+
+def profile_field_info(spec: ProfileField, default: Any = ..., description: str | None = None,
+                       bounds: bool = True) -> FieldInfo:
+    """A pydantic ``Field`` with the setting's description and (``bounds``) its bounds and finite floats."""
+    extra = {**spec.bounds(), **({"allow_inf_nan": False} if spec.type is float else {})} if bounds else {}
+    return Field(default, description=description or spec.description, **extra)
+
+
+def _profile_settings_fields() -> dict[str, tuple[Any, FieldInfo]]:
+    kept = "Of new devices; a device keeps the profile it was created with."
+    return {engine_setting_name(spec.name): (profile_annotation(spec),
+                                             profile_field_info(spec, spec.default, f"{spec.description} {kept}"))
+            for spec in PROFILE_FIELDS}
+
+
+#: ``engine_prototypes ... engine_seed``: the engine profile given to each new device, one field
+#: per entry of PROFILE_FIELDS (their defaults, bounds and descriptions). The paper uses 30,000
+#: prototypes and an active ratio of 0.032 (960 active). Its TIDBD state is 4 float64 arrays of
+#: n_features x n_sensors: ~104 MB per MPL device, so every checkpoint writes ~104 MB. The default
+#: keeps the paper's active ratio with 4,000 prototypes (~14 MB per checkpoint, ~8x less learning
+#: time per reading).
+EngineSettings = create_model("EngineSettings", __base__=BaseSettings, **_profile_settings_fields())
+ENGINE_SETTINGS = tuple(engine_setting_name(spec.name) for spec in PROFILE_FIELDS)
 
 
 # The step-size detector's calibration, from `python bench/detection.py` (see the README's
@@ -23,8 +73,11 @@ DEFAULT_DETECTION_THRESHOLD = 8.05
 DEFAULT_TAIL = {"level": 5.316, "scale": 1.106, "excursions_per_hour": 1.474, "snapshots_per_hour": 135.7}
 
 
-class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="HORDEWATCH_", env_file=".env", extra="ignore")
+class Settings(EngineSettings):
+    """Every setting of the service. The engine block (``engine_*``) is inherited from
+    :data:`EngineSettings`, derived from ``engine.profile.PROFILE_FIELDS``."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_file=".env", extra="ignore")
 
     # --- where things live -------------------------------------------------------
     data_dir: Path = Field(
@@ -57,26 +110,6 @@ class Settings(BaseSettings):
         None, description="Optional read-only bearer token: may read, never change."
     )
 
-    # --- the engine profile given to each new device ---------------------------------
-    # The paper uses 30,000 prototypes and an active ratio of 0.032 (960 active). Its
-    # TIDBD state is 4 float64 arrays of n_features x n_sensors: ~104 MB per MPL device,
-    # so every checkpoint writes ~104 MB. The default keeps the paper's active ratio with
-    # 4,000 prototypes (~14 MB per checkpoint, ~8x less learning time per reading).
-    engine_prototypes: int = Field(4000, ge=1, description="Kanerva prototypes (paper: 30000).")
-    engine_active_ratio: float = Field(
-        0.032, gt=0, le=1, description="Fraction of prototypes active per reading (paper: 0.032)."
-    )
-    engine_learner: Literal["tidbd", "td"] = "tidbd"
-    engine_gamma: float = Field(0.9, ge=0, le=1, description="Discount rate of every GVF.")
-    engine_lambda: float = Field(0.0, ge=0, le=1, description="Trace-decay rate.")
-    engine_alpha: float | None = Field(
-        None, gt=0, description="Initial (TIDBD) or fixed (TD) step size; default 1 / n_active."
-    )
-    engine_theta: float = Field(0.01, gt=0, description="TIDBD meta step size.")
-    engine_tau: float = Field(1e4, gt=0, description="AutoStep normaliser decay.")
-    engine_dtype: Literal["float64", "float32"] = "float64"
-    engine_seed: int = Field(0, description="Seed of the Kanerva prototypes of new devices.")
-
     # --- cadences ----------------------------------------------------------------------
     checkpoint_every_steps: int = Field(1000, ge=1)
     checkpoint_every_seconds: float = Field(300.0, gt=0)
@@ -107,6 +140,10 @@ class Settings(BaseSettings):
 
     # --- input limits ------------------------------------------------------------------
     max_message_bytes: int = Field(1 << 20, ge=64, description="Largest WebSocket message accepted.")
+    max_model_bytes: int = Field(
+        2 * 1024**3, ge=1, description="Largest learner state a new device may have: the Horde's arrays, "
+        "engine.profile.state_bytes(profile, sensors), what each checkpoint holds (a running learner "
+        "needs about twice this in memory). A device over it is refused with a 422 naming engine.prototypes.")
     max_frames_per_message: int = Field(1000, ge=1)
     max_consecutive_errors: int = Field(
         10, ge=1, description="Invalid messages in a row before the socket is closed (1008)."
@@ -212,18 +249,31 @@ class Settings(BaseSettings):
         None, description="Folder of the dashboard's pages; default: the repository's static/ beside "
         "the app package, else ./static.")
 
+    @field_validator(*ENGINE_SETTINGS, mode="wrap")
+    @classmethod
+    def _name_the_variable(cls, value: Any, handler: ValidatorFunctionWrapHandler, info) -> Any:
+        # A bad engine setting is usually an environment variable: say which one.
+        try:
+            return handler(value)
+        except ValidationError as error:
+            variable = ENV_PREFIX + info.field_name.upper()
+            raise PydanticCustomError("engine_setting", "{variable}: {problem} (got {value})", {
+                "variable": variable, "problem": error.errors()[0]["msg"], "value": repr(value)}) from None
+
     @model_validator(mode="after")
     def _check_ranges(self) -> "Settings":
         if self.histogram_log10_min >= self.histogram_log10_max:
             raise ValueError("histogram_log10_min must be below histogram_log10_max")
+        try:
+            self.engine_profile()  # the rules between settings (alpha against n_active)
+        except ProfileError as error:
+            raise ValueError(f"{engine_env_name(error.field)}: {error.reason}") from None
         return self
 
     def engine_profile(self) -> "EngineProfile":
         """The engine profile new devices get (``HORDEWATCH_ENGINE_*``)."""
-        return EngineProfile(prototypes=self.engine_prototypes, active_ratio=self.engine_active_ratio,
-                             learner=self.engine_learner, gamma=self.engine_gamma, lam=self.engine_lambda,
-                             alpha=self.engine_alpha, theta=self.engine_theta, tau=self.engine_tau,
-                             dtype=self.engine_dtype, seed=self.engine_seed)
+        return EngineProfile(**{spec.name: getattr(self, engine_setting_name(spec.name))
+                                for spec in PROFILE_FIELDS})
 
     @property
     def resolved_database_url(self) -> str:
