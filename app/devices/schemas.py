@@ -1,17 +1,24 @@
+"""The device registry's REST shapes. The engine profile's two models (the profile a device
+has, and the overrides a creation may give) are derived from ``engine.profile.PROFILE_FIELDS``:
+their bounds and descriptions are the engine's own, never spelled here."""
+
 from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Literal
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 
-from app.config import Settings
+from app.config import engine_env_name, profile_annotation, profile_field_info
 from app.devices.specs import BUILTIN_SENSOR_SPECS
+from engine.profile import PROFILE_FIELDS
 
 
-class SensorSpec(BaseModel):
-    """One sensor: one value of every frame, normalised by ``(x - low) / (high - low)``."""
+class SensorSchema(BaseModel):
+    """One sensor: one value of every frame, normalised by ``(x - low) / (high - low)``.
+
+    The REST form of :class:`engine.mpl.SensorSpec` (same fields)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -22,7 +29,7 @@ class SensorSpec(BaseModel):
     group: str = Field("", max_length=100)
 
     @model_validator(mode="after")
-    def _check_range(self) -> "SensorSpec":
+    def _check_range(self) -> "SensorSchema":
         if not (math.isfinite(self.low) and math.isfinite(self.high)):
             raise ValueError(f"sensor {self.name!r}: low and high must be finite")
         if self.high <= self.low:
@@ -30,61 +37,36 @@ class SensorSpec(BaseModel):
         return self
 
 
-class EngineProfile(BaseModel):
-    """How a device's Horde is built; fixed when the device is created."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    prototypes: int = Field(ge=1, le=200_000)
-    active_ratio: float = Field(gt=0, le=1)
-    learner: Literal["tidbd", "td"]
-    gamma: float = Field(ge=0, le=1)
-    lam: float = Field(ge=0, le=1)
-    alpha: float | None = Field(None, gt=0, description="Default: 1 / n_active (the paper's).")
-    theta: float = Field(gt=0)
-    tau: float = Field(gt=0)
-    dtype: Literal["float64", "float32"]
-    seed: int
-
-    @property
-    def n_active(self) -> int:
-        return max(1, round(self.prototypes * self.active_ratio))
-
-    @property
-    def initial_alpha(self) -> float:
-        return self.alpha if self.alpha is not None else 1.0 / self.n_active
-
-    @classmethod
-    def from_settings(cls, settings: Settings) -> "EngineProfile":
-        return cls(
-            prototypes=settings.engine_prototypes,
-            active_ratio=settings.engine_active_ratio,
-            learner=settings.engine_learner,
-            gamma=settings.engine_gamma,
-            lam=settings.engine_lambda,
-            alpha=settings.engine_alpha,
-            theta=settings.engine_theta,
-            tau=settings.engine_tau,
-            dtype=settings.engine_dtype,
-            seed=settings.engine_seed,
-        )
+def _profile_fields(overrides: bool) -> dict[str, tuple[Any, Any]]:
+    fields = {}
+    for spec in PROFILE_FIELDS:
+        if overrides:
+            description = f"{spec.description} Default: the server's {engine_env_name(spec.name)}."
+            fields[spec.name] = (profile_annotation(spec, optional=True), profile_field_info(spec, None, description))
+        else:
+            # No bounds on what is read back: a device keeps the profile it was created with,
+            # also one accepted under older, looser bounds, and listing it must not fail.
+            fields[spec.name] = (profile_annotation(spec),
+                                 profile_field_info(spec, None if spec.optional else ..., bounds=False))
+    return fields
 
 
-class EngineProfileOverrides(BaseModel):
-    """Any engine setting to use for this device instead of the server's default."""
+#: How a device's Horde is built (``engine.profile.EngineProfile`` as JSON); fixed when the
+#: device is created. OpenAPI name: EngineProfile.
+EngineProfileSchema = create_model(
+    "EngineProfile", __config__=ConfigDict(extra="ignore"), __module__=__name__,
+    __doc__="How a device's Horde is built (engine.profile.EngineProfile); fixed when the device is created.",
+    **_profile_fields(overrides=False))
 
-    model_config = ConfigDict(extra="forbid")
-
-    prototypes: int | None = Field(None, ge=1, le=200_000)
-    active_ratio: float | None = Field(None, gt=0, le=1)
-    learner: Literal["tidbd", "td"] | None = None
-    gamma: float | None = Field(None, ge=0, le=1)
-    lam: float | None = Field(None, ge=0, le=1)
-    alpha: float | None = Field(None, gt=0)
-    theta: float | None = Field(None, gt=0)
-    tau: float | None = Field(None, gt=0)
-    dtype: Literal["float64", "float32"] | None = None
-    seed: int | None = None
+#: Any engine setting to use for a new device instead of the server's default. Rules between
+#: settings (alpha against n_active) and the device's memory are checked against the merged
+#: profile by ``app.devices.service.device_profile``.
+EngineProfileOverrides = create_model(
+    "EngineProfileOverrides", __config__=ConfigDict(extra="forbid"), __module__=__name__,
+    __doc__="Any engine setting to use for this device instead of the server's default "
+    "(HORDEWATCH_ENGINE_*). The merged profile must also keep alpha at most 1 / n_active "
+    "((1 - gamma * lam) / n_active for TD) and the learner state within HORDEWATCH_MAX_MODEL_BYTES.",
+    **_profile_fields(overrides=True))
 
 
 class DeviceCreate(BaseModel):
@@ -95,7 +77,7 @@ class DeviceCreate(BaseModel):
         None, description=f"A built-in spec: one of {sorted(BUILTIN_SENSOR_SPECS)}. Default: mpl-v3 "
         "unless `sensors` is given."
     )
-    sensors: list[SensorSpec] | None = Field(None, min_length=1, max_length=4096)
+    sensors: list[SensorSchema] | None = Field(None, min_length=1, max_length=4096)
     engine: EngineProfileOverrides | None = None
 
     @field_validator("sensor_spec")
@@ -132,8 +114,8 @@ class DeviceRead(BaseModel):
     id: int
     name: str
     sensor_spec_name: str
-    sensors: list[SensorSpec]
-    engine_profile: EngineProfile
+    sensors: list[SensorSchema]
+    engine_profile: EngineProfileSchema
     created_at: datetime
     status: DeviceStatus | None = None
 
