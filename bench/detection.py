@@ -302,11 +302,12 @@ class MonitoredStream:
         self._empty_records()
 
     @classmethod
-    def for_benchmark(cls, config: BenchConfig, raw: bool = True) -> "MonitoredStream":
+    def for_benchmark(cls, config: BenchConfig, raw: bool = True, keep_statistics: bool = False) -> "MonitoredStream":
+        """A new MPL device under ``config``, with the shipped calibration (and the raw baselines)."""
         settings = config.settings()
         return cls(monitor_for(MPL_SENSOR_SPECS, settings, config.profile),
                    AlertBook(settings.alert_pending_seconds, settings.alert_resolve_seconds),
-                   RawBaselines(config, len(SENSOR_NAMES)) if raw else None)
+                   RawBaselines(config, len(SENSOR_NAMES)) if raw else None, keep_statistics)
 
     def _empty_records(self) -> None:
         self.snapshots: list[tuple[int, float, float | None, float | None, int | None]] = []
