@@ -15,6 +15,15 @@ from app.devices.specs import BUILTIN_SENSOR_SPECS
 from engine.profile import PROFILE_FIELDS
 
 
+def non_finite_as_text(value: Any) -> Any:
+    """Infinity and NaN (JSON literals that FastAPI parses) as text, so that the float validation
+    refuses them with an echo of the input a JSON response can hold: FastAPI's 422 handler
+    cannot render a non-finite number (it answered 500)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+    return value
+
+
 class SensorSchema(BaseModel):
     """One sensor: one value of every frame, normalised by ``(x - low) / (high - low)``.
 
@@ -24,9 +33,14 @@ class SensorSchema(BaseModel):
 
     name: str = Field(min_length=1, max_length=100)
     unit: str = Field("", max_length=40)
-    low: float
-    high: float
+    low: float = Field(allow_inf_nan=False)
+    high: float = Field(allow_inf_nan=False)
     group: str = Field("", max_length=100)
+
+    @field_validator("low", "high", mode="before")
+    @classmethod
+    def _finite_input(cls, value: Any) -> Any:
+        return non_finite_as_text(value)
 
     @model_validator(mode="after")
     def _check_range(self) -> "SensorSchema":
@@ -63,6 +77,8 @@ EngineProfileSchema = create_model(
 #: profile by ``app.devices.service.device_profile``.
 EngineProfileOverrides = create_model(
     "EngineProfileOverrides", __config__=ConfigDict(extra="forbid"), __module__=__name__,
+    __validators__={"_finite_input": field_validator(*(spec.name for spec in PROFILE_FIELDS), mode="before")(
+        classmethod(lambda cls, value: non_finite_as_text(value)))},  # refused with a JSON-safe echo
     __doc__="Any engine setting to use for this device instead of the server's default "
     "(HORDEWATCH_ENGINE_*). The merged profile must also keep alpha at most 1 / n_active "
     "((1 - gamma * lam) / n_active for TD) and the learner state within HORDEWATCH_MAX_MODEL_BYTES.",
