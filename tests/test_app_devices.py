@@ -8,13 +8,15 @@ import json
 from dataclasses import asdict
 
 import httpx
+import numpy as np
 import pytest
 from sqlalchemy import create_engine, text
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
+from app.ingest.client import Frame
 from app.main import create_app, route_paths
-from conftest import run
+from conftest import reference_run, run, stream_frames
 from engine.mpl import MPL_SENSORS
 
 CUSTOM_SENSORS = [
@@ -68,6 +70,64 @@ def test_invalid_create_is_refused_with_a_named_problem(server, body, status, fr
     assert response.status_code == status
     assert fragment in json.dumps(response.json()["detail"])
     assert after == before
+
+
+# What a new user tried (issue 11): each answered 201 and left a dead learner, or a 500.
+ENGINE_REFUSALS = [
+    ('{"seed": -1}', "seed"),
+    ('{"theta": Infinity}', "theta"),                 # JSON's non-standard literals: FastAPI parses them
+    ('{"theta": NaN}', "theta"),
+    ('{"seed": -Infinity}', "seed"),
+    ('{"theta": 1}', "theta"),                        # kills float32 TIDBD within 300 readings
+    ('{"alpha": 1e308}', "alpha"),
+    ('{"alpha": 0.1}', "alpha"),                      # above 1 / n_active: 500 prototypes x 0.032 = 16 active
+    ('{"learner": "td", "lam": 0.5, "alpha": 0.05}', "alpha"),  # TD: above (1 - gamma * lam) / n_active
+    ('{"prototypes": 300000}', "prototypes"),
+    ('{"prototypes": 200000, "dtype": "float64"}', "prototypes"),  # 4096 sensors: 26 GB of learner state
+]
+
+
+@pytest.mark.parametrize("engine, field", ENGINE_REFUSALS, ids=[engine for engine, _ in ENGINE_REFUSALS])
+def test_an_engine_profile_out_of_bounds_is_a_422_naming_the_field_and_creates_nothing(server, engine, field):
+    many = '"prototypes": 200000' in engine
+    sensors = [{"name": f"s{i}", "low": 0.0, "high": 1.0} for i in range(4096)] if many else CUSTOM_SENSORS
+    body = f'{{"name": "bad-engine", "sensors": {json.dumps(sensors)}, "engine": {engine}}}'
+    with server.http() as http:
+        before = http.get("/api/devices").json()
+        response = http.post("/api/devices", content=body, headers={"Content-Type": "application/json"})
+        after = http.get("/api/devices").json()
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert [error["loc"] for error in detail] == [["body", "engine", field]], detail
+    assert f"engine.{field}" in detail[0]["msg"] or field in json.dumps(detail)
+    assert after == before
+
+
+def test_a_non_finite_sensor_range_is_a_422_not_a_500(server):
+    body = '{"name": "bad-range", "sensors": [{"name": "a", "low": -Infinity, "high": NaN}]}'
+    with server.http() as http:
+        response = http.post("/api/devices", content=body, headers={"Content-Type": "application/json"})
+    assert response.status_code == 422, response.text
+    assert {tuple(error["loc"][-2:]) for error in response.json()["detail"]} == {(0, "low"), (0, "high")}
+
+
+def test_a_good_engine_override_learns(server):
+    engine = {"prototypes": 200, "active_ratio": 0.05, "learner": "td", "gamma": 0.95, "lam": 0.9,
+              "dtype": "float32", "seed": 2**63 - 1, "tau": 1.0}
+    device, token = server.create_device(sensors=CUSTOM_SENSORS, engine=engine)
+    assert {key: device["engine_profile"][key] for key in engine} == engine
+    rng = np.random.default_rng(3)
+    low, high = np.array([s["low"] for s in CUSTOM_SENSORS]), np.array([s["high"] for s in CUSTOM_SENSORS])
+    values = low + (high - low) * rng.random((300, len(CUSTOM_SENSORS)))
+    frames = [Frame(seq, 0.265 * seq, row.tolist()) for seq, row in enumerate(values)]
+    stream_frames(server, device["id"], token, frames, batch=50)
+    model = server.wait_learned(device["id"], frames[-1].seq)
+    assert model["steps"] == len(frames) - 1
+    with server.http() as http:
+        status = http.get(f"/api/devices/{device['id']}").json()["status"]
+    assert status["learner_state"] == "learning" and status["learner_error"] is None, status
+    # The server learned what the engine learns from the same readings.
+    assert model["state_sha256"] == reference_run(device, frames).digest()
 
 
 def test_duplicate_name_conflicts(server):
