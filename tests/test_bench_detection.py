@@ -8,32 +8,17 @@ re-judging of recorded snapshots must be the live HordeMonitor + AlertBook exact
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from app.config import Settings
+from bench import detection as bench
 from engine.alerting import AlertBook
 from engine.monitoring import HordeMonitor
 from engine.mpl import MPLSession
 from engine.profile import EngineProfile
-
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "detection.py"
-
-
-def _load_bench():
-    spec = importlib.util.spec_from_file_location("bench_detection", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up by name
-    spec.loader.exec_module(module)
-    return module
-
-
-bench = _load_bench()
 
 TINY = bench.BenchConfig(
     profile=EngineProfile(prototypes=400, active_ratio=0.06), snapshot_every=25, warmup_steps=500, span_steps=1000,

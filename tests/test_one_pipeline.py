@@ -11,18 +11,13 @@ short warm-up, baseline and pending time keep it to about a minute per database.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
+from bench import detection as bench
 from engine.faults import Broken
 from engine.mpl import MPL_SENSORS, SENSOR_GROUPS, SENSOR_NAMES, MPLSession
 from engine.profile import EngineProfile
 from tests.conftest import SMALL_ENGINE, ServerProcess, frames_from_stream, stream_frames
-
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "detection.py"
 
 WARMUP, SPAN, EVERY = 2000, 2000, 50
 FAULT, REPAIR, N_STEPS = 5000, 6500, 8000
@@ -35,17 +30,6 @@ ENV = {
     "HORDEWATCH_ALERT_RESOLVE_SECONDS": "30",
     "HORDEWATCH_NO_DATA_SECONDS": "3600",  # the device stops at the end: not what this tests
 }
-
-
-def _load_bench():
-    spec = importlib.util.spec_from_file_location("bench_detection", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up by name
-    spec.loader.exec_module(module)
-    return module
-
-
-bench = _load_bench()
 # The same configuration as the server's environment (SMALL_ENGINE and ENV), as the benchmark spells it.
 CONFIG = bench.BenchConfig(profile=EngineProfile(prototypes=int(SMALL_ENGINE["HORDEWATCH_ENGINE_PROTOTYPES"]),
                                                  active_ratio=float(SMALL_ENGINE["HORDEWATCH_ENGINE_ACTIVE_RATIO"])),
