@@ -1,62 +1,64 @@
-"""One task of the reproduction: a stream, its features, and every run (a learner setting) over them.
+"""One task of the reproduction: a stream, its normalisation ranges, and every run (a learner setting) over them.
 
 A *task* is ``{"source": ..., "coder": {"n", "eta", "seed"}, "runs": [run, ...]}`` (the
 source: :mod:`engine.paper.streams`); a *run* is ``{"learner": "td" | "tidbd",
 "alpha_factors": [k, ...], "theta"?, "per_gvf"?, "snapshots"?}``. The worker
-(:func:`execute_task`) builds the stream and its features once, then learns each run.
+(:func:`execute_task`) builds the stream and its ranges once, then learns each run through its own
+:class:`~engine.pipeline.HordePipeline`.
 
-How a run learns, and what it shares with :class:`engine.pipeline.HordePipeline`
----------------------------------------------------------------------------------
-The features are the pipeline's: :func:`task_pipeline` builds a ``HordePipeline`` whose
-ranges are the stream's own minima and maxima (the paper normalised offline, over the
-whole recording) and whose profile is the task's coder (``prototypes = n``,
-``active_ratio = eta``, ``seed``), and the stream is coded by that pipeline's
-``normalise`` and ``coder`` (in chunks: coding does not depend on the batch, as
-``tests/test_pipeline.py`` proves for ``learn_batch``). :func:`learn_stream` then learns in
-the pipeline's order (reading *k* is the transition ``S_{k-1} -> S_k``, then every GVF
-predicts for ``S_k``). Given the pipeline's cumulants, a run is bit for bit
-``HordePipeline.learn`` (the second example).
+How a run learns: through :class:`engine.pipeline.HordePipeline`
+------------------------------------------------------------------
+Every run learns its stream with ``HordePipeline.learn_batch(times, values, cumulants)``
+(:func:`learn_stream`; in chunks, which ``tests/test_pipeline.py`` proves equal to one
+reading at a time): the pipeline normalises each reading, codes it and learns the
+transition from the previous one (reading *k* is ``S_{k-1} -> S_k``; then every GVF predicts
+for ``S_k``). The pipeline's ranges are the task's (:func:`engine.paper.streams.stream_ranges`:
+by default the healthy session's minima and maxima, the paper having normalised offline), its
+profile the task's coder (``prototypes = n``, ``active_ratio = eta``, ``seed``).
 
-What ``HordePipeline.learn`` cannot do for the paper, so a run builds its own
-:class:`engine.horde.Horde` from the task's :class:`engine.profile.EngineProfile` exactly as the
-pipeline builds one (:func:`run_horde`), except in these four points:
+What the paper needs beyond the service's profile goes through the pipeline's own arguments:
 
-1. **Cumulants.** The paper's cumulants are the raw readings; the pipeline's are the
-   normalised ones (the GVFs of a device predict its normalised sensors).
-2. **Several step sizes in one Horde.** TD's sweep learns the 11 step sizes of Table 1 side
-   by side, one block of 108 GVFs per step size over the same features (the cumulants
-   tiled), and so do experiment 4's runs (one block per initial step size); TD's trials use
-   one step size per GVF. The pipeline has one GVF per sensor and the profile one scalar
-   ``alpha``.
-3. **Step sizes above the profile's bound.** Table 1's grid reaches ``alpha = 1.024 / (n
-   eta)``; :class:`EngineProfile` refuses ``alpha`` above ``1 / n_active`` (TD: ``(1 - gamma
-   lam) / n_active``), which is right for a service whose learner must not diverge; the
-   paper's sweep is there to show where TD does.
-4. **Meta step sizes above the profile's bound.** Experiment 4 runs TIDBD with ``theta`` up to
-   0.16; the profile's bound on ``theta`` (0.1 when this was written) is for a service's
-   learner, float32 too, on a stream without end; the paper's runs are float64 and 6,792
-   readings long. ``theta`` is taken from the run.
+1. **Cumulants** (``learn_batch``'s ``cumulants``): the paper's are the raw readings; the
+   pipeline's default, the normalised ones (the GVFs of a device predict its normalised sensors).
+2. **A Horde built outside the profile** (``HordePipeline(horde=...)``, :func:`run_horde`),
+   built from the task's :class:`engine.profile.EngineProfile` as the pipeline builds its own,
+   except in three points:
+
+   a. *Several step sizes in one Horde.* TD's sweep learns the 11 step sizes of Table 1 side by
+      side, one block of 108 GVFs per step size over the same features (the cumulants tiled),
+      and so do experiment 4's runs (one block per initial step size); TD's trials use one step
+      size per GVF. The pipeline's own Horde has one GVF per sensor and one scalar ``alpha``.
+   b. *Step sizes above the profile's bound.* Table 1's grid reaches ``alpha = 1.024 / (n
+      eta)``; :class:`EngineProfile` refuses ``alpha`` above ``1 / n_active`` (TD: ``(1 - gamma
+      lam) / n_active``), which is right for a service whose learner must not diverge; the
+      paper's sweep is there to show where TD does.
+   c. *Meta step sizes above the profile's bound.* Experiment 4 runs TIDBD with ``theta`` up to
+      0.16; the profile's bound on ``theta`` is for a service's learner, float32 too, on a
+      stream without end; the paper's runs are float64 and 6,792 readings long.
+
+Before issue 16 a run drove the coder and the Horde itself in the pipeline's order; the
+results (``results.json`` and every saved array of ``--tiny``, simulated and CSV) are bit for
+bit those of before. ``seconds_per_step`` is now a reading through the whole pipeline
+(normalising and coding included), where it was the Horde's update and prediction alone.
 
 Examples
 --------
 >>> from engine.mpl import MPLSession
 >>> stream = MPLSession(duration_s=30.0, seed=1).generate()
->>> pipeline = task_pipeline(stream, {"n": 300, "eta": 0.05, "seed": 1})
->>> features = encode(pipeline, stream.values)
->>> features.shape, pipeline.profile.n_active
-((113, 15), 15)
->>> horde = run_horde(pipeline, {"learner": "td", "alpha_factors": [0.5, 1.0]}, stream.n_sensors)
->>> predictions, _, _ = learn_stream(horde, features, np.tile(stream.values, (1, 2)), set(), None)
->>> predictions.shape, float(abs(predictions[0]).max())
-((113, 216), 0.0)
+>>> ranges = (stream.values.min(axis=0), stream.values.max(axis=0))
+>>> coder = {"n": 300, "eta": 0.05, "seed": 1}
+>>> pipeline = run_pipeline(ranges, coder, {"learner": "td", "alpha_factors": [0.5, 1.0]}, stream.sensor_names)
+>>> predictions, _, _ = learn_stream(pipeline, stream, np.tile(stream.values, (1, 2)), set(), None)
+>>> predictions.shape, pipeline.profile.n_active, float(abs(predictions[0]).max())
+((113, 216), 15, 0.0)
 
-TD at ``k = 1`` with the pipeline's own (normalised) cumulants is the pipeline, bit for bit:
+TD at ``k = 1`` with the pipeline's own (normalised) cumulants is ``HordePipeline.learn``, bit for bit:
 
->>> reference = task_pipeline(stream, {"n": 300, "eta": 0.05, "seed": 1})
+>>> reference = task_pipeline(ranges, coder, stream.sensor_names)
 >>> learned = [reference.learn(t, values).predictions for t, values in zip(stream.times, stream.values)]
->>> horde = run_horde(pipeline, {"learner": "td", "alpha_factors": [1.0]}, stream.n_sensors)
->>> same, _, _ = learn_stream(horde, features, pipeline.normalise(stream.values), set(), None)
->>> bool(np.array_equal(same, np.array(learned))), horde.steps == reference.steps
+>>> pipeline = run_pipeline(ranges, coder, {"learner": "td", "alpha_factors": [1.0]}, stream.sensor_names)
+>>> same, _, _ = learn_stream(pipeline, stream, pipeline.normalise(stream.values), set(), None)
+>>> bool(np.array_equal(same, np.array(learned))), pipeline.steps == reference.steps
 (True, True)
 """
 
@@ -74,15 +76,16 @@ from pathlib import Path
 
 import numpy as np
 
+from engine.coding import SelectiveKanervaCoder
 from engine.datasets import SensorStream
 from engine.evaluation import discounted_returns, normalised_errors, per_period, relative_errors, rms_per_step
 from engine.horde import Horde
-from engine.paper.streams import elbow_indices, load_stream, snapshot_steps
+from engine.paper.streams import elbow_indices, load_stream, snapshot_steps, stream_ranges
 from engine.pipeline import HordePipeline
 from engine.profile import EngineProfile
 
-__all__ = ["GAMMA", "TAU", "THETA", "task_pipeline", "encode", "run_horde", "learn_stream", "execute_task", "load_run",
-           "run_key", "Scheduler"]
+__all__ = ["GAMMA", "TAU", "THETA", "task_profile", "task_pipeline", "run_horde", "run_pipeline", "learn_stream",
+           "execute_task", "load_run", "run_key", "Scheduler"]
 
 GAMMA = 0.9
 TAU = 1e4
@@ -91,53 +94,64 @@ THETA = 0.01
 HISTOGRAM_BINS = 48
 #: Readings coded per matrix product (memory: chunk x n prototypes float64).
 _CODING_CELLS = 2_000_000
+#: A run's pipeline takes no snapshots of its own (the paper's are at given steps).
+_NO_SNAPSHOTS = 2**62
 
 
 # --------------------------------------------------------------------------- features and learning
-def task_pipeline(stream: SensorStream, coder: dict) -> HordePipeline:
-    """The pipeline whose normaliser and coder every run of a task learns from (see the module)."""
-    profile = EngineProfile(prototypes=coder["n"], active_ratio=coder["eta"], learner="td", gamma=GAMMA, lam=0.0,
-                            theta=THETA, tau=TAU, dtype="float64", seed=coder["seed"])
-    return HordePipeline(stream.values.min(axis=0), stream.values.max(axis=0), profile, stream.sensor_names)
+def task_profile(coder: dict) -> EngineProfile:
+    """The profile of a task's pipelines: its coder (``n``, ``eta``, ``seed``), gamma, tau, float64."""
+    return EngineProfile(prototypes=coder["n"], active_ratio=coder["eta"], learner="td", gamma=GAMMA, lam=0.0,
+                         theta=THETA, tau=TAU, dtype="float64", seed=coder["seed"])
 
 
-def encode(pipeline: HordePipeline, values: np.ndarray) -> np.ndarray:
-    """Every reading's active features, through the pipeline's normaliser and coder."""
-    chunk = max(1, _CODING_CELLS // pipeline.profile.prototypes)
-    return np.vstack([pipeline.coder.encode_batch(pipeline.normalise(values[i : i + chunk]))
-                      for i in range(0, values.shape[0], chunk)])
+def task_pipeline(ranges, coder: dict, sensor_names=None, horde: Horde | None = None) -> HordePipeline:
+    """A pipeline over the task's ranges ``(low, high)`` and coder (see the module); no snapshots of its own."""
+    return HordePipeline(ranges[0], ranges[1], task_profile(coder), sensor_names, snapshot_every=_NO_SNAPSHOTS,
+                         horde=horde)
 
 
-def run_horde(pipeline: HordePipeline, run: dict, n_sensors: int) -> Horde:
+def run_horde(profile: EngineProfile, n_features: int, run: dict, n_sensors: int) -> Horde:
     """The run's Horde: built from the task's profile as ``HordePipeline`` builds its own, with the
     run's learner and ``theta``, and one block of ``n_sensors`` GVFs per step size ``k / n_active``
     (or one ``k`` per GVF)."""
-    profile = pipeline.profile.with_overrides(learner=run["learner"])
+    profile = profile.with_overrides(learner=run["learner"])
     factors = np.asarray(run["alpha_factors"], dtype=np.float64)
     alphas = factors / profile.n_active
     n_gvfs = len(factors) if run.get("per_gvf") else n_sensors * len(factors)
     alpha = alphas if run.get("per_gvf") else np.repeat(alphas, n_sensors)
-    return Horde(n_gvfs, pipeline.coder.n_features, learner=profile.learner, gamma=profile.gamma, lam=profile.lam,
+    return Horde(n_gvfs, n_features, learner=profile.learner, gamma=profile.gamma, lam=profile.lam,
                  alpha=alpha, theta=run.get("theta", THETA), tau=profile.tau, dtype=np.dtype(profile.dtype))
 
 
-def learn_stream(horde: Horde, features: np.ndarray, cumulants: np.ndarray, snapshot_at: set, summarise):
-    """Learn a stream in :class:`HordePipeline`'s order; returns (predictions, snapshots, seconds per step).
+def run_pipeline(ranges, coder: dict, run: dict, sensor_names) -> HordePipeline:
+    """The pipeline one run learns through: the task's coder, the run's Horde (:func:`run_horde`)."""
+    profile = task_profile(coder)
+    n_features = SelectiveKanervaCoder(n_dims=len(ranges[0]), n_prototypes=profile.prototypes,
+                                       n_active=profile.n_active, seed=profile.seed).n_features
+    return task_pipeline(ranges, coder, sensor_names, run_horde(profile, n_features, run, len(ranges[0])))
+
+
+def learn_stream(pipeline: HordePipeline, stream: SensorStream, cumulants: np.ndarray, snapshot_at: set, summarise):
+    """Learn a stream with ``pipeline.learn_batch``; returns (predictions, snapshots, seconds per reading).
 
     Reading *k* (k >= 1) is the transition ``S_{k-1} -> S_k`` with cumulants ``C_k``; then every
     GVF predicts for ``S_k`` (the prediction at ``S_k`` before ``S_k -> S_{k+1}``, the paper's).
     After reading *k* (so after *k* updates), ``summarise(horde)`` is taken if ``k`` is in ``snapshot_at``.
+    The stream goes in chunks of at most ``_CODING_CELLS / n`` readings (the coder's distance
+    matrix), cut after every snapshot step.
     """
-    n_steps = features.shape[0]
-    predictions = np.empty((n_steps, horde.n_gvfs))
+    n_steps = stream.n_steps
+    predictions = np.empty((n_steps, pipeline.horde.n_gvfs))
+    chunk = max(1, _CODING_CELLS // pipeline.profile.prototypes)
+    cuts = sorted({0, n_steps} | set(range(0, n_steps, chunk)) | {k + 1 for k in snapshot_at if k < n_steps})
     taken = []
     started = time.perf_counter()
-    for k in range(n_steps):
-        if k:
-            horde.update(features[k - 1], features[k], cumulants[k])
-        predictions[k] = horde.predict(features[k])
-        if k in snapshot_at:
-            taken.append(summarise(horde))
+    for a, b in zip(cuts, cuts[1:]):
+        learned = pipeline.learn_batch(stream.times[a:b], stream.values[a:b], cumulants[a:b])
+        predictions[a:b] = [reading.predictions for reading in learned]
+        if b - 1 in snapshot_at:
+            taken.append(summarise(pipeline.horde))
     return predictions, taken, (time.perf_counter() - started) / max(1, n_steps - 1)
 
 
@@ -177,18 +191,17 @@ def _errors(returns: np.ndarray, predictions: np.ndarray, periods) -> dict:
     return out
 
 
-def _execute_run(task: dict, run: dict, stream: SensorStream, pipeline: HordePipeline, features: np.ndarray,
-                 returns: np.ndarray) -> dict:
+def _execute_run(task: dict, run: dict, stream: SensorStream, ranges, returns: np.ndarray) -> dict:
     n_sensors = stream.n_sensors
-    horde = run_horde(pipeline, run, n_sensors)
-    n_blocks = horde.n_gvfs // n_sensors
+    pipeline = run_pipeline(ranges, task["coder"], run, stream.sensor_names)
+    n_blocks = pipeline.horde.n_gvfs // n_sensors
     alphas = np.asarray(run["alpha_factors"], dtype=np.float64) / pipeline.profile.n_active
     elbow = elbow_indices(stream.sensor_names)
     snapshots = set(snapshot_steps(stream)) if run.get("snapshots") else set()
     bins = np.logspace(math.log10(alphas.min()) - 3, math.log10(alphas.max()) + 1.5, HISTOGRAM_BINS + 1)
     summarise = lambda h: _step_size_summary(h.step_sizes(), h.updated_features(), elbow, bins)  # noqa: E731
     cumulants = np.tile(stream.values, (1, n_blocks)) if n_blocks > 1 else stream.values
-    predictions, taken, seconds_per_step = learn_stream(horde, features, cumulants, snapshots, summarise)
+    predictions, taken, seconds_per_step = learn_stream(pipeline, stream, cumulants, snapshots, summarise)
     working = [i for i in range(n_sensors) if i not in set(elbow)]
     blocks = []
     for b in range(n_blocks):
@@ -202,17 +215,16 @@ def _execute_run(task: dict, run: dict, stream: SensorStream, pipeline: HordePip
 
 
 def execute_task(task: dict, runs_dir: str) -> list[str]:
-    """Worker: build the stream and the features once, then do every missing run of the task."""
+    """Worker: build the stream and its ranges once, then do every missing run of the task."""
     stream = load_stream(task["source"])
-    pipeline = task_pipeline(stream, task["coder"])
-    features = encode(pipeline, stream.values)
+    ranges = stream_ranges(task["source"], stream)
     returns = discounted_returns(stream.values, GAMMA)
     done = []
     for run in task["runs"]:
         key = run_key(task, run)
         path = Path(runs_dir) / f"{key}.npz"
         if not path.exists():
-            _save(path, _execute_run(task, run, stream, pipeline, features, returns))
+            _save(path, _execute_run(task, run, stream, ranges, returns))
         done.append(key)
     return done
 
