@@ -34,11 +34,15 @@ from typing import Literal
 
 from fastapi import WebSocket
 from pydantic import BaseModel, ConfigDict, ValidationError
+from sqlalchemy.orm import Session, sessionmaker
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
+from app.config import Settings
 from app.dashboard import service
 from app.database import utc_now
 from app.devices.models import Device
+from app.ingest.service import IngestHub
+from app.learning.pool import LearnerPool
 from app.runtime import Runtime
 from app.security import bearer_token
 
@@ -76,8 +80,12 @@ class View:
 class DashboardFeed:
     """One connection's view and the changes not yet pushed to it. ``poll`` runs in a thread."""
 
-    def __init__(self, runtime: Runtime):
-        self.runtime = runtime
+    def __init__(self, session_factory: sessionmaker[Session], settings: Settings, hub: IngestHub,
+                 learners: LearnerPool):
+        self.session_factory = session_factory
+        self.settings = settings
+        self.hub = hub
+        self.learners = learners
         self._lock = threading.Lock()
         self._view = View()
         self._last_fleet: str | None = None
@@ -106,7 +114,7 @@ class DashboardFeed:
         with self._lock:
             view = self._view
         messages: list[dict] = []
-        with self.runtime.session_factory() as session:
+        with self.session_factory() as session:
             self._part("fleet", session, messages, lambda: self._fleet_messages(session))
             self._part("alerts", session, messages, lambda: self._alert_messages(session))
             if view.device_id is None:
@@ -140,7 +148,7 @@ class DashboardFeed:
 
     def _fleet_messages(self, session) -> list[dict]:
         fleet = [device.model_dump(mode="json") for device in
-                 service.fleet(session, self.runtime, self.runtime.settings, utc_now())]
+                 service.fleet(session, self.hub, self.learners, self.settings, utc_now())]
         encoded = json.dumps(fleet, sort_keys=True)
         if encoded == self._last_fleet:
             return []
@@ -208,7 +216,7 @@ async def _authenticate(websocket: WebSocket, runtime: Runtime) -> str | None:
         if not isinstance(token, str):
             await websocket.close(UNAUTHORISED, "the first message must be {\"token\": \"...\"}")
             return None
-    role = service.role_for_token(runtime, token)
+    role = service.role_for_token(token, runtime.admin_token, runtime.viewer_token)
     if role is None:
         await websocket.close(UNAUTHORISED, "invalid token: the dashboard takes the admin or the viewer token")
     return role
@@ -224,7 +232,7 @@ async def serve(websocket: WebSocket, runtime: Runtime) -> None:
     if role is None:
         return
     interval = runtime.settings.dashboard_push_interval_seconds
-    feed = DashboardFeed(runtime)
+    feed = DashboardFeed(runtime.session_factory, runtime.settings, runtime.ingest, runtime.learners)
     wake = asyncio.Event()
 
     async def receive() -> None:

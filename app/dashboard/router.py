@@ -13,7 +13,7 @@ from app.config import Settings
 from app.dashboard import live, service
 from app.dashboard.schemas import FleetDevice, Whoami
 from app.database import utc_now
-from app.deps import BearerDep, ReaderDep, RuntimeDep, SessionDep
+from app.deps import BearerDep, IngestHubDep, LearnersDep, ReaderDep, RuntimeDep, SessionDep, SettingsDep
 
 router = APIRouter(tags=["dashboard"])
 
@@ -81,14 +81,15 @@ def plotly_js() -> Response:
 @router.get("/api/dashboard/whoami", dependencies=[ReaderDep])
 def whoami(runtime: RuntimeDep, credentials: BearerDep) -> Whoami:
     """Which of the two tokens the caller holds: the dashboard shows admin actions only to the admin."""
-    return Whoami(role=service.role_for_token(runtime, credentials.credentials))
+    return Whoami(role=service.role_for_token(credentials.credentials, runtime.admin_token, runtime.viewer_token))
 
 
 @router.get("/api/dashboard/fleet", dependencies=[ReaderDep])
-def get_fleet(session: SessionDep, runtime: RuntimeDep) -> list[FleetDevice]:
+def get_fleet(session: SessionDep, hub: IngestHubDep, learners: LearnersDep,
+              settings: SettingsDep) -> list[FleetDevice]:
     """Every device as the fleet page shows it: status, streaming state, newest reading, baseline,
     open alerts by severity (the live feed pushes the same list when it changes)."""
-    return service.fleet(session, runtime, runtime.settings, utc_now())
+    return service.fleet(session, hub, learners, settings, utc_now())
 
 
 @router.get(DASHBOARD_WS_PATH, status_code=status.HTTP_426_UPGRADE_REQUIRED,

@@ -1,6 +1,7 @@
 """What the dashboard reads: the fleet summary and the changes its live feed pushes.
 
-Everything here is synchronous database work, run by the feed in a worker thread.
+Everything here is synchronous database work, run by the feed in a worker thread. Narrow
+dependencies: a session, the settings, and for live status the ingest hub and the learner pool.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from app.learning import service as learning
 from app.monitoring import service as monitoring
 from app.monitoring.models import StepSizeSnapshot
 from app.monitoring.schemas import BaselineStatus, DivergencePage, PredictionsPage, SnapshotSummary
-from app.runtime import Runtime
+from app.ingest.service import IngestHub
+from app.learning.pool import LearnerPool
 from app.security import tokens_equal
 
 #: Most prediction rows one push carries; a longer backlog follows on the next pushes.
@@ -31,13 +33,13 @@ PREDICTIONS_PER_PUSH = 2000
 DIVERGENCE_PER_PUSH = 2000
 
 
-def role_for_token(runtime: Runtime, token: str | None) -> str | None:
+def role_for_token(token: str | None, admin_token: str | None, viewer_token: str | None) -> str | None:
     """"admin" or "viewer" for a valid dashboard token, None otherwise (the same tokens as REST)."""
     if not token:
         return None
-    if runtime.admin_token is not None and tokens_equal(token, runtime.admin_token):
+    if admin_token is not None and tokens_equal(token, admin_token):
         return "admin"
-    if runtime.viewer_token is not None and tokens_equal(token, runtime.viewer_token):
+    if viewer_token is not None and tokens_equal(token, viewer_token):
         return "viewer"
     return None
 
@@ -60,19 +62,20 @@ def streaming_state(connections: int, last: LastReading | None, now: datetime, s
     return "connected" if connections else "silent"
 
 
-def fleet(session: Session, runtime: Runtime, settings: Settings, now: datetime) -> list[FleetDevice]:
+def fleet(session: Session, hub: IngestHub, learners: LearnerPool, settings: Settings,
+          now: datetime) -> list[FleetDevice]:
     """Every device with its state, learning progress, newest reading, baseline and open alerts."""
     devices = session.scalars(select(Device).order_by(Device.id)).all()
     open_alerts = open_alerts_by_device(session)
     summaries = []
     for device in devices:
-        status = device_status(session, runtime, device.id)
+        status = device_status(session, device.id, hub, learners)
         last = last_reading(session, device.id, status.last_stored_seq)
         summaries.append(FleetDevice(
             id=device.id, name=device.name, sensor_spec_name=device.sensor_spec_name,
             n_sensors=len(device.sensors), gamma=float(device.engine_profile["gamma"]),
             status=status, state=streaming_state(status.connections, last, now, settings.dashboard_silent_after_seconds),
-            last_reading=last, baseline=baseline_state(runtime, device),
+            last_reading=last, baseline=baseline_state(learners, device),
             open_alerts=open_alerts.get(device.id, SeverityCounts()),
         ))
     return summaries
@@ -121,10 +124,10 @@ def alert_fingerprint(alert: AlertRead) -> tuple:
     return alert.state, alert.severity, alert.acknowledged_at, alert.resolved_t
 
 
-def baseline_state(runtime: Runtime, device: Device) -> BaselineStatus:
+def baseline_state(learners: LearnerPool, device: Device) -> BaselineStatus:
     """The detector's baseline status: state (warming up, active, unavailable), version, steps,
     capture_at_step."""
-    return learning.baseline_status(runtime.learners, device.id)
+    return learning.baseline_status(learners, device.id)
 
 
 def new_divergence(session: Session, device: Device, sensor: str | None, after_step: int | None) -> DivergencePage:
