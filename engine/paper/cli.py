@@ -3,13 +3,16 @@
 ``python -m engine.paper`` is the same command. The flags choose the size (``--tiny``,
 ``--quick``, ``--full``), the data (``--data FILE.csv``, default the simulated session), the
 output folder (``--out DIR``, whose ``runs/`` is the resume cache), the processes
-(``--workers``) and the error that picks the best settings (``--select``); the report
+(``--workers``), the error that picks the best settings (``--select``) and the coder's
+normalisation of the faulty streams (``--normalisation``, :mod:`engine.paper.streams`); the report
 (:mod:`engine.paper.report`) goes into ``--out`` and the findings table to stdout.
 
 Examples
 --------
 >>> parse_args(["--tiny", "--out", "x"]).size, parse_args(["--out", "x"]).size
 ('tiny', 'quick')
+>>> parse_args(["--out", "x"]).normalisation, parse_args(["--out", "x", "--normalisation", "per-stream"]).normalisation
+('healthy-range', 'per-stream')
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from engine.paper import experiments
 from engine.paper.experiments import CONFIGS, run_all, source
 from engine.paper.findings import findings_markdown
 from engine.paper.report import write_report
-from engine.paper.streams import load_stream
+from engine.paper.streams import NORMALISATIONS, load_stream
 
 __all__ = ["main", "parse_args"]
 
@@ -39,6 +42,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--select", choices=("normalised", "paper"), default="normalised",
                         help="error that picks the best settings and TD's per-GVF step sizes (default normalised: "
                              "the paper's RMSE favours predicting 0, see the report)")
+    parser.add_argument("--normalisation", choices=NORMALISATIONS, default=NORMALISATIONS[0],
+                        help="how the coder normalises the faulty streams (default healthy-range: fixed ranges, the "
+                             "healthy session's minima and maxima, readings outside clipped and counted, as a deployed "
+                             "system does; per-stream: each stream over its own values, faulty ones included, under "
+                             "which the paper's stuck and broken elbows are the same coder input); the faulty "
+                             "experiments are also run under the other one, for the report")
     parser.set_defaults(size="quick")
     return parser.parse_args(argv)
 
@@ -57,7 +66,7 @@ def main(argv=None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     config = CONFIGS[args.size]
-    results = run_all(config, out_dir, args.data, args.workers, criterion=args.select)
+    results = run_all(config, out_dir, args.data, args.workers, criterion=args.select, normalisation=args.normalisation)
     stream = load_stream(source(config, args.data, 0))
     findings = write_report(results, stream, out_dir)
     print(f"report written to {out_dir} in {results['wall_seconds']:.0f} s", file=sys.stderr)

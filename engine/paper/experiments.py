@@ -7,8 +7,9 @@
    each; per-GVF TD step sizes (the best ``k`` of each GVF at TD's best setting); then
    independent trials of both learners, RMSE per rest/movement period (the paper's and
    a normalised one) and TIDBD's step-size distributions at four snapshots;
-2. the four elbow sensors stuck from the start (``N(1, 0.5)``): step-size
-   distributions of the elbow GVFs against the other 104;
+2. the four elbow sensors stuck from the start (the paper's ``N(1, 0.5)``, and beside it a
+   stuck reading defined relative to each sensor's range: nearly constant, mid-range):
+   step-size distributions of the elbow GVFs against the other 104;
 3. the same four broken (``N(0, 10)``): step sizes, and RMSE on the 104 working sensors
    for TD and TIDBD;
 4. sensitivity: accumulated RMSE against the initial step size for TD and for TIDBD with
@@ -24,8 +25,14 @@ comes from :mod:`engine.paper.streams`, and the command line is :mod:`engine.pap
 Protocol
 --------
 Cumulants are the raw readings (108 GVFs, gamma 0.9, lambda 0). The Kanerva coder sees
-the readings min-max normalised over the whole stream (the paper computed offline; a
-faulty stream is normalised over its own, faulty, values). Predictions are made at
+the readings min-max normalised with fixed ranges, each sensor's minimum and maximum over
+the healthy session of the same seed, faulty readings outside them clipped and counted
+(``--normalisation healthy-range``, the default: as a deployed system normalises); with
+``--normalisation per-stream`` each stream over its own values, faulty ones included (the
+reproduction before issue 16, under which the paper's stuck and broken elbows are the same
+coder input). The faulty experiments are also run under the other normalisation
+(``results["comparison"]``), so that the report shows both; a healthy stream is the same
+under both (its ranges are its own), so experiments 1 and 4 are run once. Predictions are made at
 ``S_t`` before the update of ``S_t -> S_{t+1}``. Trial *k* uses session seed *k* (sensor
 noise and pattern jitter), coder seed *k*, and fault seed *k*; the sweep is trial 0.
 Settings are ranked by the mean over steps of the per-step RMSE, per-GVF TD step sizes by
@@ -58,9 +65,10 @@ import numpy as np
 
 from engine.mpl import STEP_SECONDS
 from engine.paper.runs import Scheduler
-from engine.paper.streams import elbow_indices, load_stream
+from engine.paper.streams import NORMALISATIONS, clipped_counts, elbow_indices, load_stream
+from engine.paper.verdicts import block_means
 
-__all__ = ["Config", "TINY", "QUICK", "FULL", "CONFIGS", "run_all", "source"]
+__all__ = ["Config", "TINY", "QUICK", "FULL", "CONFIGS", "run_all", "source", "other_normalisation"]
 
 PAPER_ALPHA_FACTORS = (0.001, 0.002, 0.004, 0.008, 0.016, 0.032, 0.064, 0.128, 0.256, 0.512, 1.024)
 PAPER_THETAS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16)
@@ -82,6 +90,9 @@ class Config:
         Independent trials of both learners at their best settings (experiment 1).
     fault_trials
         Trials of experiments 2 and 3.
+    variant_trials
+        Trials of the stuck variant relative to the range and of experiments 2 and 3 under the
+        other normalisation (None: ``fault_trials``).
     sensitivity_factors, thetas
         Experiment 4's initial step sizes ``k / (n eta)`` and meta step sizes.
     workers
@@ -99,6 +110,11 @@ class Config:
     sensitivity_factors: tuple[float, ...]
     thetas: tuple[float, ...] = PAPER_THETAS
     workers: int = 2
+    variant_trials: int | None = None
+
+    @property
+    def n_variant_trials(self) -> int:
+        return self.fault_trials if self.variant_trials is None else self.variant_trials
 
     @property
     def n_steps(self) -> int:
@@ -110,16 +126,34 @@ TINY = Config("tiny", 1800.0, 10 * STEP_SECONDS, (200, 400), (0.05,), (0.016, 0.
 QUICK = Config("quick", 1800.0, STEP_SECONDS, (2500, 5000, 10000, 20000), (0.008, 0.032), PAPER_ALPHA_FACTORS, 5, 3,
                PAPER_ALPHA_FACTORS[::2])
 FULL = Config("full", 1800.0, STEP_SECONDS, (10000, 20000, 30000, 40000), (0.001, 0.002, 0.004, 0.008, 0.016, 0.032),
-              PAPER_ALPHA_FACTORS, 30, 30, PAPER_ALPHA_FACTORS)
+              PAPER_ALPHA_FACTORS, 30, 30, PAPER_ALPHA_FACTORS, variant_trials=10)
 CONFIGS = {config.name: config for config in (TINY, QUICK, FULL)}
 
 
 # --------------------------------------------------------------------------- experiments
-def source(config: Config, data: str | None, trial: int, fault: str | None = None) -> dict:
-    """The source description of trial ``trial``'s stream (see :mod:`engine.paper.streams`)."""
+def source(config: Config, data: str | None, trial: int, fault: str | None = None,
+           normalisation: str = "healthy-range") -> dict:
+    """The source description of trial ``trial``'s stream (see :mod:`engine.paper.streams`).
+
+    Only a faulty stream normalised otherwise than per stream carries ``"normalisation"`` (a
+    healthy stream's ranges are its own under both), so the cache keys of the runs of before
+    the option stay valid.
+    """
     if data:
-        return {"kind": "csv", "path": str(Path(data).resolve()), "seed": trial, "fault": fault}
-    return {"kind": "mpl", "duration_s": config.duration_s, "step_s": config.step_s, "seed": trial, "fault": fault}
+        described = {"kind": "csv", "path": str(Path(data).resolve()), "seed": trial, "fault": fault}
+    else:
+        described = {"kind": "mpl", "duration_s": config.duration_s, "step_s": config.step_s, "seed": trial,
+                     "fault": fault}
+    if normalisation not in NORMALISATIONS:
+        raise ValueError(f"unknown normalisation {normalisation!r}; one of {NORMALISATIONS}")
+    if fault and normalisation != "per-stream":
+        described["normalisation"] = normalisation
+    return described
+
+
+def other_normalisation(normalisation: str) -> str:
+    """The normalisation the faulty experiments are compared under."""
+    return "per-stream" if normalisation != "per-stream" else "healthy-range"
 
 
 def _coder(n: int, eta: float, trial: int) -> dict:
@@ -152,6 +186,11 @@ def summarise_sweep(config: Config, tasks: list[dict], results: list[list[dict]]
             "td_per_gvf": np.array([b["all"][f"{criterion}_per_gvf"] for b in td["blocks"]]),
             "tidbd_paper": tidbd["blocks"][0]["all"]["paper_mean"],
             "tidbd_normalised": tidbd["blocks"][0]["all"]["normalised_mean"],
+            # Block means of the per-step RMSE over time (the verdicts' intervals of a single sweep).
+            "td_paper_blocks": [block_means(b["all"]["paper_per_step"]) for b in td["blocks"]],
+            "td_normalised_blocks": [block_means(b["all"]["normalised_per_step"]) for b in td["blocks"]],
+            "tidbd_paper_blocks": block_means(tidbd["blocks"][0]["all"]["paper_per_step"]),
+            "tidbd_normalised_blocks": block_means(tidbd["blocks"][0]["all"]["normalised_per_step"]),
         })
     best_td = min(range(len(settings)), key=lambda i: np.nanmin(settings[i][f"td_{criterion}"]))
     best_tidbd = min(range(len(settings)), key=lambda i: settings[i][f"tidbd_{criterion}"])
@@ -174,14 +213,15 @@ def summarise_sweep(config: Config, tasks: list[dict], results: list[list[dict]]
     }
 
 
-def trial_tasks(config: Config, data, sweep: dict, fault: str | None, n_trials: int) -> list[dict]:
+def trial_tasks(config: Config, data, sweep: dict, fault: str | None, n_trials: int,
+                normalisation: str = "healthy-range") -> list[dict]:
     """Both learners at their best settings (TD with per-GVF step sizes), one task per trial and learner setting."""
     td_run = {"learner": "td", "alpha_factors": sweep["td_alpha_factor_per_gvf"], "per_gvf": True}
     tasks = []
     for trial in range(n_trials):
         td_coder = _coder(sweep["best_td"]["n"], sweep["best_td"]["eta"], trial)
         tidbd_coder = _coder(sweep["best_tidbd"]["n"], sweep["best_tidbd"]["eta"], trial)
-        trial_source = source(config, data, trial, fault)
+        trial_source = source(config, data, trial, fault, normalisation)
         if td_coder == tidbd_coder:
             tasks.append({"source": trial_source, "coder": td_coder, "runs": [td_run, _tidbd_run()]})
         else:
@@ -202,6 +242,8 @@ def summarise_trials(tasks: list[dict], results: list[list[dict]]) -> dict:
                     for name, value in errors[f"{kind}_per_period"].items():
                         learner[subset][f"{kind}_per_period"].setdefault(name, []).append(value)
             learner["seconds_per_step"].append(result["seconds_per_step"])
+            for kind in ("paper", "normalised"):
+                learner["per_step"].setdefault(kind, []).append(result["blocks"][0]["all"][f"{kind}_per_step"])
             if result["snapshots"]:
                 learner["snapshots"].append(result["snapshots"])
                 learner["snapshot_steps"] = result["snapshot_steps"]
@@ -209,12 +251,15 @@ def summarise_trials(tasks: list[dict], results: list[list[dict]]) -> dict:
     for learner in out.values():
         if not learner["working"]["paper_mean"]:
             del learner["working"]
+        # Figure 3's distributions: the per-step RMSE averaged over trials (the paper's "average over 30 runs").
+        learner["per_step_mean"] = {kind: np.nanmean(np.array(steps), axis=0) for kind, steps in learner["per_step"].items()}
+        del learner["per_step"]
     return out
 
 
 def _empty_learner() -> dict:
     errors = lambda: {"paper_mean": [], "normalised_mean": [], "paper_per_period": {}, "normalised_per_period": {}}  # noqa: E731
-    return {"all": errors(), "working": errors(), "seconds_per_step": [], "snapshots": []}
+    return {"all": errors(), "working": errors(), "seconds_per_step": [], "snapshots": [], "per_step": {}}
 
 
 def sensitivity_tasks(config: Config, data, sweep: dict) -> list[dict]:
@@ -232,26 +277,51 @@ def summarise_sensitivity(config: Config, tasks, results) -> dict:
         run = task["runs"][0]
         label = "td" if run["learner"] == "td" else f"tidbd theta={run['theta']:g}"
         curves[label] = {kind: [b["all"][f"{kind}_mean"] for b in result["blocks"]] for kind in ("paper", "normalised")}
+        for kind in ("paper", "normalised"):
+            # The paper's Figure 6: the per-step RMSE summed over the session; and its block means (verdicts).
+            curves[label][f"{kind}_accumulated"] = [float(np.nansum(b["all"][f"{kind}_per_step"])) for b in result["blocks"]]
+            curves[label][f"{kind}_blocks"] = [block_means(b["all"][f"{kind}_per_step"]) for b in result["blocks"]]
     return {"alpha_factors": list(config.sensitivity_factors), "thetas": list(config.thetas), "curves": curves}
 
 
+def _normalisation_summary(config: Config, data, normalisation: str, other: str) -> dict:
+    """Which normalisation, and how many faulty readings each clips (trial 0, elbow sensors, all steps)."""
+    stream = load_stream(source(config, data, 0))
+    elbow = elbow_indices(stream.sensor_names)
+    clipped = {fault: {name: [int(clipped_counts(source(config, data, 0, fault, name))[i]) for i in elbow]
+                       for name in (normalisation, other)}
+               for fault in ("stuck", "broken", "stuck-relative")}
+    return {"name": normalisation, "comparison": other, "n_steps": stream.n_steps,
+            "elbow_names": [stream.sensor_names[i] for i in elbow],
+            "healthy_low": [float(stream.values[:, i].min()) for i in elbow],
+            "healthy_high": [float(stream.values[:, i].max()) for i in elbow],
+            "clipped": clipped}
+
+
 def run_all(config: Config, out_dir: Path, data: str | None = None, workers: int | None = None, log=sys.stderr,
-            criterion: str = "normalised") -> dict:
+            criterion: str = "normalised", normalisation: str = "healthy-range") -> dict:
     """All four experiments; returns the results dict (no report written).
 
-    ``criterion``: the error that picks the best settings and TD's per-GVF step sizes.
+    ``criterion``: the error that picks the best settings and TD's per-GVF step sizes;
+    ``normalisation``: the coder's for the faulty streams (see :mod:`engine.paper.streams`);
+    experiments 2 and 3 are also run under :func:`other_normalisation` (``results["comparison"]``).
     """
+    other = other_normalisation(normalisation)
     started = time.perf_counter()
     config = replace(config, workers=workers or config.workers)
     stream = load_stream(source(config, data, 0))
     scheduler = Scheduler(out_dir, config.workers, stream.n_steps, log)
     tasks = sweep_tasks(config, data)
     sweep = summarise_sweep(config, tasks, scheduler.run("sweep", tasks), criterion)
-    phases = {
+    variants = config.n_variant_trials
+    phases = {  # in the pool's order: the paper's experiments first, the variants last
         "experiment1": trial_tasks(config, data, sweep, None, config.n_trials),
-        "experiment2": trial_tasks(config, data, sweep, "stuck", config.fault_trials),
-        "experiment3": trial_tasks(config, data, sweep, "broken", config.fault_trials),
         "experiment4": sensitivity_tasks(config, data, sweep),
+        "experiment2": trial_tasks(config, data, sweep, "stuck", config.fault_trials, normalisation),
+        "experiment3": trial_tasks(config, data, sweep, "broken", config.fault_trials, normalisation),
+        "comparison2": trial_tasks(config, data, sweep, "stuck", variants, other),
+        "comparison3": trial_tasks(config, data, sweep, "broken", variants, other),
+        "experiment2_relative": trial_tasks(config, data, sweep, "stuck-relative", variants, normalisation),
     }
     everything = [task for tasks in phases.values() for task in tasks]
     scheduler.run("trials, faults, sensitivity", everything)  # one pool for all, then collect per phase
@@ -265,6 +335,11 @@ def run_all(config: Config, out_dir: Path, data: str | None = None, workers: int
         "experiment1": summarise_trials(phases["experiment1"], results["experiment1"]),
         "experiment2": summarise_trials(phases["experiment2"], results["experiment2"]),
         "experiment3": summarise_trials(phases["experiment3"], results["experiment3"]),
+        "experiment2_relative": summarise_trials(phases["experiment2_relative"], results["experiment2_relative"]),
+        "comparison": {"normalisation": other,
+                       "experiment2": summarise_trials(phases["comparison2"], results["comparison2"]),
+                       "experiment3": summarise_trials(phases["comparison3"], results["comparison3"])},
+        "normalisation": _normalisation_summary(config, data, normalisation, other),
         "experiment4": summarise_sensitivity(config, phases["experiment4"], results["experiment4"]),
         "wall_seconds": time.perf_counter() - started,
     }
