@@ -30,12 +30,15 @@ Why each bound (found by running the pipeline on MPL and on random readings):
   even alpha = 1e308, but an initial step size above 1 / n_active means nothing. Below
   1e-9 a prediction moves by a billionth of its error per reading (nothing is learned in a
   device's lifetime); TD in float32 at alpha = 1e-300 rounds every step size to 0.
-* ``theta`` in (0, 0.1]: TIDBD's meta step multiplies a step size by at most exp(theta) per
-  reading, and on unpredictable readings it shrinks them steadily. At theta = 1 float32 step
-  sizes underflowed to 0 (a dead learner: the detector's log step sizes are -inf) within 300
-  readings (all prototypes active, tau = 1, gamma near 1, lam = 1) and within 4,000 random
-  readings with the defaults otherwise; theta = 0.3 reached 6e-37 in 20,000; theta = 0.1
-  (10x the paper's 0.01) survived 20,000 readings of every combination tried.
+* ``theta`` in (0, 0.05]: TIDBD's meta step multiplies a step size by at most exp(theta) per
+  reading, and on unpredictable readings (a sensor gone to noise) it shrinks them steadily.
+  At theta = 1 float32 step sizes underflowed to 0 (a dead learner: the detector's log step
+  sizes are -inf) within 300 readings (all prototypes active, tau = 1, gamma near 1, lam = 1)
+  and within 4,000 random readings with the defaults otherwise; at 0.3 they reached 6e-37 in
+  20,000; at 0.1 they died after 80,000 random readings (5.5 h at 4 Hz) with the defaults
+  otherwise, at 0.05 (5x the paper's 0.01) they stayed above 2e-4 for 100,000. The decline
+  itself is the engine's, not a bound's: in the corner above, float32, even theta = 0.05 died
+  after 66,000 random readings and 0.02 was at 2e-35 after 100,000 (0.01: 4e-18).
 * ``tau`` in [1, 1e9]: the AutoStep normaliser's decay time in readings (paper: 1e4). Below 1
   reading it is not a decay time; above 1e9 readings (8 years at 4 Hz) it never acts. Both
   ends learned in the test.
@@ -112,7 +115,7 @@ PROFILE_FIELDS: tuple[ProfileField, ...] = (
     ProfileField("alpha", float, None, "Initial (TIDBD) or fixed (TD) step size; default and upper "
                  "bound 1 / n_active (the paper's), for TD (1 - gamma * lam) / n_active.", ge=1e-9, le=1,
                  optional=True),
-    ProfileField("theta", float, 0.01, "TIDBD meta step size (paper: 0.01).", gt=0, le=0.1),
+    ProfileField("theta", float, 0.01, "TIDBD meta step size (paper: 0.01).", gt=0, le=0.05),
     ProfileField("tau", float, 1e4, "AutoStep normaliser decay (paper: 1e4).", ge=1, le=1e9),
     ProfileField("dtype", str, "float64", "Floating-point type of the learner's state.",
                  choices=("float64", "float32")),

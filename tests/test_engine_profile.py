@@ -35,6 +35,7 @@ from engine.pipeline import HordePipeline
 from engine.profile import FIELDS_BY_NAME, MAX_SEED, PROFILE_FIELDS, EngineProfile, ProfileError, state_bytes
 
 REPO = Path(__file__).resolve().parent.parent
+THETA_MAX = FIELDS_BY_NAME["theta"].le
 NAMES = [spec.name for spec in PROFILE_FIELDS]
 #: The drawn profiles start from the test servers' engine (500 prototypes) so that they learn quickly.
 BASE = EngineProfile(prototypes=int(SMALL_ENGINE["HORDEWATCH_ENGINE_PROTOTYPES"]),
@@ -235,16 +236,16 @@ def test_the_largest_profile_is_accepted_without_learning_it():
 
 @pytest.mark.parametrize("extremes", [
     # The corners where TIDBD's step sizes shrink fastest, and TD with traces near gamma * lam = 1.
-    {"theta": 0.1, "tau": 1.0, "gamma": math.nextafter(1.0, 0.0), "lam": 1.0, "dtype": "float32"},
-    {"theta": 0.1, "tau": 1.0, "gamma": 0.999999, "lam": 1.0, "active_ratio": 1.0, "prototypes": 100},
-    {"theta": 0.1, "tau": 1e9, "alpha": 1e-9, "dtype": "float32"},
+    {"theta": THETA_MAX, "tau": 1.0, "gamma": math.nextafter(1.0, 0.0), "lam": 1.0, "dtype": "float32"},
+    {"theta": THETA_MAX, "tau": 1.0, "gamma": 0.999999, "lam": 1.0, "active_ratio": 1.0, "prototypes": 100},
+    {"theta": THETA_MAX, "tau": 1e9, "alpha": 1e-9, "dtype": "float32"},
     {"learner": "td", "gamma": 0.999999, "lam": 1.0},
     {"learner": "td", "gamma": 0.99, "lam": 0.9, "dtype": "float32"},
     {"learner": "td", "alpha": 1 / 16},
     {"learner": "td", "alpha": 1e-9, "dtype": "float32"},
     {"prototypes": 1, "active_ratio": 1.0},
     {"prototypes": 1, "learner": "td", "gamma": 0.0},
-    {"prototypes": 2000, "active_ratio": 1.0, "theta": 0.1, "tau": 1.0, "lam": 1.0, "gamma": 0.99},
+    {"prototypes": 2000, "active_ratio": 1.0, "theta": THETA_MAX, "tau": 1.0, "lam": 1.0, "gamma": 0.99},
 ], ids=lambda extremes: ",".join(f"{k}={v}" for k, v in extremes.items()))
 def test_joint_extremes_inside_the_bounds_learn(extremes):
     profile = via_engine(extremes)
