@@ -293,6 +293,19 @@ class Settings(EngineSettings):
         return 4 * self.max_message_bytes
 
 
+def describe_settings_error(error: ValidationError) -> str:
+    """One line per refused setting, naming its environment variable (for a start-up message:
+    ``hordewatch serve`` should print this and exit, not a traceback)."""
+    lines = []
+    for problem in error.errors(include_url=False):
+        message = problem["msg"].removeprefix("Value error, ")
+        variable = ENV_PREFIX + str(problem["loc"][0]).upper() if problem["loc"] else ""
+        if variable and not message.startswith(variable):
+            message = f"{variable}: {message} (got {problem['input']!r})"
+        lines.append(message)
+    return "\n".join(lines)
+
+
 @lru_cache
 def get_settings() -> Settings:
     return Settings()

@@ -23,7 +23,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings as hypothesis_settings, strategies as st
 from pydantic import ValidationError
 
-from app.config import ENV_PREFIX, Settings, engine_env_name, engine_setting_name
+from app.config import ENV_PREFIX, Settings, describe_settings_error, engine_env_name, engine_setting_name
 from app.devices.schemas import DeviceRead, EngineProfileOverrides, EngineProfileSchema
 from app.devices.service import device_profile
 from app.monitoring.detection import policy_from_settings
@@ -343,6 +343,17 @@ def test_the_test_servers_engine_is_within_the_bounds():
 
 
 # ------------------------------------------------------------------ at start-up
+def test_a_settings_error_is_described_by_its_variables():
+    with pytest.raises(ValidationError) as refused:
+        Settings(_env_file=None, engine_prototypes="300000", port="x")
+    assert describe_settings_error(refused.value).splitlines() == [
+        "HORDEWATCH_ENGINE_PROTOTYPES: Input should be less than or equal to 200000 (got '300000')",
+        "HORDEWATCH_PORT: Input should be a valid integer, unable to parse string as an integer (got 'x')"]
+    with pytest.raises(ValidationError) as refused:
+        Settings(_env_file=None, engine_alpha=0.5)
+    assert describe_settings_error(refused.value).startswith("HORDEWATCH_ENGINE_ALPHA: must be at most 1 / n_active")
+
+
 @pytest.mark.parametrize("variable, value", [
     ("HORDEWATCH_ENGINE_PROTOTYPES", "300000"),
     ("HORDEWATCH_ENGINE_ALPHA", "0.5"),       # above 1 / n_active: a rule between settings
