@@ -16,7 +16,9 @@ from pathlib import Path
 for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
-from app.config import Settings, get_settings
+from pydantic import ValidationError
+
+from app.config import Settings, describe_settings_error, get_settings
 
 
 def _ensure_admin_token(settings: Settings) -> None:
@@ -244,7 +246,14 @@ def main(argv: list[str] | None = None) -> None:
     if argv and argv[0] == "reproduce":
         return cmd_reproduce(argparse.Namespace(), argv[1:])
     args = build_parser().parse_args(argv)
-    {"serve": cmd_serve, "migrate": cmd_migrate, "demo": cmd_demo, "calibrate": cmd_calibrate}[args.command](args)
+    command = {"serve": cmd_serve, "migrate": cmd_migrate, "demo": cmd_demo, "calibrate": cmd_calibrate}[args.command]
+    try:
+        command(args)
+    except ValidationError as error:
+        if error.title != Settings.__name__:
+            raise
+        # A refused HORDEWATCH_* setting: say which and why, not a traceback.
+        raise SystemExit("hordewatch: invalid settings:\n" + describe_settings_error(error)) from None
 
 
 if __name__ == "__main__":

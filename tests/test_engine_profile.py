@@ -368,4 +368,5 @@ def test_serve_refuses_to_start_with_an_engine_setting_out_of_bounds(tmp_path, v
         **env, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
     assert finished.returncode != 0
     assert variable in finished.stderr, finished.stderr[-3000:]
+    assert "Traceback" not in finished.stderr and "invalid settings" in finished.stderr, finished.stderr[-3000:]
     assert not (tmp_path / "hordewatch.db").exists()  # refused before anything was touched
