@@ -39,8 +39,8 @@ from app.devices.models import Device
 from engine.alerting import (SEVERITY_RANK, Condition, OpenAlert, advance, plan_changes, sensors_key,
                              strongest_conditions)
 
-# Condition, sensors_key and SEVERITY_RANK are the engine's (engine.alerting); imported from
-# here by the learner and the tests.
+# Condition, sensors_key and SEVERITY_RANK are defined once, in engine.alerting; re-exported
+# here for the callers that import them with observe_conditions.
 __all__ = ["KINDS", "SEVERITY_RANK", "Condition", "AlertTransition", "sensors_key", "observe_conditions",
            "raise_no_data", "clear_no_data", "list_alerts", "alert_counts", "get_alert", "acknowledge"]
 
