@@ -92,3 +92,35 @@ def test_apply_faults_on_a_stream_keeps_its_metadata(values):
 def test_resolve_sensors_rejects_unknown_names():
     with pytest.raises(KeyError, match="nope"):
         resolve_sensors(["nope"])
+
+
+def test_stuck_relative_to_the_range_is_nearly_constant_inside_it(values):
+    from engine.mpl import MPL_SENSORS
+
+    fault = Stuck.relative_to_range("elbow", level=0.5, seed=3)
+    out = fault.apply(values)[:, ELBOW]
+    for column, index in enumerate(ELBOW):
+        spec = MPL_SENSORS[index]
+        span = spec.high - spec.low
+        assert abs(out[:, column].mean() - (spec.low + 0.5 * span)) < 0.001 * span
+        assert out[:, column].std() == pytest.approx(0.005 * span, rel=0.05)  # 0.5 % of the range: nearly constant
+        assert spec.low < out[:, column].min() and out[:, column].max() < spec.high
+
+
+def test_stuck_relative_to_given_ranges():
+    from collections import namedtuple
+
+    Range = namedtuple("Range", "name low high")
+    ranges = [Range("a", 0.0, 10.0), Range("b", -2.0, 2.0)]
+    fault = Stuck.relative_to_range([1], level=0.25, specs=ranges, groups={})
+    assert fault.mean.tolist() == [-1.0] and fault.std.tolist() == pytest.approx([0.02])
+
+
+def test_the_papers_stuck_and_broken_against_the_elbow_ranges():
+    """N(1, 0.5) sits outside the declared ranges' middle for most elbow sensors, and N(0, 10) is far wider
+    than any of them: what the fixed-range normalisation clips (docs/reproduction.md states it)."""
+    from engine.mpl import MPL_SENSORS
+
+    spans = [MPL_SENSORS[i].high - MPL_SENSORS[i].low for i in ELBOW]
+    assert max(spans) < 10 * 10  # N(0, 10)'s +/- 2 sigma (40) exceeds every elbow range but temperature's
+    assert all(10.0 > 0.1 * span for span in spans)

@@ -8,8 +8,11 @@ import pytest
 
 from engine.datasets import write_csv
 from engine.paper.cli import main
-from engine.paper.experiments import TINY
-from engine.mpl import MPLSession
+from engine.paper.experiments import TINY, source
+from engine.paper.runs import task_pipeline
+from engine.paper.streams import load_stream, stream_ranges
+from engine.paper.verdicts import VERDICTS
+from engine.mpl import MPLSession, SENSOR_GROUPS
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +60,9 @@ def test_trials_have_one_value_per_trial_and_period(results):
         assert all(len(v) == TINY.n_trials for v in errors["normalised_per_period"].values())
         for fault in ("experiment2", "experiment3"):
             assert len(results[fault][learner]["working"]["paper_mean"]) == TINY.fault_trials
+            assert len(results["comparison"][fault][learner]["working"]["paper_mean"]) == TINY.n_variant_trials
+        assert len(results["experiment2_relative"][learner]["working"]["paper_mean"]) == TINY.n_variant_trials
+        assert len(results["experiment1"][learner]["per_step_mean"]["paper"]) == results["config"]["n_steps"]
 
 
 def test_step_size_snapshots(results):
@@ -80,13 +86,81 @@ def test_sensitivity_curves(results):
         assert np.all(np.isfinite(curve["normalised"]))
 
 
-def test_findings_table(results, tiny_run):
+def test_sensitivity_curves_are_accumulated(results):
+    curves = results["experiment4"]["curves"]
+    for curve in curves.values():
+        assert len(curve["paper_accumulated"]) == len(TINY.sensitivity_factors)
+        # the accumulated RMSE is the mean over steps times the steps counted (NaN steps aside)
+        assert curve["normalised_accumulated"][0] == pytest.approx(curve["normalised"][0] * results["config"]["n_steps"],
+                                                                   rel=0.01)
+
+
+def test_findings_carry_intervals_and_three_way_verdicts(results, tiny_run):
     rows = results["findings"]
     assert len(rows) >= 20
-    assert all(set(row) == {"claim", "paper", "ours", "holds"} for row in rows)
-    assert all(row["holds"] in (True, False, "not tested") for row in rows)
+    fields = {"claim", "paper", "ours", "statistic", "estimate", "interval", "region", "basis", "verdict"}
+    assert all(set(row) == fields for row in rows + results["variant_findings"])
+    assert all(row["verdict"] in VERDICTS for row in rows)
+    with_interval = [row for row in rows if row["interval"] is not None]
+    assert len(with_interval) >= 15
+    assert all(low <= high for low, high in (row["interval"] for row in with_interval))
+    assert any("trials" in row["basis"] for row in rows) and any("time blocks" in row["basis"] for row in rows)
+    tags = {row["claim"].rsplit("[", 1)[-1] for row in results["variant_findings"]}
+    assert any("per-stream" in tag for tag in tags) and any("relative to the range" in tag for tag in tags)
     markdown = (tiny_run / "report.md").read_text()
-    assert "| claim of the paper | paper | ours | holds |" in markdown
+    assert "| claim of the paper | paper | ours | statistic [95 % interval] | holds if | basis | verdict |" in markdown
+
+
+def test_tiny_is_a_smoke_test_whose_verdicts_are_not_counted(results, tiny_run, capsys):
+    assert results["smoke_test"] is True
+    for name in ("report.md", "report.html"):
+        text = (tiny_run / name).read_text()
+        assert "SMOKE TEST" in text and "claims tested hold" not in text
+    assert main(["--tiny", "--out", str(tiny_run)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("SMOKE TEST") and "claims tested hold" not in printed
+
+
+def test_the_verdicts_are_deterministic(results, tiny_run):
+    from engine.paper.findings import findings
+
+    again = json.loads(json.dumps(findings(results)))  # the intervals are seeded
+    assert [row["interval"] for row in again] == [row["interval"] for row in results["findings"]]
+
+
+def test_the_report_says_which_normalisation_and_counts_the_clipped_readings(results, tiny_run):
+    summary = results["normalisation"]
+    assert (summary["name"], summary["comparison"]) == ("healthy-range", "per-stream")
+    clipped = summary["clipped"]
+    n = results["config"]["n_steps"]
+    assert sum(clipped["broken"]["healthy-range"]) > 3 * n  # N(0, 10) lies almost wholly outside the ranges
+    assert sum(clipped["stuck-relative"]["healthy-range"]) == 0  # mid-range, 0.5 % noise: never clipped
+    assert all(count <= 1 for count in clipped["stuck"]["per-stream"])  # only the own maximum, mapped below 1
+    markdown = (tiny_run / "report.md").read_text()
+    assert "## Normalisation of the faulty streams" in markdown and "N(1, 0.5) inside the healthy range" in markdown
+
+
+@pytest.mark.parametrize("normalisation", ["healthy-range", "per-stream"])
+def test_stuck_and_broken_coder_inputs(normalisation):
+    """Under the default (fixed ranges) the paper's stuck and broken elbows are different inputs to the
+    coder; normalised per stream they are the same (to rounding) and code to the same features."""
+    inputs, features = {}, {}
+    for fault in ("stuck", "broken"):
+        described = source(TINY, None, 0, fault, normalisation)
+        stream = load_stream(described)
+        pipeline = task_pipeline(stream_ranges(described, stream), {"n": 300, "eta": 0.05, "seed": 0},
+                                 stream.sensor_names)
+        inputs[fault] = pipeline.normalise(stream.values)
+        features[fault] = pipeline.coder.encode_batch(inputs[fault])
+    elbow = list(SENSOR_GROUPS["elbow"])
+    difference = np.abs(inputs["stuck"] - inputs["broken"])
+    assert difference[:, [i for i in range(108) if i not in elbow]].max() == 0.0  # the healthy sensors agree
+    if normalisation == "healthy-range":
+        assert difference[:, elbow].mean() > 0.1 and np.mean(difference[:, elbow] > 0.01) > 0.25
+        assert not np.array_equal(features["stuck"], features["broken"])
+    else:
+        assert difference.max() < 1e-12
+        assert np.array_equal(features["stuck"], features["broken"])
 
 
 def test_rerun_resumes_without_redoing_runs(tiny_run, results, capsys):

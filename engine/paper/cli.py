@@ -70,6 +70,8 @@ def main(argv=None) -> int:
     stream = load_stream(source(config, args.data, 0))
     findings = write_report(results, stream, out_dir)
     print(f"report written to {out_dir} in {results['wall_seconds']:.0f} s", file=sys.stderr)
+    if config.name == "tiny":
+        print("SMOKE TEST (--tiny): the verdicts below exercise the code and are not counted.")
     print(findings_markdown(findings))
     return 0
 

@@ -58,6 +58,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -252,7 +253,10 @@ def summarise_trials(tasks: list[dict], results: list[list[dict]]) -> dict:
         if not learner["working"]["paper_mean"]:
             del learner["working"]
         # Figure 3's distributions: the per-step RMSE averaged over trials (the paper's "average over 30 runs").
-        learner["per_step_mean"] = {kind: np.nanmean(np.array(steps), axis=0) for kind, steps in learner["per_step"].items()}
+        with warnings.catch_warnings():  # a step where every trial's error is NaN stays NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            learner["per_step_mean"] = {kind: np.nanmean(np.array(steps), axis=0)
+                                        for kind, steps in learner["per_step"].items()}
         del learner["per_step"]
     return out
 
