@@ -6,10 +6,13 @@ core engine imports this package.
 
 - :mod:`engine.paper.experiments`: the four experiments' sizes (``TINY``, ``QUICK``,
   ``FULL``), tasks and summaries, and :func:`~engine.paper.experiments.run_all`;
-- :mod:`engine.paper.runs`: one task's runs, learned with :class:`engine.pipeline.HordePipeline`'s
-  normaliser and coder, cached under ``runs/`` and scheduled on a process pool;
-- :mod:`engine.paper.streams`: the simulated (or recorded) stream of a run and its faults;
-- :mod:`engine.paper.findings`: each claim of the paper against ours;
-- :mod:`engine.paper.report`: ``report.html`` (plotly, self-contained), ``report.md``, ``results.json``;
+- :mod:`engine.paper.runs`: one task's runs, each learned through :class:`engine.pipeline.HordePipeline`
+  (``learn_batch``), cached under ``runs/`` and scheduled on a process pool;
+- :mod:`engine.paper.streams`: the simulated (or recorded) stream of a run, its faults and the
+  coder's normalisation of it (fixed healthy ranges by default, or per stream);
+- :mod:`engine.paper.findings`: each claim of the paper against ours, with its interval and verdict
+  (:mod:`engine.paper.verdicts`: the bootstrap, the tolerances' regions, three outcomes);
+- :mod:`engine.paper.report`: ``report.html`` (plotly, self-contained; its figures:
+  :mod:`engine.paper.figures`), ``report.md``, ``results.json``;
 - :mod:`engine.paper.cli`: ``hordewatch reproduce`` (also ``python -m engine.paper``).
 """

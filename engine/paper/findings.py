@@ -17,6 +17,9 @@ Tolerances: an ordering ("rises", "falls", "is lower") must be material, a ratio
 a discrete outcome (which setting is best) is decided on the fraction of resamples in which
 it is true: holds at >= 95 %, does not hold at <= 5 %.
 
+(One file over 400 lines: every claim of the paper in one place, to be read top to bottom
+beside the paper.)
+
 Examples
 --------
 >>> row = _finding("a claim", "paper says 1", "we see 2", "x", 2.0, (1.5, 2.5), "x <= 1", "3 trials", "does not hold")
