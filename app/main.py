@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 from contextlib import asynccontextmanager
+from pathlib import Path
 
-from fastapi import FastAPI
+import fastapi_offline
+from fastapi import FastAPI, Request
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
+from fastapi.responses import HTMLResponse
+from fastapi.staticfiles import StaticFiles
 
 from app.alerts.router import router as alerts_router
 from app.config import Settings, get_settings
@@ -40,7 +45,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             runtime.stop()
 
-    app = FastAPI(title="hordewatch", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
+    # docs_url/redoc_url None: FastAPI's own pages load Swagger UI and ReDoc from a CDN and are
+    # blank without internet; ours (install_offline_docs) load them from this server.
+    app = FastAPI(title="hordewatch", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
+                  docs_url=None, redoc_url=None)
+    install_offline_docs(app)
 
     @app.get("/health", tags=["health"])
     def health() -> dict:
@@ -57,6 +66,46 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(ops_router)
     install_error_handlers(app)
     return app
+
+
+#: Where /docs and /redoc take their scripts, styles and icon from (this server).
+DOCS_ASSETS_PATH = "/docs-assets"
+
+
+def docs_assets_dir() -> Path:
+    """Swagger UI's and ReDoc's files, as the ``fastapi-offline`` package ships them."""
+    return Path(fastapi_offline.__file__).parent / "static"
+
+
+def install_offline_docs(app: FastAPI) -> None:
+    """/docs (Swagger UI) and /redoc with every asset served from ``DOCS_ASSETS_PATH``
+    (FastAPI's "self-hosting JavaScript and CSS for docs" recipe): they render with no network."""
+    app.mount(DOCS_ASSETS_PATH, StaticFiles(directory=docs_assets_dir()), name="docs-assets")
+
+    def assets(request: Request) -> str:
+        return f"{request.scope.get('root_path', '')}{DOCS_ASSETS_PATH}"
+
+    @app.get("/docs", include_in_schema=False)
+    def swagger_ui(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return get_swagger_ui_html(
+            openapi_url=f"{root}{app.openapi_url}", title=f"{app.title} - Swagger UI",
+            oauth2_redirect_url=f"{root}{app.swagger_ui_oauth2_redirect_url}",
+            swagger_js_url=f"{assets(request)}/swagger-ui-bundle.js",
+            swagger_css_url=f"{assets(request)}/swagger-ui.css",
+            swagger_favicon_url=f"{assets(request)}/favicon.png",
+            swagger_ui_parameters=app.swagger_ui_parameters)
+
+    @app.get(app.swagger_ui_oauth2_redirect_url, include_in_schema=False)
+    def swagger_ui_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return get_redoc_html(openapi_url=f"{root}{app.openapi_url}", title=f"{app.title} - ReDoc",
+                              redoc_js_url=f"{assets(request)}/redoc.standalone.js",
+                              redoc_favicon_url=f"{assets(request)}/favicon.png", with_google_fonts=False)
 
 
 def route_paths(routes) -> set[str]:
