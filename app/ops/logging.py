@@ -3,7 +3,11 @@
 Configured at app start-up (after uvicorn has set up its own loggers), for uvicorn's
 loggers and hordewatch's. Every handler gets a filter that redacts bearer tokens,
 ``token=`` query values (a device may authenticate with ``?token=``, and uvicorn logs
-the request line) and the configured admin/viewer tokens wherever they appear.
+the request line), the value of any ``"token"`` key of a JSON text (at debug level the
+WebSocket layer logs each frame, and the dashboard socket's first message is
+``{"token": ...}``: an admin, viewer or, by mistake, a device's ingest token; the frame is
+logged cut short, so the value may lack its closing quote) and the configured admin/viewer
+tokens wherever they appear.
 """
 
 from __future__ import annotations
@@ -16,11 +20,15 @@ from datetime import datetime, timezone
 REDACTED = "[redacted]"
 _BEARER = re.compile(r"(?i)(bearer\s+)[^\s'\",]+")
 _TOKEN_QUERY = re.compile(r"(?i)([?&](?:token|access_token)=)[^&\s'\"]+")
+# "token", "ingest_token", "access_token" ... as a JSON (or Python repr) key, quoted value: the
+# value up to its closing quote, or to the end of a line cut short ("...'" of a logged frame).
+_TOKEN_KEY = re.compile(r"""(?i)(["']?[a-z_]*token["']?\s*:\s*\\?["'])(?:\\.|[^"'\\\s])*""")
 LOGGERS = ("uvicorn", "uvicorn.error", "uvicorn.access", "hordewatch")
 
 
 def redact(text: str, secrets: tuple[str, ...] = ()) -> str:
     text = _TOKEN_QUERY.sub(r"\1" + REDACTED, _BEARER.sub(r"\1" + REDACTED, text))
+    text = _TOKEN_KEY.sub(r"\1" + REDACTED, text)
     for secret in secrets:
         if secret:
             text = text.replace(secret, REDACTED)
