@@ -139,12 +139,28 @@ class Settings(EngineSettings):
         0.0005, gt=0, description="sys.setswitchinterval of the server (Python's default: 0.005).")
 
     # --- input limits ------------------------------------------------------------------
-    max_message_bytes: int = Field(1 << 20, ge=64, description="Largest WebSocket message accepted.")
+    # 4 MiB: a JSON batch of max_frames_per_message (1,000) full-precision readings of the MPL's
+    # 108 sensors is 2.15 MB (about 20 bytes per value), so the two defaults agree with room to
+    # spare; as binary records the same batch is 880 kB. (At 1 MiB only 400 such frames fit.)
+    max_message_bytes: int = Field(
+        4 << 20, ge=64, description="Largest WebSocket message accepted (4 MiB: 1,000 JSON frames of "
+        "108 full-precision values fit, about 20 bytes a value).")
     max_model_bytes: int = Field(
         2 * 1024**3, ge=1, description="Largest learner state a new device may have: the Horde's arrays, "
         "engine.profile.state_bytes(profile, sensors), what each checkpoint holds (a running learner "
         "needs about twice this in memory). A device over it is refused with a 422 naming engine.prototypes.")
-    max_frames_per_message: int = Field(1000, ge=1)
+    max_frames_per_message: int = Field(1000, ge=1, description="Most frames in one ingest message.")
+    max_seq_gap: int = Field(
+        1_000_000_000, ge=1, le=2**62, description="Largest step from a device's last stored seq (or, with "
+        "nothing stored, from -1) to its next frame's, and between frames of one message; a frame beyond it "
+        "is refused (seq_gap_too_large), so that no frame can jump to 2**63 - 1 and block the device.")
+    ingest_idle_timeout_seconds: float = Field(
+        300.0, ge=0, description="An ingest socket that sends no message for this long is closed (code 4408, "
+        "a reason naming the timeout): half-open and abandoned sockets do not pile up. 0: never.")
+    ws_ping_interval_seconds: float = Field(
+        20.0, gt=0, description="The server pings every WebSocket this often (the WebSocket layer's keepalive).")
+    ws_ping_timeout_seconds: float = Field(
+        20.0, gt=0, description="A WebSocket whose pong has not come this long after a ping is closed (1011).")
     max_consecutive_errors: int = Field(
         10, ge=1, description="Invalid messages in a row before the socket is closed (1008)."
     )
@@ -217,6 +233,14 @@ class Settings(EngineSettings):
     webhook_backoff_seconds: float = Field(
         1.0, ge=0, description="Wait before the second attempt; it doubles before each further one.")
     webhook_timeout_seconds: float = Field(5.0, gt=0, description="Timeout of one webhook request.")
+    webhook_repeat_seconds: float = Field(
+        4 * 3600.0, gt=0, description="A firing alert is notified again this long after its last "
+        "notification while it fires (Alertmanager's repeat_interval), and once soon after the server "
+        "starts (a notification may have been lost with the previous process).")
+    external_url: str | None = Field(
+        None, description="The URL people reach this server at (e.g. https://hordewatch.example.org); webhooks "
+        "send it as externalURL and build each alert's absolute generatorURL on it. Default: "
+        "http://<host>:<port>.")
     webhook_queue_size: int = Field(
         1000, ge=1, description="Notifications queued per receiver; beyond it new ones are dropped (and "
         "counted and logged), so that a dead receiver never holds up the detector.")
@@ -237,6 +261,24 @@ class Settings(EngineSettings):
             if scheme not in ("http", "https") or not rest.strip("/"):
                 raise ValueError(f"webhook URL {url!r} is not an http:// or https:// URL")
         return urls
+
+    @field_validator("external_url")
+    @classmethod
+    def _check_external_url(cls, url: str | None) -> str | None:
+        if url is None or not url.strip():
+            return None
+        scheme, _, rest = url.partition("://")
+        if scheme not in ("http", "https") or not rest.strip("/"):
+            raise ValueError(f"external URL {url!r} is not an http:// or https:// URL")
+        return url.rstrip("/")
+
+    @property
+    def resolved_external_url(self) -> str:
+        """external_url, else http://<host>:<port> (what a browser on this machine reaches)."""
+        if self.external_url:
+            return self.external_url
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}"
 
     # --- dashboard ---------------------------------------------------------------------
     dashboard_push_interval_seconds: float = Field(

@@ -4,10 +4,17 @@ Text messages are JSON: one frame ``{"seq": int, "t": float, "values": [float, .
 batch ``{"frames": [frame, ...]}``, or a JSON list of frames. Binary messages are whole
 records of little-endian ``int64 seq, float64 t, float64 values[n_sensors]``.
 A message is accepted or refused whole; a refusal names the problem and the frame.
+
+What a frame must be (besides its shape): every key at most once in an object; ``seq`` a
+non-negative 64-bit integer, increasing within a message, and no more than ``max_seq_gap``
+above the previous frame's (or the last stored seq; :mod:`app.ingest.service` checks that);
+``t`` the device's time in seconds, finite, ``0 <= t <= MAX_T`` and non-decreasing: within a
+message, and (the service checks) not below the device's last stored ``t``.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 
@@ -15,6 +22,9 @@ import numpy as np
 import pydantic_core
 
 FRAME_FIELDS = ("seq", "t", "values")
+#: The largest device time accepted, in seconds (~317 years: Unix time in seconds fits, in
+#: milliseconds does not). Alert timers and time-range queries read ``t`` as seconds.
+MAX_T = 1e10
 
 
 class ErrorCode:
@@ -29,6 +39,10 @@ class ErrorCode:
     NON_FINITE_VALUE = "non_finite_value"
     SEQ_NOT_INCREASING = "seq_not_increasing"
     SEQ_CONFLICT = "seq_conflict"
+    SEQ_GAP_TOO_LARGE = "seq_gap_too_large"
+    DUPLICATE_KEY = "duplicate_key"
+    T_OUT_OF_RANGE = "t_out_of_range"
+    T_DECREASING = "t_decreasing"
     STORAGE_UNAVAILABLE = "storage_unavailable"
     RATE_LIMITED = "rate_limited"
 
@@ -67,7 +81,8 @@ def encode_binary(seqs, times, values) -> bytes:
     return records.tobytes()
 
 
-def parse_message(message: str | bytes, sensor_names: list[str], max_bytes: int, max_frames: int) -> Frames:
+def parse_message(message: str | bytes, sensor_names: list[str], max_bytes: int, max_frames: int,
+                  max_seq_gap: int | None = None) -> Frames:
     size = len(message.encode() if isinstance(message, str) else message)
     if size > max_bytes:
         raise FrameError(ErrorCode.MESSAGE_TOO_LARGE,
@@ -86,6 +101,19 @@ def parse_message(message: str | bytes, sensor_names: list[str], max_bytes: int,
         raise FrameError(ErrorCode.SEQ_NOT_INCREASING,
                          f"frame {bad} has seq {int(frames.seqs[bad])}, not above the previous frame's "
                          f"seq {int(frames.seqs[bad - 1])}", int(frames.seqs[bad]))
+    if max_seq_gap is not None and steps.size and np.any(steps > max_seq_gap):
+        bad = int(np.argmax(steps > max_seq_gap)) + 1
+        raise FrameError(ErrorCode.SEQ_GAP_TOO_LARGE,
+                         f"frame {bad} has seq {int(frames.seqs[bad])}, {int(steps[bad - 1])} above the previous "
+                         f"frame's seq {int(frames.seqs[bad - 1])}; the largest gap accepted is max_seq_gap = "
+                         f"{max_seq_gap}", int(frames.seqs[bad]))
+    backwards = np.diff(frames.times) < 0
+    if backwards.any():
+        bad = int(np.argmax(backwards)) + 1
+        raise FrameError(ErrorCode.T_DECREASING,
+                         f"frame {bad} (seq {int(frames.seqs[bad])}) has t {float(frames.times[bad])!r}, below the previous "
+                         f"frame's t {float(frames.times[bad - 1])!r}; t (device time) must not decrease",
+                         int(frames.seqs[bad]))
     return frames
 
 
@@ -109,6 +137,7 @@ def _parse_json(message: str, sensor_names: list[str], max_frames: int) -> Frame
         document = pydantic_core.from_json(message)  # parses floats exactly, as Python's json does
     except ValueError as error:
         raise FrameError(ErrorCode.MALFORMED_JSON, f"message is not valid JSON: {error}") from None
+    _refuse_duplicate_keys(message, document)
     if isinstance(document, dict) and "frames" in document:
         extra = sorted(set(document) - {"frames"})
         if extra:
@@ -134,6 +163,48 @@ def _parse_json(message: str, sensor_names: list[str], max_frames: int) -> Frame
     for index, frame in enumerate(document):
         seqs[index], times[index], values[index] = _check_frame(index, frame, sensor_names)
     return Frames(seqs, times, values)
+
+
+class _DuplicateKey(ValueError):
+    def __init__(self, key: str, pairs: list):
+        super().__init__(key)
+        self.key = key
+        seq = dict(pairs).get("seq")
+        self.seq = seq if type(seq) is int and 0 <= seq < 2**63 else None
+
+
+def _unique_pairs(pairs: list) -> dict:
+    seen = set()
+    for key, _ in pairs:
+        if key in seen:
+            raise _DuplicateKey(key, pairs)
+        seen.add(key)
+    return dict(pairs)
+
+
+def _refuse_duplicate_keys(message: str, document) -> None:
+    """Refuse an object with a key twice (``{"seq": 1, "seq": 2}``; a JSON parser keeps one of them).
+
+    Fast path: the parsed batch and frame objects hold K keys; the text has at least one colon
+    per key it spells (more if a string holds a colon). If it has exactly K colons, no key was
+    spelt twice anywhere. Otherwise the message is parsed again keeping every key, to know.
+    """
+    frames = document.get("frames") if isinstance(document, dict) else document
+    counted = len(document) if isinstance(document, dict) and frames is not document else 0
+    if isinstance(frames, dict):
+        counted += len(frames)
+    elif isinstance(frames, list):
+        counted += sum(len(frame) for frame in frames if isinstance(frame, dict))
+    if message.count(":") == counted:
+        return
+    try:
+        json.loads(message, object_pairs_hook=_unique_pairs)
+    except _DuplicateKey as duplicate:
+        raise FrameError(ErrorCode.DUPLICATE_KEY,
+                         f"key {duplicate.key!r} appears more than once in one object of the message; "
+                         f"each key may appear once", duplicate.seq) from None
+    except (ValueError, RecursionError):  # what the parser above accepted and this one does not
+        pass
 
 
 def _is_number(value) -> bool:
@@ -182,8 +253,14 @@ def _check_finite(frames: Frames, sensor_names: list[str]) -> None:
     if bad_times.any():
         index = int(np.argmax(bad_times))
         raise FrameError(ErrorCode.NON_FINITE_VALUE,
-                         f"frame {index} (seq {int(frames.seqs[index])}): t is {frames.times[index]!r}, not finite",
+                         f"frame {index} (seq {int(frames.seqs[index])}): t is {float(frames.times[index])!r}, not finite",
                          int(frames.seqs[index]))
+    out_of_range = (frames.times < 0) | (frames.times > MAX_T)
+    if out_of_range.any():
+        index = int(np.argmax(out_of_range))
+        raise FrameError(ErrorCode.T_OUT_OF_RANGE,
+                         f"frame {index} (seq {int(frames.seqs[index])}): t is {float(frames.times[index])!r}; t (device "
+                         f"time in seconds) must be within 0 <= t <= {MAX_T:g}", int(frames.seqs[index]))
     bad_values = ~np.isfinite(frames.values)
     if bad_values.any():
         index, position = (int(i) for i in np.argwhere(bad_values)[0])

@@ -22,6 +22,9 @@ router = APIRouter(tags=["ingest"])
 
 INGEST_PATH = "/ws/devices/{device_id}/ingest"
 POLICY_VIOLATION = 1008
+#: Application close code (4000-4999) of an ingest socket that sent nothing for
+#: ingest_idle_timeout_seconds (408: HTTP's request timeout).
+IDLE_TIMEOUT = 4408
 
 
 @router.get(INGEST_PATH, status_code=status.HTTP_426_UPGRADE_REQUIRED,
@@ -39,14 +42,17 @@ def ingest_websocket_protocol(device_id: int) -> JSONResponse:
       a batch `{"frames": [frame, ...]}`, or a JSON list of frames; or
     - a binary message: whole records of little-endian `int64 seq, float64 t, float64 values[n_sensors]`.
 
-    `seq` must increase. Each message is answered, in order, by
+    `seq` must increase, by at most `max_seq_gap` from the last stored seq (from -1 when nothing is
+    stored) and between frames. `t` is the device's time in seconds: finite, `0 <= t <= 1e10`, and
+    non-decreasing (within a message, and not below the last stored reading's t). Each key appears
+    at most once in an object. Each message is answered, in order, by
     - `{"type": "ack", "seq": <last seq of the message>, "new": <frames newly stored>}` once its
       readings are committed to the readings log. Frames at or below the last stored seq that are exact
       resends of stored readings are acknowledged again and not learned twice (`new` counts the others);
     - or `{"type": "error", "seq": <offending seq or null>, "code": ..., "detail": ...}`: nothing of the
       message is stored. Codes: malformed_json, malformed_binary, message_too_large, too_many_frames,
-      unknown_field, missing_field, invalid_frame, wrong_value_count, non_finite_value,
-      seq_not_increasing, seq_conflict, storage_unavailable, rate_limited (over the device's readings/s;
+      unknown_field, missing_field, duplicate_key, invalid_frame, wrong_value_count, non_finite_value,
+      t_out_of_range, t_decreasing, seq_not_increasing, seq_gap_too_large, seq_conflict, storage_unavailable, rate_limited (over the device's readings/s;
       the detail names the limit and when to send again).
 
     While a device's readings waiting to be stored reach `max_queued_readings_per_device`, its sockets are
@@ -55,6 +61,9 @@ def ingest_websocket_protocol(device_id: int) -> JSONResponse:
 
     After `max_consecutive_errors` refused messages in a row the server closes with 1008 (policy
     violation) and a reason; a message beyond 4 x `max_message_bytes` is cut by the WebSocket layer (1009).
+    A socket that sends no message for `idle_timeout_seconds` (in the hello; 0: never) is closed with
+    4408 and a reason; one that answers no ping for `ws_ping_timeout_seconds` is closed by the WebSocket
+    layer (1011).
     """
     raise HTTPException(status.HTTP_426_UPGRADE_REQUIRED,
                         detail=f"{INGEST_PATH.format(device_id=device_id)} is a WebSocket endpoint")
@@ -93,10 +102,17 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
             "max_frames_per_message": settings.max_frames_per_message,
             "rate_limit_readings_per_second": settings.rate_limit_readings_per_second,
             "rate_limit_burst_readings": settings.rate_limit_burst_readings,
+            "max_seq_gap": settings.max_seq_gap, "idle_timeout_seconds": settings.ingest_idle_timeout_seconds,
         })
         consecutive_errors = 0
+        idle_timeout = settings.ingest_idle_timeout_seconds or None
         while True:
-            message = await websocket.receive()
+            try:
+                message = await asyncio.wait_for(websocket.receive(), idle_timeout)
+            except asyncio.TimeoutError:
+                await websocket.close(IDLE_TIMEOUT, f"idle: no message for {idle_timeout:g} s "
+                                                    f"(ingest_idle_timeout_seconds); reconnect to send again")
+                break
             if message["type"] == "websocket.disconnect":
                 break
             if hub.draining:  # not started: the device resends it after reconnecting
@@ -110,7 +126,7 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
                 data = message.get("bytes") or b""
             try:
                 frames = parse_message(data, sensor_names, settings.max_message_bytes,
-                                       settings.max_frames_per_message)
+                                       settings.max_frames_per_message, settings.max_seq_gap)
                 del data, message  # the parsed frames are what is kept while waiting
                 metrics.readings_received.inc(len(frames.seqs))
                 hub.check_rate(state, frames)

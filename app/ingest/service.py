@@ -135,6 +135,10 @@ class DeviceIngest:
     device_id: int
     sensor_names: list[str]
     last_stored_seq: int | None
+    # The t of the last stored reading: a new reading's t may not be below it.
+    last_stored_t: float | None = None
+    # A new reading's seq may be at most this far above the last stored seq (None: no bound).
+    max_seq_gap: int | None = None
     # Serialises accept-check-store for one device across its connections, so that two
     # sockets of one device can never both store the same seq.
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
@@ -173,9 +177,10 @@ class IngestHub:
         async with self._loading:
             state = self._devices.get(device_id)
             if state is None:
-                last = await asyncio.to_thread(self._last_stored_seq, device_id)
-                state = DeviceIngest(device_id, sensor_names, last)
+                last, last_t = await asyncio.to_thread(self._top_of_log, device_id)
+                state = DeviceIngest(device_id, sensor_names, last, last_t)
                 if settings is not None:
+                    state.max_seq_gap = settings.max_seq_gap
                     state.bucket = TokenBucket(settings.rate_limit_readings_per_second,
                                                settings.rate_limit_burst_readings)
                     state.max_queued_readings = settings.max_queued_readings_per_device
@@ -262,6 +267,16 @@ class IngestHub:
         with self.session_factory() as session:
             return _top_of_log(session, device_id)
 
+    def _top_of_log(self, device_id: int) -> tuple[int | None, float | None]:
+        """(seq, t) of the device's last stored reading, (None, None) if none."""
+        with self.session_factory() as session:
+            row = session.execute(select(Reading.seq, Reading.t).where(Reading.device_id == device_id)
+                                  .order_by(Reading.seq.desc()).limit(1)).first()
+        if row is None:
+            return None, None
+        seq, t = row  # (not row.t: Row.t is the row as a tuple)
+        return int(seq), float(t)
+
     async def forget(self, device_id: int, reason: str) -> None:
         """The device was deleted: close its sockets."""
         state = self._devices.pop(device_id, None)
@@ -296,6 +311,7 @@ class IngestHub:
                                      int(frames.seqs[-1])) from None
             new = slice(n_resent, len(frames.seqs))
             if new.start < new.stop:
+                self._check_new(state, frames, new.start)
                 received_at = utc_now()
                 rows = [
                     {"device_id": state.device_id, "seq": int(seq), "t": float(t),
@@ -310,13 +326,32 @@ class IngestHub:
                                      "the readings could not be stored; nothing was acknowledged, send them again",
                                      int(frames.seqs[-1])) from None
                 state.last_stored_seq = int(frames.seqs[-1])
+                state.last_stored_t = float(frames.times[-1])
             return Accepted(int(frames.seqs[-1]), new.stop - new.start)
+
+    @staticmethod
+    def _check_new(state: DeviceIngest, frames: Frames, first: int) -> None:
+        """The first new frame continues the log: its seq at most ``max_seq_gap`` above the last
+        stored seq (one jump to 2**63 - 1 would block the device for good), its t not below the
+        last stored t (parse_message checked the frames after it against it)."""
+        seq, t = int(frames.seqs[first]), float(frames.times[first])
+        last = -1 if state.last_stored_seq is None else state.last_stored_seq
+        if state.max_seq_gap is not None and seq - last > state.max_seq_gap:
+            after = ("the last stored seq " + str(last)) if state.last_stored_seq is not None else \
+                "-1 (nothing is stored yet: the first seq is counted from -1)"
+            raise FrameError(ErrorCode.SEQ_GAP_TOO_LARGE,
+                             f"frame {first} has seq {seq}, {seq - last} above {after}; the largest gap "
+                             f"accepted is max_seq_gap = {state.max_seq_gap}", seq)
+        if state.last_stored_t is not None and t < state.last_stored_t:
+            raise FrameError(ErrorCode.T_DECREASING,
+                             f"frame {first} (seq {seq}) has t {t!r}, below the last stored t {state.last_stored_t!r} "
+                             f"(seq {state.last_stored_seq}); t (device time) must not decrease", seq)
 
     async def _reload_last_stored_seq(self, state: DeviceIngest) -> None:
         # A failed commit may still have landed (the connection died after COMMIT): read the
         # top of the log again, so that the resend is recognised as one.
         try:
-            state.last_stored_seq = await asyncio.to_thread(self._last_stored_seq, state.device_id)
+            state.last_stored_seq, state.last_stored_t = await asyncio.to_thread(self._top_of_log, state.device_id)
         except Exception:
             pass
 
