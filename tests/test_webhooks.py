@@ -1,11 +1,14 @@
 """The webhook notifier against a real local HTTP receiver: payloads, retries with backoff,
-a hanging receiver that never holds up ``notify``, a full queue."""
+a hanging receiver that never holds up ``notify``, a full queue, absolute URLs, repeats of a
+firing alert; and through a real server (SQLite and Postgres): a firing alert notified again
+every repeat interval and after a restart."""
 
 from __future__ import annotations
 
 import json
 import threading
 import time
+import uuid
 from dataclasses import replace
 from datetime import datetime, timezone
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -14,6 +17,7 @@ import pytest
 
 from app.alerts.service import AlertTransition
 from app.alerts.webhooks import NOT_ENDED, WebhookNotifier
+from conftest import ServerProcess, stream_frames
 
 STARTED = datetime(2026, 3, 1, 12, 0, 0, tzinfo=timezone.utc)
 FIRED = datetime(2026, 3, 1, 12, 1, 0, tzinfo=timezone.utc)
@@ -164,7 +168,7 @@ def test_a_failing_receiver_gets_it_on_the_third_attempt_with_backoff(receiver, 
     assert attempts[0][1] == attempts[1][1] == attempts[2][1]  # the same notification each time
     (first, _), (second, _), (third, _) = attempts
     assert second - first >= 0.2 and third - second >= 0.4  # the backoff doubles
-    assert notifier.stats == {"queued": 1, "delivered": 1, "retried": 2, "failed": 0, "dropped": 0}
+    assert notifier.stats == {"queued": 1, "delivered": 1, "retried": 2, "failed": 0, "dropped": 0, "repeated": 0}
 
 
 def test_attempts_stop_at_max_attempts_and_a_refusal_is_not_retried(receiver, make_notifier):
@@ -213,3 +217,104 @@ def test_stop_gives_up_retrying(receiver):
     wait_for(lambda: len(receiver.received("/flaky")) == 1, "the first attempt")
     notifier.stop(timeout=10)  # without giving up, the next attempt would come in 30 s
     assert notifier.stats["failed"] == 1 and len(receiver.received("/flaky")) == 1
+
+
+def test_generator_url_is_absolute_and_external_url_is_the_servers(receiver, make_notifier):
+    notifier = make_notifier(receiver.url("/ok"), external_url="https://hordewatch.example.org/")
+    notifier.notify([transition(alert_id=7)])
+    wait_for(lambda: len(receiver.received("/ok")) == 1, "the notification")
+    [(_, body)] = receiver.received("/ok")
+    assert body["externalURL"] == "https://hordewatch.example.org"
+    assert body["alerts"][0]["generatorURL"] == "https://hordewatch.example.org/api/alerts/7"
+
+
+def test_the_settings_give_the_external_url_default_and_set():
+    from app.config import Settings
+
+    notifier = WebhookNotifier.from_settings(Settings(_env_file=None, host="10.1.2.3", port=8123))
+    assert notifier.external_url == "http://10.1.2.3:8123"
+    notifier = WebhookNotifier.from_settings(Settings(_env_file=None, external_url="https://hw.example.org/x/"))
+    assert notifier.external_url == "https://hw.example.org/x"
+    with pytest.raises(ValueError, match="external URL"):
+        Settings(_env_file=None, external_url="hw.example.org")
+
+
+def test_a_firing_alert_is_notified_again_each_repeat_interval_until_it_resolves(receiver, make_notifier):
+    firing = [transition(alert_id=7, old="firing", new="firing")]
+    notifier = make_notifier(receiver.url("/ok"), repeat_seconds=0.5, firing_alerts=lambda: list(firing))
+    # Found firing at the first look after start (as after a restart): notified at once.
+    wait_for(lambda: len(receiver.received("/ok")) == 1, "the notification at start")
+    wait_for(lambda: len(receiver.received("/ok")) == 3, "two repeats")
+    times = [at for at, _ in receiver.received("/ok")]
+    # Queued 0.5 s apart; delivered with some latency each (not every 0.05 s look, not in a burst).
+    assert all(later - earlier >= 0.3 for earlier, later in zip(times, times[1:])), times
+    for _, body in receiver.received("/ok"):
+        assert body["status"] == "firing" and [a["annotations"]["alert_id"] for a in body["alerts"]] == ["7"]
+    firing.clear()
+    notifier.notify([transition(alert_id=7, old="firing", new="resolved")])
+    wait_for(lambda: receiver.received("/ok")[-1][1]["status"] == "resolved", "the resolved notification")
+    count = len(receiver.received("/ok"))
+    time.sleep(1.5)
+    assert len(receiver.received("/ok")) == count  # no repeat after it resolved
+    assert notifier.stats["repeated"] == 3
+
+
+def test_a_fresh_firing_notification_restarts_the_repeat_interval(receiver, make_notifier):
+    firing: list = []
+    notifier = make_notifier(receiver.url("/ok"), repeat_seconds=1.0, firing_alerts=lambda: list(firing))
+    time.sleep(0.3)
+    firing.append(transition(alert_id=9, old="firing", new="firing"))
+    notifier.notify([transition(alert_id=9, old="pending", new="firing")])
+    wait_for(lambda: len(receiver.received("/ok")) == 2, "the firing notification and one repeat")
+    (first, _), (second, _) = receiver.received("/ok")
+    assert second - first >= 0.95  # the repeat waited a whole interval after the firing one
+
+
+# ------------------------------------------------------------- through a real server
+@pytest.fixture
+def hook_server(database_url, tmp_path, receiver):
+    servers = []
+
+    def start(**env) -> ServerProcess:
+        process = ServerProcess(database_url, tmp_path / "data", {
+            "HORDEWATCH_WEBHOOK_URLS": json.dumps([receiver.url("/ok")]),
+            "HORDEWATCH_EXTERNAL_URL": "https://hordewatch.example.org",
+            "HORDEWATCH_NO_DATA_SECONDS": "1", "HORDEWATCH_NO_DATA_CHECK_SECONDS": "0.2", **env})
+        process.start()
+        servers.append(process)
+        return process
+
+    yield start
+    for process in servers:
+        process.stop()
+
+
+def test_a_firing_alert_is_notified_again_by_the_server_and_after_its_restart(hook_server, receiver, mpl_session):
+    server = hook_server(HORDEWATCH_WEBHOOK_REPEAT_SECONDS="2")
+    device, token = server.create_device(name=f"hooked-{uuid.uuid4().hex[:6]}")
+    stream_frames(server, device["id"], token, mpl_session.frames(0, 5))
+
+    def notifications():
+        return [body for _, body in receiver.received("/ok")
+                if body["alerts"][0]["labels"]["device_id"] == str(device["id"])]
+
+    wait_for(lambda: len(notifications()) >= 1, "the no_data alert's notification")  # silent for 1 s
+    wait_for(lambda: len(notifications()) >= 2, "its repeat 2 s later")
+    first, repeat = notifications()[:2]
+    assert first["status"] == repeat["status"] == "firing"
+    assert first["externalURL"] == "https://hordewatch.example.org"
+    [alert] = first["alerts"]
+    assert alert["labels"]["kind"] == "no_data"
+    assert alert["generatorURL"] == f"https://hordewatch.example.org/api/alerts/{alert['annotations']['alert_id']}"
+    assert repeat["alerts"][0]["fingerprint"] == alert["fingerprint"]
+    server.stop()
+
+    before = len(notifications())
+    again = hook_server(HORDEWATCH_WEBHOOK_REPEAT_SECONDS="3600")  # no repeat due: the restart notifies
+    wait_for(lambda: len(notifications()) > before, "the notification after the restart")
+    after_restart = notifications()[before]
+    assert after_restart["status"] == "firing"
+    assert after_restart["alerts"][0]["fingerprint"] == alert["fingerprint"]
+    # Readings again: resolved, notified once, and never repeated after.
+    stream_frames(again, device["id"], token, mpl_session.frames(5, 10))
+    wait_for(lambda: notifications()[-1]["status"] == "resolved", "the resolved notification")

@@ -5,6 +5,16 @@ and returns, so a slow, failing or hanging receiver never holds up the learner t
 it, nor the other receivers. A delivery is retried with exponential backoff on connection
 errors, timeouts, 408, 429 and 5xx; other answers are final. When a queue is full the new
 notification is dropped, counted and logged.
+
+Repeats (Alertmanager's ``repeat_interval``): an alert still firing ``repeat_seconds`` after
+its last notification is notified again, and every alert firing when the server starts is
+notified once soon after the start (the previous process may have died before delivering;
+receivers deduplicate by fingerprint). The firing alerts are read from the database by
+:class:`FiringAlerts`; when each was last notified is kept in memory only (no column), which
+is why a restart notifies them all once.
+
+``generatorURL`` is absolute (``external_url`` + ``/api/alerts/<id>``) and ``externalURL``
+is ``external_url`` (the ``external_url`` setting, by default ``http://<host>:<port>``).
 """
 
 from __future__ import annotations
@@ -14,13 +24,17 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from datetime import datetime, timezone
 
 import httpx
+from sqlalchemy import select
 
+from app.alerts.models import Alert
 from app.alerts.service import KIND_WORDS, AlertTransition
 from app.config import Settings
+from app.database import make_engine, make_session_factory
+from app.devices.models import Device
 
 log = logging.getLogger("hordewatch.alerts.webhooks")
 
@@ -41,7 +55,7 @@ def _text(value) -> str:
     return "" if value is None else str(value)
 
 
-def alert_entry(transition: AlertTransition) -> dict:
+def alert_entry(transition: AlertTransition, external_url: str = "") -> dict:
     """One alert of a payload, as Alertmanager sends it."""
     status = "resolved" if transition.new_state == "resolved" else "firing"
     sensors = ",".join(transition.sensors)
@@ -72,14 +86,16 @@ def alert_entry(transition: AlertTransition) -> dict:
         },
         "startsAt": _rfc3339(transition.started_at),
         "endsAt": _rfc3339(transition.resolved_at if status == "resolved" else None),
-        "generatorURL": f"/api/alerts/{transition.alert_id}",
+        "generatorURL": f"{external_url}/api/alerts/{transition.alert_id}",
         "fingerprint": transition.fingerprint,
     }
 
 
-def webhook_payload(transitions: list[AlertTransition]) -> dict:
-    """The Alertmanager webhook (version 4) body for these alerts, all of one status."""
-    entries = [alert_entry(transition) for transition in transitions]
+def webhook_payload(transitions: list[AlertTransition], external_url: str = "") -> dict:
+    """The Alertmanager webhook (version 4) body for these alerts, all of one status.
+    ``external_url``: the server's URL (externalURL; generatorURL is built on it)."""
+    external_url = external_url.rstrip("/")
+    entries = [alert_entry(transition, external_url) for transition in transitions]
     status = "firing" if any(entry["status"] == "firing" for entry in entries) else "resolved"
     common = dict(entries[0]["labels"]) if entries else {}
     for entry in entries[1:]:
@@ -87,7 +103,7 @@ def webhook_payload(transitions: list[AlertTransition]) -> dict:
     return {
         "version": "4", "receiver": "hordewatch", "status": status, "alerts": entries,
         "groupKey": f"hordewatch:{status}", "groupLabels": {}, "commonLabels": common,
-        "commonAnnotations": {}, "externalURL": "", "truncatedAlerts": 0,
+        "commonAnnotations": {}, "externalURL": external_url, "truncatedAlerts": 0,
     }
 
 
@@ -163,28 +179,79 @@ class _Receiver:
                     redacted(self.url), attempt, reason)
 
 
+def firing_transition(alert: Alert, device_name: str, at: datetime) -> AlertTransition:
+    """A firing alert as a notification of it (firing -> firing: a repeat)."""
+    return AlertTransition(
+        alert_id=alert.id, device_id=alert.device_id, device_name=device_name, kind=alert.kind,
+        sensors=tuple(alert.sensors), severity=alert.severity, old_state="firing", new_state="firing",
+        summary=alert.summary, statistic=alert.statistic, threshold=alert.threshold, p_value=alert.p_value,
+        baseline_version=alert.baseline_version, started_at=alert.started_at, fired_at=alert.fired_at,
+        resolved_at=None, at=at, device_t=alert.last_seen_t)
+
+
+class FiringAlerts:
+    """Reads the alerts firing now from the database (its own small engine, made on first use)."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self._engine = None
+        self._session_factory = None
+
+    def __call__(self) -> list[AlertTransition]:
+        if self._session_factory is None:
+            self._engine = make_engine(self.settings)
+            self._session_factory = make_session_factory(self._engine)
+        now = datetime.now(timezone.utc)
+        with self._session_factory() as session:
+            rows = session.execute(select(Alert, Device.name).join(Device, Device.id == Alert.device_id)
+                                   .where(Alert.state == "firing").order_by(Alert.id)).all()
+            return [firing_transition(alert, name, now) for alert, name in rows]
+
+    def close(self) -> None:
+        if self._engine is not None:
+            self._engine.dispose()
+
+
 class WebhookNotifier:
     """Sends alert notifications to every configured receiver, never blocking the caller.
 
     ``stats`` counts queued, delivered, retried (attempts after the first), failed and
-    dropped (queue full, or still queued at shutdown) notifications, over all receivers.
+    dropped (queue full, or still queued at shutdown) notifications, over all receivers, and
+    repeated (repeat notifications queued, each counted in queued too).
+
+    ``firing_alerts`` (with ``repeat_seconds``): a callable returning the alerts firing now;
+    a thread re-notifies each one ``repeat_seconds`` after its last notification, and every
+    one it finds at its first look after start.
     """
 
     def __init__(self, urls: list[str], max_attempts: int = 5, backoff_seconds: float = 1.0,
-                 timeout_seconds: float = 5.0, queue_size: int = 1000):
+                 timeout_seconds: float = 5.0, queue_size: int = 1000, external_url: str = "",
+                 repeat_seconds: float | None = None,
+                 firing_alerts: Callable[[], list[AlertTransition]] | None = None):
         self.max_attempts = max_attempts
         self.backoff_seconds = backoff_seconds
         self.timeout_seconds = timeout_seconds
+        self.external_url = external_url.rstrip("/")
+        self.repeat_seconds = repeat_seconds
+        self.firing_alerts = firing_alerts
         self._stopping = threading.Event()
         self._stats_lock = threading.Lock()
-        self.stats = {"queued": 0, "delivered": 0, "retried": 0, "failed": 0, "dropped": 0}
+        self.stats = {"queued": 0, "delivered": 0, "retried": 0, "failed": 0, "dropped": 0, "repeated": 0}
         self._receivers = [_Receiver(self, url, queue_size) for url in urls]
         self._started = False
+        # Repeats: when each firing alert was last notified (monotonic), and the alerts whose
+        # resolution was notified (a repeat read before it must not follow it).
+        self._notified_lock = threading.Lock()
+        self._last_notified: dict[int, float] = {}
+        self._resolved: set[int] = set()
+        self._repeater = threading.Thread(target=self._repeat, name="webhook repeats", daemon=True)
 
     @classmethod
     def from_settings(cls, settings: Settings) -> "WebhookNotifier":
         return cls(settings.webhook_urls, settings.webhook_max_attempts, settings.webhook_backoff_seconds,
-                   settings.webhook_timeout_seconds, settings.webhook_queue_size)
+                   settings.webhook_timeout_seconds, settings.webhook_queue_size,
+                   external_url=settings.resolved_external_url, repeat_seconds=settings.webhook_repeat_seconds,
+                   firing_alerts=FiringAlerts(settings) if settings.webhook_urls else None)
 
     def _count(self, what: str, n: int = 1) -> None:
         with self._stats_lock:
@@ -194,27 +261,77 @@ class WebhookNotifier:
         self._started = True
         for receiver in self._receivers:
             receiver.thread.start()
+        if self._receivers and self.firing_alerts is not None and self.repeat_seconds:
+            self._repeater.start()
 
     def notify(self, transitions: Iterable[AlertTransition]) -> None:
         """Queue the notifications these transitions call for, to every receiver; return at once."""
         if not self._receivers or self._stopping.is_set():
             return
-        payloads = [webhook_payload(group) for group in notified(transitions) if group]
-        for payload in payloads:
-            for receiver in self._receivers:
-                try:
-                    receiver.queue.put_nowait(payload)
-                    self._count("queued")
-                except queue.Full:
-                    self._count("dropped")
-                    log.warning("webhook queue of %s is full (%d): a %s notification of %d alert(s) was dropped",
-                                redacted(receiver.url), receiver.queue.maxsize, payload["status"],
-                                len(payload["alerts"]))
+        firing, resolved = notified(transitions)
+        with self._notified_lock:
+            now = time.monotonic()
+            for transition in firing:
+                self._last_notified[transition.alert_id] = now
+            for transition in resolved:
+                self._last_notified.pop(transition.alert_id, None)
+                self._resolved.add(transition.alert_id)
+            for group in (firing, resolved):
+                if group:
+                    self._queue(webhook_payload(group, self.external_url))
+
+    def _repeat_due(self) -> None:
+        """Queue one notification of the firing alerts not notified for repeat_seconds (all of
+        them at the first look after start)."""
+        firing = self.firing_alerts()
+        with self._notified_lock:
+            now = time.monotonic()
+            ids = {transition.alert_id for transition in firing}
+            for alert_id in [alert_id for alert_id in self._last_notified if alert_id not in ids]:
+                del self._last_notified[alert_id]  # resolved (or deleted) meanwhile
+            due = [transition for transition in firing if transition.alert_id not in self._resolved
+                   and now - self._last_notified.get(transition.alert_id, -float("inf")) >= self.repeat_seconds]
+            if not due:
+                return
+            for transition in due:
+                self._last_notified[transition.alert_id] = now
+            self._count("repeated", len(due))
+            self._queue(webhook_payload(due, self.external_url))
+
+    def _repeat(self) -> None:
+        # A short look-again period, so that a repeat is late by at most a tenth of the interval.
+        every = min(self.repeat_seconds / 10, 10.0)
+        failing = False
+        while not self._stopping.is_set():
+            try:
+                self._repeat_due()
+                failing = False
+            except Exception as error:  # the database may be away for a while: try again
+                if not failing:
+                    log.warning("webhook repeats: could not read the firing alerts: %s", error)
+                failing = True
+            if self._stopping.wait(every):
+                return
+
+    def _queue(self, payload: dict) -> None:
+        for receiver in self._receivers:
+            try:
+                receiver.queue.put_nowait(payload)
+                self._count("queued")
+            except queue.Full:
+                self._count("dropped")
+                log.warning("webhook queue of %s is full (%d): a %s notification of %d alert(s) was dropped",
+                            redacted(receiver.url), receiver.queue.maxsize, payload["status"],
+                            len(payload["alerts"]))
 
     def stop(self, timeout: float | None = None) -> None:
         """Send what is queued (one attempt each, no more retries) for up to ``timeout`` seconds
         (default: the request timeout plus one second), then give up on the rest."""
         self._stopping.set()
+        if isinstance(self.firing_alerts, FiringAlerts):
+            if self._repeater.is_alive():
+                self._repeater.join(5.0)
+            self.firing_alerts.close()
         if not self._started:
             return
         deadline = time.monotonic() + (self.timeout_seconds + 1.0 if timeout is None else timeout)
