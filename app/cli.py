@@ -34,14 +34,16 @@ def _ensure_admin_token(settings: Settings) -> None:
     print(f"hordewatch: generated an admin token in {settings.admin_token_file}", file=sys.stderr)
 
 
-def _uvicorn_config(settings: Settings):
+def _uvicorn_config(settings: Settings, access_log: bool = True):
     import uvicorn
 
     from app.main import create_app
 
     return uvicorn.Config(create_app(settings), host=settings.host, port=settings.port,
                           log_level=settings.log_level, ws_max_size=settings.ws_protocol_max_bytes,
-                          lifespan="on", timeout_graceful_shutdown=30)
+                          ws_ping_interval=settings.ws_ping_interval_seconds,
+                          ws_ping_timeout=settings.ws_ping_timeout_seconds,
+                          access_log=access_log, lifespan="on", timeout_graceful_shutdown=30)
 
 
 def _migrate(settings: Settings) -> None:
@@ -73,8 +75,64 @@ def cmd_migrate(args: argparse.Namespace) -> None:
         upgrade(settings.resolved_database_url, args.revision)
 
 
+class AlertAnnouncer:
+    """What the demo prints of its device's alerts: each one firing, then resolved, once.
+
+    ``poll(http)`` reads the device's firing and resolved alerts through the REST API (an
+    admin ``httpx.AsyncClient``) and calls ``say`` with a line per change since the last poll.
+    Alerts resolved before the first poll are not told of; those firing then are.
+    """
+
+    def __init__(self, device_id: int, say):
+        self.device_id = device_id
+        self.say = say
+        self.told_firing: set[int] = set()
+        self.told_resolved: set[int] = set()
+        self.first = True
+
+    @staticmethod
+    def _describe(alert: dict) -> str:
+        statistic = (f"statistic {alert['statistic']:.3g}, threshold {alert['threshold']:.3g}"
+                     if alert["kind"] != "no_data" else f"silent for {alert['statistic']:.0f} s")
+        return f"alert {alert['id']} ({alert['severity']}): {alert['summary']} ({statistic})"
+
+    async def poll(self, http) -> None:
+        response = await http.get("/api/alerts", params={"device_id": self.device_id, "state": ["firing", "resolved"],
+                                                         "sort": "started_at", "order": "desc", "limit": 100})
+        response.raise_for_status()
+        alerts = sorted(response.json()["items"], key=lambda alert: alert["id"])
+        for alert in alerts:
+            alert_id = alert["id"]
+            if alert["state"] == "firing" and alert_id not in self.told_firing:
+                self.told_firing.add(alert_id)
+                self.say(f"  !!! ALERT FIRING: {self._describe(alert)}")
+            elif alert["state"] == "resolved" and alert_id not in self.told_resolved:
+                self.told_resolved.add(alert_id)
+                if self.first and alert_id not in self.told_firing:
+                    continue  # resolved before the demo (re)started
+                if alert_id in self.told_firing:
+                    self.say(f"  ... ALERT RESOLVED: alert {alert_id} ({alert['summary']})")
+                elif alert["fired_at"] is not None:  # fired and resolved between two polls
+                    self.told_firing.add(alert_id)
+                    self.say(f"  !!! ALERT FIRED AND RESOLVED: {self._describe(alert)}")
+        self.first = False
+
+    async def run(self, http, every_seconds: float = 2.0) -> None:
+        while True:
+            try:
+                await self.poll(http)
+            except Exception as error:  # the server may be busy or stopping: say so once, go on
+                self.say(f"  (could not read the alerts: {type(error).__name__}: {error})")
+            await asyncio.sleep(every_seconds)
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
-    settings = Settings(data_dir=Path(args.data_dir), database_url=None, port=args.port, host=args.host)
+    # The demo's console is for its announcements: no access-log line per dashboard call
+    # (the access log is off, see _demo) and uvicorn's connection notices only if asked for
+    # with HORDEWATCH_LOG_LEVEL.
+    log_level = {} if os.environ.get("HORDEWATCH_LOG_LEVEL") else {"log_level": "warning"}
+    settings = Settings(data_dir=Path(args.data_dir), database_url=None, port=args.port, host=args.host,
+                        **log_level)
     _ensure_admin_token(settings)
     _migrate(settings)
     try:
@@ -91,7 +149,7 @@ async def _demo(settings: Settings, args: argparse.Namespace) -> None:
     from app.runtime import resolve_admin_token
     from app.simulator import stream_simulated_mpl
 
-    server = uvicorn.Server(_uvicorn_config(settings))
+    server = uvicorn.Server(_uvicorn_config(settings, access_log=False))
     serving = asyncio.create_task(server.serve())
     while not server.started:
         if serving.done():
@@ -111,7 +169,10 @@ async def _demo(settings: Settings, args: argparse.Namespace) -> None:
             descriptor = os.open(device_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
             with os.fdopen(descriptor, "w") as handle:
                 json.dump(device, handle)
+        status = (await http.get(f"/api/devices/{device['id']}")).json().get("status") or {}
     device_id = device["id"]
+    # A restarted demo resumes after the last stored reading, perhaps past the baseline and the fault.
+    resume_seq = (status.get("last_stored_seq") if status.get("last_stored_seq") is not None else -1) + 1
     print(f"""
 hordewatch demo: a simulated Modular Prosthetic Limb (108 sensors) streams into device {device_id}
   dashboard        {base}/  (sign in with the admin token below)
@@ -133,6 +194,16 @@ The API wants 'Authorization: Bearer <admin token>'; the token is in {settings.a
 
         fault_seq = baseline_seq + args.fault_after
         fault = Broken.relative_to_range("elbow", start=fault_seq, seed=args.seed)
+    if fault is not None and resume_seq > fault_seq:
+        print(f"""The demo resumes at reading {resume_seq}, past the baseline (reading {baseline_seq}) and the fault:
+the elbow sensors have been broken since reading {fault_seq} (noise over 3x their range), and stay broken.
+Alerts are at {base}/api/alerts (and on the dashboard). A fresh demo: --data-dir <new folder>, or --fault none.
+""", flush=True)
+    elif resume_seq > baseline_seq:
+        print(f"The demo resumes at reading {resume_seq}, past the baseline (reading {baseline_seq}), at "
+              f"{args.speed:g}x real time" + (f"; the elbow sensors break at reading {fault_seq}." if fault else
+                                            "; no fault injected."), flush=True)
+    elif fault is not None:
         print(f"""The demo fast-forwards through the first {baseline_seq} readings (~{baseline_seq * 0.265 / 60:.0f} min
 of robot time): the warm-up and the healthy baseline. Then it streams at {args.speed:g}x real time and, at reading
 {fault_seq} (~{args.fault_after * 0.265 / args.speed:.0f} s later), BREAKS THE ELBOW SENSORS (noise over 3x their range):
@@ -142,6 +213,7 @@ Switch it off with --fault none.
     else:
         print(f"Fast-forwarding through the first {baseline_seq} readings (warm-up and baseline); no fault injected.",
               flush=True)
+    print("The console tells each alert of this device as it fires and as it resolves.", flush=True)
     announced = set()
 
     def progress(seq, client) -> None:
@@ -158,9 +230,12 @@ Switch it off with --fault none.
     streaming = asyncio.create_task(stream_simulated_mpl(ws_url, device["token"], seed=args.seed,
                                                          speed=args.speed, on_progress=progress,
                                                          fast_until_seq=baseline_seq, fault=fault))
-    await asyncio.wait({serving, streaming}, return_when=asyncio.FIRST_COMPLETED)
-    streaming.cancel()
-    await asyncio.gather(streaming, return_exceptions=True)
+    async with httpx.AsyncClient(base_url=base, headers=admin, timeout=30) as http:
+        announcing = asyncio.create_task(AlertAnnouncer(device_id, lambda line: print(line, flush=True)).run(http))
+        await asyncio.wait({serving, streaming}, return_when=asyncio.FIRST_COMPLETED)
+        for task in (streaming, announcing):
+            task.cancel()
+        await asyncio.gather(streaming, announcing, return_exceptions=True)
     if not serving.done():
         server.should_exit = True
     await serving
