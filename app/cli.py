@@ -118,11 +118,15 @@ class AlertAnnouncer:
         self.first = False
 
     async def run(self, http, every_seconds: float = 2.0) -> None:
+        failing = False
         while True:
             try:
                 await self.poll(http)
+                failing = False
             except Exception as error:  # the server may be busy or stopping: say so once, go on
-                self.say(f"  (could not read the alerts: {type(error).__name__}: {error})")
+                if not failing:
+                    self.say(f"  (could not read the alerts: {type(error).__name__}: {error})")
+                failing = True
             await asyncio.sleep(every_seconds)
 
 

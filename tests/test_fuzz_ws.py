@@ -71,7 +71,7 @@ def test_ws_fuzz_every_bad_message_refused_with_its_reason_and_model_unchanged(s
              if got.get("type") != "error" or got.get("code") != expected or not got.get("detail")]
     assert wrong == [], wrong[:5]
     codes = {expected for expected, _ in answers}
-    assert len(codes) == 11, codes
+    assert len(codes) == 15, codes  # the 11 first codes, and duplicate_key, t_*, seq_gap_too_large (issue 15)
     print(f"ws fuzz: {len(answers)} bad messages refused, codes {sorted(codes)}")
     after = server.model(device["id"])
     assert after["state_sha256"] == before["state_sha256"]

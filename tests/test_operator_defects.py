@@ -233,6 +233,52 @@ def test_a_socket_that_sends_is_not_idle(server):
     assert [answer["type"] for answer in run(scenario())] == ["ack"] * 4
 
 
+def _half_open(port: int, device_id: int, token: str):
+    """A WebSocket handshake over a raw TCP socket that then never answers anything (no pong):
+    what a peer that vanished without a FIN looks like to the server."""
+    import base64
+    import socket as sockets
+
+    raw = sockets.create_connection(("127.0.0.1", port), timeout=10)
+    key = base64.b64encode(os.urandom(16)).decode()
+    raw.sendall((f"GET /ws/devices/{device_id}/ingest HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+                 f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                 f"Sec-WebSocket-Version: 13\r\nAuthorization: Bearer {token}\r\n\r\n").encode())
+    answer = b""
+    while b"\r\n\r\n" not in answer:
+        answer += raw.recv(4096)
+    assert answer.startswith(b"HTTP/1.1 101"), answer
+    return raw
+
+
+def test_half_open_sockets_are_closed_by_the_ping_timeout(tmp_path):
+    """With the idle timeout off, the WebSocket layer's ping (HORDEWATCH_WS_PING_*) still closes
+    sockets whose peer answers nothing: 50 such sockets are all closed within interval + timeout."""
+    process = ServerProcess(f"sqlite:///{tmp_path / 'ping.db'}", tmp_path / "data", {
+        "HORDEWATCH_INGEST_IDLE_TIMEOUT_SECONDS": "0",
+        "HORDEWATCH_WS_PING_INTERVAL_SECONDS": "0.5", "HORDEWATCH_WS_PING_TIMEOUT_SECONDS": "1"})
+    process.start()
+    try:
+        device, token = process.create_device(sensor_spec="mpl-v3")
+        sockets = [_half_open(process.port, device["id"], token) for _ in range(50)]
+        started = time.monotonic()
+        closed_after = []
+        for raw in sockets:
+            raw.settimeout(max(0.1, started + 20 - time.monotonic()))
+            try:
+                while raw.recv(65536):  # the hello, pings, then a close frame: EOF once the server drops it
+                    pass
+                closed_after.append(time.monotonic() - started)
+            except TimeoutError:
+                pass
+            finally:
+                raw.close()
+        assert len(closed_after) == 50, f"{50 - len(closed_after)} half-open sockets still open after 20 s"
+        assert max(closed_after) < 10
+    finally:
+        process.stop()
+
+
 # ------------------------------------------------------------- 7b: the limits agree
 def full_precision_batch(mpl_session, n: int) -> str:
     frames = mpl_session.frames(0, n)

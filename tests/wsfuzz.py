@@ -16,12 +16,40 @@ def _frame(seq, t, values):
     return {"seq": seq, "t": t, "values": values}
 
 
+#: The server's default HORDEWATCH_MAX_SEQ_GAP (the fuzzed server keeps it).
+MAX_SEQ_GAP = 1_000_000_000
+
+
 def generate(rng: random.Random, n_sensors: int, last_seq: int, stored: dict, max_bytes: int,
              max_frames: int) -> tuple[str | bytes, str]:
-    """One bad message and the error code it must get. ``stored``: seq -> (t, values) of stored readings."""
+    """One bad message and the error code it must get. ``stored``: seq -> (t, values) of stored
+    readings (their t increasing with seq, the last one above 0)."""
     values = [rng.uniform(0, 1) for _ in range(n_sensors)]
     next_seq = last_seq + 1 + rng.randrange(5)
-    kind = rng.randrange(14)
+    kind = rng.randrange(19)
+    last_t = stored[max(stored)][0]
+    if kind == 14:  # a key twice: JSON parsers keep one, the server refuses
+        text = json.dumps(_frame(next_seq, last_t, values))
+        key = rng.choice(["seq", "t", "values"])
+        again = {"seq": str(next_seq + 1), "t": "1.0", "values": "[]"}[key]
+        return '{"%s": %s, ' % (key, again) + text[1:], "duplicate_key"
+    if kind == 15:  # t outside 0 <= t <= 1e10, as JSON or binary
+        t = rng.choice([-1.0, -1e-300, -1e300, 1e10 * (1 + 1e-9), 1e300])
+        if rng.random() < 0.5:
+            return encode_binary([next_seq], [t], [values]), "t_out_of_range"
+        return json.dumps(_frame(next_seq, t, values)), "t_out_of_range"
+    if kind == 16:  # t backwards inside one message
+        t = last_t + 10.0
+        return json.dumps({"frames": [_frame(next_seq, t, values), _frame(next_seq + 1, t - rng.uniform(1e-9, 5), values)]}), \
+            "t_decreasing"
+    if kind == 17:  # t below the last stored reading's
+        return json.dumps(_frame(next_seq, last_t * rng.uniform(0, 0.999), values)), "t_decreasing"
+    if kind == 18:  # a seq jump beyond max_seq_gap, from the log's top or inside a message
+        jump = last_seq + MAX_SEQ_GAP + 1 + rng.randrange(2**62)
+        if rng.random() < 0.5:
+            return json.dumps(_frame(jump, last_t + 1, values)), "seq_gap_too_large"
+        return json.dumps({"frames": [_frame(next_seq, last_t + 1, values),
+                                      _frame(next_seq + MAX_SEQ_GAP + 1, last_t + 2, values)]}), "seq_gap_too_large"
     if kind == 0:
         text = "".join(rng.choice(string.printable) for _ in range(rng.randrange(1, 200)))
         try:
