@@ -3,7 +3,7 @@
 Simulated MPL sessions (:class:`engine.mpl.MPLSession`) are learned by the service's own
 code, in memory: each device is an :class:`engine.monitoring.HordeMonitor` (the pipeline with
 the MPL's declared ranges, the baseline policy and detector, built by
-``app.monitoring.calibration.monitor_for`` as ``hordewatch calibrate`` builds them) and an
+``app.monitoring.detection.monitor_for`` as ``hordewatch calibrate`` builds them) and an
 :class:`engine.alerting.AlertBook` (the lifecycle ``app.alerts.service`` persists).
 :class:`BenchConfig`'s service-side fields default to :class:`app.config.Settings`' and become
 a ``Settings`` (:meth:`BenchConfig.settings`). ``tests/test_one_pipeline.py`` streams one
@@ -75,7 +75,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.config import Settings  # noqa: E402
-from app.monitoring.calibration import monitor_for  # noqa: E402
+from app.monitoring.detection import monitor_for  # noqa: E402
 from app.monitoring.detection import policy_from_settings  # noqa: E402
 from engine.alerting import AlertBook, Condition, Transition  # noqa: E402
 from engine.detection import TailCalibration, calibrate_threshold  # noqa: E402
@@ -433,8 +433,6 @@ class StepSizeMethod:
     def conditions(self, policy, session, records, k, position):
         observation = policy.observe(int(records["snapshot_index"][k]), float(records["snapshot_t"][k]),
                                      records["log_means"][k])
-        if observation.fitted is not None:  # HordeMonitor's numbering: the first baseline is version 1
-            policy.baseline_version = (policy.baseline_version or 0) + 1
         return None if observation.score is None else policy.conditions(observation.score)
 
 

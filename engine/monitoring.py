@@ -85,6 +85,9 @@ class BaselinePolicy:
         self.span_steps = int(span_steps)
         self.critical_factor = float(critical_factor)
         self.baseline_version: int | None = None
+        # Baseline versions handed out so far (a service starts it from its stored baselines):
+        # a baseline fitted at a snapshot, or captured on request, gets the next one.
+        self.versions_issued = 0
         self.sample_after_step = self.warmup_steps
         self.sample_from: tuple[int, float] | None = None  # (step, t) of the sample's first snapshot
 
@@ -108,7 +111,14 @@ class BaselinePolicy:
                         and self.detector.snapshots_collected >= self.detector.window + 2):
                     fitted, sample_from = self.detector.fit_baseline(), self.sample_from
                     self.sample_from = None
+                    self.issue_version()
         return Observation(step, t, log_means, score, fitted, sample_from)
+
+    def issue_version(self) -> int:
+        """The next baseline version, now in force."""
+        self.versions_issued += 1
+        self.baseline_version = self.versions_issued
+        return self.versions_issued
 
     def conditions(self, score: DivergenceScore | None) -> list[Condition]:
         """One condition per implicated (kind, sensor): an alert per sensor keeps its key stable
@@ -176,18 +186,16 @@ class MonitoredReading:
 class HordeMonitor:
     """A pipeline and its detector: the one path from a raw reading to alert conditions.
 
-    ``learn`` learns the reading; at each snapshot the policy observes the step sizes, and a
-    baseline fitted there gets the next version number (``versions_issued`` counts them, so
-    that a service can start it from its stored baselines).
+    ``learn`` learns the reading; at each snapshot the policy observes the step sizes (and
+    numbers a baseline fitted there: :attr:`BaselinePolicy.versions_issued`).
     """
 
     def __init__(self, pipeline: HordePipeline, policy: BaselinePolicy):
-        if len(policy.sensor_names) != pipeline.n_sensors:
+        if len(policy.sensor_names) != pipeline.horde.n_gvfs:
             raise ValueError(f"the policy names {len(policy.sensor_names)} sensors, "
-                             f"the pipeline has {pipeline.n_sensors}")
+                             f"the pipeline has {pipeline.horde.n_gvfs} GVFs")
         self.pipeline = pipeline
         self.policy = policy
-        self.versions_issued = 0
 
     def learn(self, t: float, values) -> MonitoredReading:
         return self._observed(self.pipeline.learn(t, values))
@@ -198,17 +206,19 @@ class HordeMonitor:
     def _observed(self, learned: LearnedReading) -> MonitoredReading:
         if learned.snapshot is None:
             return MonitoredReading(learned, None)
-        observation = self.policy.observe_snapshot(learned.snapshot)
-        if observation.fitted is not None:
-            self.versions_issued += 1
-            self.policy.baseline_version = self.versions_issued
-        return MonitoredReading(learned, observation)
+        return MonitoredReading(learned, self.policy.observe_snapshot(learned.snapshot))
+
+    @property
+    def versions_issued(self) -> int:
+        return self.policy.versions_issued
+
+    @versions_issued.setter
+    def versions_issued(self, value: int) -> None:
+        self.policy.versions_issued = int(value)
 
     def issue_version(self) -> int:
         """A new baseline version for a baseline fitted on request."""
-        self.versions_issued += 1
-        self.policy.baseline_version = self.versions_issued
-        return self.versions_issued
+        return self.policy.issue_version()
 
 
 def tail_from_values(threshold: float, level: float, scale: float, excursions_per_hour: float,

@@ -39,7 +39,7 @@ from app.ingest.models import VALUES_DTYPE, Reading
 from app.learning import checkpoints
 from app.learning.checkpoints import CheckpointInfo
 from app.monitoring import service as monitoring
-from app.monitoring.detection import policy_from_settings
+from app.monitoring.detection import monitor_for
 from app.monitoring.histograms import HistogramBins
 from engine.monitoring import DETECTOR_KINDS, BaselinePolicy, HordeMonitor
 from engine.pipeline import HordePipeline
@@ -201,11 +201,7 @@ class DeviceLearner:
 
     def _new_monitor(self) -> HordeMonitor:
         profile = self.profile if isinstance(self.profile, EngineProfile) else EngineProfile.from_dict(self.profile)
-        names = [sensor["name"] for sensor in self.sensors]
-        pipeline = HordePipeline([sensor["low"] for sensor in self.sensors],
-                                 [sensor["high"] for sensor in self.sensors], profile, names,
-                                 snapshot_every=self.settings.histogram_every_steps)
-        return HordeMonitor(pipeline, policy_from_settings(names, self.settings))
+        return monitor_for(self.sensors, self.settings, profile)
 
     def _restore(self) -> None:
         monitor = self._new_monitor()

@@ -13,12 +13,9 @@ from __future__ import annotations
 import numpy as np
 
 from app.config import Settings
-from app.monitoring.detection import policy_from_settings
+from app.monitoring.detection import monitor_for
 from engine.datasets import SensorStream
 from engine.detection import TailCalibration, calibrate_threshold
-from engine.monitoring import HordeMonitor
-from engine.pipeline import HordePipeline
-from engine.profile import EngineProfile
 
 #: Readings learned per batch (learn_batch codes them in one go; memory stays bounded).
 CHUNK_READINGS = 2048
@@ -26,16 +23,6 @@ CHUNK_READINGS = 2048
 
 class CalibrationError(ValueError):
     """A recording cannot be used for calibration (the message says why)."""
-
-
-def monitor_for(sensors: list[dict], settings: Settings, profile: EngineProfile | None = None) -> HordeMonitor:
-    """A new device's pipeline and detector under these settings, as the service's learner builds
-    them (``profile``: the device's engine profile; default ``settings.engine_profile()``)."""
-    names = [sensor["name"] for sensor in sensors]
-    pipeline = HordePipeline([sensor["low"] for sensor in sensors], [sensor["high"] for sensor in sensors],
-                             settings.engine_profile() if profile is None else profile, names,
-                             snapshot_every=settings.histogram_every_steps)
-    return HordeMonitor(pipeline, policy_from_settings(names, settings))
 
 
 def healthy_device_statistics(stream: SensorStream, sensors: list[dict], settings: Settings) -> np.ndarray:
