@@ -99,6 +99,48 @@ def test_docs_and_redoc_load_every_asset_from_this_server(server):
             assert any(needle in http.get(asset).text for asset in scripts)
 
 
+def test_docs_and_redoc_render_in_a_browser_with_no_network(server):
+    """Chromium (Debian's, as tests/test_dashboard_browser.py drives it) with every request to
+    another host aborted: Swagger UI and ReDoc still render the API's title and routes."""
+    playwright_api = pytest.importorskip("playwright.sync_api")
+    chromium = Path("/usr/bin/chromium")
+    if not chromium.exists():
+        pytest.fail(f"{chromium} is missing: apt-get install -y --no-install-recommends chromium (.ci/run does)")
+    here = f"http://127.0.0.1:{server.port}/"
+    elsewhere: list[str] = []
+    errors: list[str] = []
+
+    def only_here(route):
+        if route.request.url.startswith(here):
+            route.continue_()
+        else:
+            elsewhere.append(route.request.url)
+            route.abort()
+
+    with playwright_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(chromium), args=["--no-sandbox"])
+        try:
+            page = browser.new_page()
+            page.route("**/*", only_here)
+            page.on("pageerror", lambda error: errors.append(str(error)))
+            page.goto(here + "docs")
+            page.wait_for_selector(".swagger-ui .info .title", timeout=30_000)
+            assert "hordewatch" in page.inner_text(".swagger-ui .info .title")
+            page.wait_for_selector(".opblock-summary-path", timeout=30_000)
+            assert "/api/devices" in page.inner_text(".swagger-ui")
+            assert page.locator(".btn.authorize").count() == 1  # the README's "Authorize"
+            page.goto(here + "redoc")
+            page.wait_for_selector("h1", timeout=30_000)
+            page.wait_for_function("document.body.innerText.includes('/api/devices')", timeout=30_000)
+            assert "hordewatch" in page.inner_text("h1")
+        finally:
+            browser.close()
+    # ReDoc's sidebar footer tries its "by Redocly" logo from its CDN and hides it when that
+    # fails (an onError in redoc.standalone.js): the one request that leaves, harmless offline.
+    elsewhere = [url for url in elsewhere if url != "https://cdn.redoc.ly/redoc/logo-mini.svg"]
+    assert errors == [] and elsewhere == [], (errors, elsewhere)
+
+
 # ---------------------------------------------------------------------- 2: NaN in a REST body
 @pytest.mark.parametrize("body", [
     '{"name": NaN}', '{"name": Infinity, "sensor_spec": "mpl-v3"}', 'NaN', '[-Infinity]',
