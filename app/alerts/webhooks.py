@@ -291,6 +291,9 @@ class WebhookNotifier:
                 del self._last_notified[alert_id]  # resolved (or deleted) meanwhile
             due = [transition for transition in firing if transition.alert_id not in self._resolved
                    and now - self._last_notified.get(transition.alert_id, -float("inf")) >= self.repeat_seconds]
+            # A resolution notified while the database still read firing is kept until it reads
+            # resolved too (then no repeat can follow it): the set stays as small as that.
+            self._resolved &= ids
             if not due:
                 return
             for transition in due:
