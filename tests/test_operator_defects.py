@@ -191,7 +191,7 @@ def test_a_device_token_sent_to_the_dashboard_socket_is_redacted_from_the_debug_
     assert run(scenario()) == 4401  # a device token is not a dashboard token
     time.sleep(0.5)
     log = server.log_path.read_text(errors="replace")
-    assert "TEXT" in log or "text" in log  # the frames are logged at debug level
+    assert "< TEXT" in log  # the frames are logged at debug level (what leaked the token)
     assert token not in log and token[:12] not in log
     assert '"token": "[redacted]' in log
 

@@ -108,8 +108,9 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
         idle_timeout = settings.ingest_idle_timeout_seconds or None
         while True:
             try:
-                message = await asyncio.wait_for(websocket.receive(), idle_timeout)
-            except asyncio.TimeoutError:
+                async with asyncio.timeout(idle_timeout):  # no task per message, unlike wait_for
+                    message = await websocket.receive()
+            except TimeoutError:
                 await websocket.close(IDLE_TIMEOUT, f"idle: no message for {idle_timeout:g} s "
                                                     f"(ingest_idle_timeout_seconds); reconnect to send again")
                 break
