@@ -37,7 +37,8 @@ def ingest_websocket_protocol(device_id: int) -> JSONResponse:
     404 (no such device) with a JSON `detail`.
 
     The server first sends `{"type": "hello", "device_id", "n_sensors", "sensors", "last_stored_seq",
-    "max_message_bytes", "max_frames_per_message"}`. Then each message from the device is either
+    "max_message_bytes", "max_frames_per_message", "rate_limit_readings_per_second", "rate_limit_burst_readings",
+    "max_seq_gap", "idle_timeout_seconds"}`. Then each message from the device is either
     - a text message: one frame `{"seq": int, "t": float, "values": [float, ...]}` (one value per sensor),
       a batch `{"frames": [frame, ...]}`, or a JSON list of frames; or
     - a binary message: whole records of little-endian `int64 seq, float64 t, float64 values[n_sensors]`.
