@@ -13,7 +13,7 @@ from app.config import Settings
 from app.ingest.service import IngestHub
 from app.learning.pool import LearnerPool
 from app.runtime import Runtime
-from app.security import tokens_equal
+from app.tokens.service import Caller, identify
 
 
 def get_runtime(request: Request) -> Runtime:
@@ -51,7 +51,8 @@ def get_ingest_hub(runtime: RuntimeDep) -> IngestHub:
 
 IngestHubDep = Annotated[IngestHub, Depends(get_ingest_hub)]
 
-_bearer = HTTPBearer(auto_error=False, description="The admin token (or the viewer token, to read).")
+_bearer = HTTPBearer(auto_error=False, description="An API token: the bootstrap admin token, the viewer token, "
+                     "or a named token (POST /api/tokens) with its role.")
 BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
@@ -65,24 +66,40 @@ def _given_token(credentials: HTTPAuthorizationCredentials | None) -> str:
     return credentials.credentials
 
 
-def require_admin(runtime: RuntimeDep, credentials: BearerDep) -> None:
+def caller_for(runtime: Runtime, credentials: HTTPAuthorizationCredentials | None) -> Caller:
+    """Who holds the bearer token (any role); 401 if nobody does (unknown or revoked)."""
     token = _given_token(credentials)
-    if runtime.admin_token is None:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail="no admin token is configured on the server")
-    if not tokens_equal(token, runtime.admin_token):
-        raise _refuse("invalid admin token")
+    caller = identify(runtime.session_factory, token, runtime.admin_token, runtime.viewer_token)
+    if caller is None:
+        raise _refuse("invalid token (unknown or revoked)")
+    return caller
 
 
-def require_reader(runtime: RuntimeDep, credentials: BearerDep) -> None:
-    token = _given_token(credentials)
-    for accepted in (runtime.admin_token, runtime.viewer_token):
-        if accepted is not None and tokens_equal(token, accepted):
-            return
-    raise _refuse("invalid token: reading needs the admin or the viewer token")
+def _requiring(role: str, what: str):
+    def require(runtime: RuntimeDep, credentials: BearerDep) -> Caller:
+        caller = caller_for(runtime, credentials)
+        if not caller.may(role):
+            raise HTTPException(status.HTTP_403_FORBIDDEN,
+                                detail=f"{what} needs the {role} role; token {caller.name!r} is {caller.role}")
+        return caller
+    require.__name__ = f"require_{role}"
+    return require
 
+
+#: Any valid token (admin, operator or viewer).
+require_reader = _requiring("viewer", "reading")
+#: operator or admin: acknowledge, silences.
+require_operator = _requiring("operator", "this action")
+#: admin only: devices, tokens, baselines, everything else that changes state.
+require_admin = _requiring("admin", "this action")
 
 AdminDep = Depends(require_admin)
+OperatorDep = Depends(require_operator)
 ReaderDep = Depends(require_reader)
+#: The caller, for routes that record who acted (e.g. ``caller: OperatorCaller``).
+AdminCaller = Annotated[Caller, AdminDep]
+OperatorCaller = Annotated[Caller, OperatorDep]
+ReaderCaller = Annotated[Caller, ReaderDep]
 
 
 # Query parameters shared by the time-series routes (device time t, seq paging).

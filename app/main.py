@@ -23,6 +23,7 @@ from app.ops.errors import install_error_handlers
 from app.ops.logging import configure_logging
 from app.ops.router import router as ops_router
 from app.runtime import Runtime
+from app.tokens.router import router as tokens_router
 
 DESCRIPTION = """Sensor-fault monitoring for sensor-rich robots. Devices stream readings over a
 WebSocket (`/ws/devices/{device_id}/ingest`, described below as a GET); per device a Horde of GVFs
@@ -61,6 +62,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(learning_router)
     app.include_router(monitoring_router)
     app.include_router(alerts_router)
+    app.include_router(tokens_router)
     app.include_router(dashboard_router)
     mount_static(app, settings)  # after the dashboard router: its plotly.js route comes first
     app.include_router(ops_router)

@@ -1,7 +1,8 @@
 """Authorisation sweep over every route of the app, found from the app itself (so routes
-added later are covered without editing this file): each refuses a missing and a wrong
-credential, the ingest socket refuses another device's token, and the viewer token can
-change nothing. Public by design: /health, /ready, the OpenAPI docs, static assets and the
+added later are covered without editing this file): each refuses a missing, a wrong and a
+revoked credential, the ingest socket refuses another device's token, the viewer tokens
+(bootstrap and named) can change nothing, an operator token can only acknowledge and manage
+silences, and every route declares the role it needs (reader, operator, admin: app/deps.py). Public by design: /health, /ready, the OpenAPI docs, static assets and the
 dashboard's HTML/JS page shells (they hold no data; the data they show comes from the API).
 /metrics needs a reader token unless HORDEWATCH_METRICS_PUBLIC=true (checked below both ways).
 Also: no token appears in the server's log, even at debug level."""
@@ -66,6 +67,34 @@ def devices(server):
     return first, first_token, second, second_token
 
 
+#: What an operator token may change (besides reading); every other mutating route is admin-only.
+OPERATOR_ROUTES = {("POST", "/api/alerts/{alert_id}/acknowledge"), ("POST", "/api/silences"),
+                   ("DELETE", "/api/silences/{silence_id}")}
+#: Reads that only an admin may make.
+ADMIN_READS = {("GET", "/api/tokens")}
+
+
+def required_role(path: str, method: str) -> str:
+    if (method, path) in OPERATOR_ROUTES:
+        return "operator"
+    if method in MUTATING or (method, path) in ADMIN_READS:
+        return "admin"
+    return "reader"
+
+
+@pytest.fixture(scope="module")
+def named(server):
+    """Named tokens made through the API: an operator, a viewer, and one revoked at once."""
+    made = {}
+    with server.http() as http:
+        for name, role in (("sweep-operator", "operator"), ("sweep-viewer", "viewer"), ("sweep-revoked", "admin")):
+            response = http.post("/api/tokens", json={"name": f"{name}-{uuid.uuid4().hex[:6]}", "role": role})
+            assert response.status_code == 201, response.text
+            made[name] = response.json()
+        assert http.delete(f"/api/tokens/{made['sweep-revoked']['id']}").status_code == 204
+    return {name: {"Authorization": f"Bearer {token['token']}"} for name, token in made.items()}
+
+
 def http_routes():
     return [(path, method) for kind, path, methods in all_routes(create_app().routes) if kind == "http"
             for method in sorted(methods)]
@@ -79,11 +108,45 @@ def test_the_sweep_sees_every_route_of_the_app():
     assert ("http", "/metrics") in found and ("http", "/ready") in found
 
 
+def _declared_roles(dependant) -> set[str]:
+    """The require_<role> dependencies of a route, through nested dependencies."""
+    found = set()
+    for dependency in dependant.dependencies:
+        name = getattr(dependency.call, "__name__", "")
+        if name in ("require_viewer", "require_operator", "require_admin"):
+            found.add({"require_viewer": "reader"}.get(name, name.removeprefix("require_")))
+        found |= _declared_roles(dependency)
+    return found
+
+
+def test_every_api_route_declares_the_role_it_needs():
+    """From the app's routes: each /api route's strongest role dependency is the role the table
+    above gives it (admin for every mutating route unless it is an operator's; reader for reads)."""
+    def api_routes(routes):
+        for route in routes:
+            if isinstance(route, APIRoute):
+                yield route
+            elif hasattr(route, "original_router"):
+                yield from api_routes(route.original_router.routes)
+
+    checked = 0
+    for route in api_routes(create_app().routes):
+        if not route.path.startswith("/api/"):
+            continue
+        declared = _declared_roles(route.dependant)
+        for method in sorted(set(route.methods) - {"HEAD", "OPTIONS"}):
+            # The strongest one counts (a router may require a reader, one of its routes an admin).
+            strongest = max(declared, key=["reader", "operator", "admin"].index) if declared else None
+            assert strongest == required_role(route.path, method), (method, route.path, declared)
+            checked += 1
+    assert checked > 30
+
+
 def _call(http: httpx.Client, method: str, url: str, headers: dict) -> httpx.Response:
     return http.request(method, url, headers=headers, json={} if method in MUTATING else None)
 
 
-def test_every_http_route_refuses_a_missing_or_wrong_credential(server, devices):
+def test_every_http_route_refuses_a_missing_wrong_or_revoked_credential(server, devices, named):
     first = devices[0]
     checked = []
     with httpx.Client(base_url=server.base_url, timeout=30) as http:
@@ -100,8 +163,10 @@ def test_every_http_route_refuses_a_missing_or_wrong_credential(server, devices)
             if anonymous.status_code == 426:
                 continue  # the OpenAPI placeholder of a WebSocket (426 for everyone; swept as a socket below)
             wrong = _call(http, method, url, {"Authorization": f"Bearer {WRONG_TOKEN}"})
-            for name, response in (("missing", anonymous), ("wrong", wrong)):
-                assert response.status_code in (401, 403), (method, path, name, response.status_code, response.text)
+            revoked = _call(http, method, url, named["sweep-revoked"])
+            for name, response in (("missing", anonymous), ("wrong", wrong), ("revoked", revoked)):
+                expected = (401,) if name == "revoked" else (401, 403)
+                assert response.status_code in expected, (method, path, name, response.status_code, response.text)
                 assert response.json()["detail"], (method, path, name)
             checked.append((method, path))
     assert ("DELETE", "/api/devices/{device_id}") in checked and ("GET", "/metrics") in checked
@@ -110,18 +175,37 @@ def test_every_http_route_refuses_a_missing_or_wrong_credential(server, devices)
         assert http.get(f"/api/devices/{first['id']}").status_code == 200
 
 
-def test_the_viewer_token_cannot_call_any_mutating_route(server, devices):
+def test_the_viewer_tokens_cannot_call_any_mutating_route(server, devices, named):
     first = devices[0]
-    viewer = {"Authorization": f"Bearer {VIEWER_TOKEN}"}
-    mutating = [(path, method) for path, method in http_routes() if method in MUTATING]
+    mutating = [(path, method) for path, method in http_routes()
+                if method in MUTATING or (method, path) in ADMIN_READS]
     assert mutating, "there should be mutating routes to check"
     with httpx.Client(base_url=server.base_url, timeout=30) as http:
-        for path, method in mutating:
-            response = _call(http, method, fill(path, first["id"]), viewer)
-            assert response.status_code in (401, 403), (method, path, response.status_code, response.text)
-        # ...but it can read
-        assert http.get(f"/api/devices/{first['id']}", headers=viewer).status_code == 200
-        assert http.get("/metrics", headers=viewer).status_code == 200
+        for viewer in ({"Authorization": f"Bearer {VIEWER_TOKEN}"}, named["sweep-viewer"]):
+            for path, method in mutating:
+                response = _call(http, method, fill(path, first["id"]), viewer)
+                assert response.status_code == 403, (method, path, response.status_code, response.text)
+            # ...but it can read
+            assert http.get(f"/api/devices/{first['id']}", headers=viewer).status_code == 200
+            assert http.get("/metrics", headers=viewer).status_code == 200
+    with server.http() as http:
+        assert http.get(f"/api/devices/{first['id']}").status_code == 200
+
+
+def test_an_operator_token_can_only_acknowledge_and_manage_silences(server, devices, named):
+    first = devices[0]
+    operator = named["sweep-operator"]
+    admin_only = [(path, method) for path, method in http_routes() if required_role(path, method) == "admin"]
+    assert ("DELETE", "/api/devices/{device_id}") in {(m, p) for p, m in admin_only}
+    with httpx.Client(base_url=server.base_url, timeout=30) as http:
+        for path, method in admin_only:
+            response = _call(http, method, fill(path, first["id"]), operator)
+            assert response.status_code == 403, (method, path, response.status_code, response.text)
+        for method, path in sorted(OPERATOR_ROUTES):
+            response = _call(http, method, fill(path, first["id"]), operator)
+            # Let through (the ids are made up, the body empty): a 404 or a 422, never a refusal.
+            assert response.status_code not in (401, 403), (method, path, response.status_code, response.text)
+        assert http.get(f"/api/devices/{first['id']}", headers=operator).status_code == 200
     with server.http() as http:
         assert http.get(f"/api/devices/{first['id']}").status_code == 200
 
@@ -208,8 +292,12 @@ def test_no_token_or_secret_appears_in_the_server_log(database_url, tmp_path):
     server.start()
     try:
         device, device_token = server.create_device(sensor_spec="mpl-v3")
+        with server.http() as http:
+            created = http.post("/api/tokens", json={"name": "logged-operator", "role": "operator"})
+            assert created.status_code == 201, created.text
+            named_token = created.json()["token"]
         with httpx.Client(base_url=server.base_url, timeout=30) as http:
-            for token in (ADMIN_TOKEN, VIEWER_TOKEN, WRONG_TOKEN, device_token):
+            for token in (ADMIN_TOKEN, VIEWER_TOKEN, WRONG_TOKEN, device_token, named_token):
                 http.get(f"/api/devices/{device['id']}", headers={"Authorization": f"Bearer {token}"})
                 http.post("/api/devices", headers={"Authorization": f"Bearer {token}"}, json={"name": 1})
                 http.get(f"/api/devices/{device['id']}/model?token={token}")
@@ -229,5 +317,5 @@ def test_no_token_or_secret_appears_in_the_server_log(database_url, tmp_path):
     assert "WebSocket" in log and "GET /api/devices" in log, "the debug log should record the calls"
     assert "token=[redacted]" in log, "the query-string tokens should have reached the log, redacted"
     for name, secret in (("admin", ADMIN_TOKEN), ("viewer", VIEWER_TOKEN), ("wrong", WRONG_TOKEN),
-                         ("device", device_token)):
+                         ("device", device_token), ("named", named_token)):
         assert secret not in log, f"the {name} token appears in the server log"

@@ -13,7 +13,7 @@ from app.config import Settings
 from app.dashboard import live, service
 from app.dashboard.schemas import FleetDevice, Whoami
 from app.database import utc_now
-from app.deps import BearerDep, IngestHubDep, LearnersDep, ReaderDep, RuntimeDep, SessionDep, SettingsDep
+from app.deps import IngestHubDep, LearnersDep, ReaderCaller, ReaderDep, SessionDep, SettingsDep
 
 router = APIRouter(tags=["dashboard"])
 
@@ -78,10 +78,11 @@ def plotly_js() -> Response:
         return FileResponse(path, media_type="text/javascript", headers={"Cache-Control": "max-age=86400"})
 
 
-@router.get("/api/dashboard/whoami", dependencies=[ReaderDep])
-def whoami(runtime: RuntimeDep, credentials: BearerDep) -> Whoami:
-    """Which of the two tokens the caller holds: the dashboard shows admin actions only to the admin."""
-    return Whoami(role=service.role_for_token(credentials.credentials, runtime.admin_token, runtime.viewer_token))
+@router.get("/api/dashboard/whoami")
+def whoami(caller: ReaderCaller) -> Whoami:
+    """The caller's token name and role: the dashboard shows acknowledge and silences to operators
+    and admins, the other admin actions to admins only."""
+    return Whoami(name=caller.name, role=caller.role)
 
 
 @router.get("/api/dashboard/fleet", dependencies=[ReaderDep])

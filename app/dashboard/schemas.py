@@ -36,4 +36,6 @@ class FleetDevice(BaseModel):
 
 
 class Whoami(BaseModel):
-    role: Literal["admin", "viewer"]
+    name: str = Field(description="The token's name: 'admin' and 'viewer' for the bootstrap tokens.")
+    role: Literal["admin", "operator", "viewer"] = Field(
+        description="admin: everything; operator: read, acknowledge, silences; viewer: read.")
