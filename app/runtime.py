@@ -11,6 +11,7 @@ import sys
 
 from sqlalchemy import select
 
+from app.alerts.silences import SilenceFilter, UnsilencedFiringAlerts
 from app.alerts.watcher import NoDataWatcher
 from app.alerts.webhooks import WebhookNotifier
 from app.config import Settings
@@ -43,17 +44,23 @@ class Runtime:
         self.viewer_token = settings.viewer_token.get_secret_value() if settings.viewer_token else None
         self.engine = make_engine(settings)
         self.session_factory = make_session_factory(self.engine)
-        # Alert notifications: learners and the no-data watcher hand transitions to
-        # notifier.notify(...), which only queues them (own thread per webhook receiver).
+        # Alert notifications: learners and the no-data watcher hand transitions to the silence
+        # filter, which drops those of silenced alerts and passes the rest to notifier.notify(...),
+        # which only queues them (own thread per webhook receiver). The notifier's repeats read
+        # the firing alerts without the silenced ones.
         self.notifier = WebhookNotifier.from_settings(settings)
-        self.no_data_watcher = NoDataWatcher(self.session_factory, self.notifier, settings.no_data_seconds,
+        self.silence_filter = SilenceFilter(self.session_factory, self.notifier)
+        if self.notifier.firing_alerts is not None:
+            self.notifier.firing_alerts = UnsilencedFiringAlerts(settings)
+        self.no_data_watcher = NoDataWatcher(self.session_factory, self.silence_filter, settings.no_data_seconds,
                                              settings.no_data_check_seconds)
-        self.learners = LearnerPool(settings, self.session_factory, on_alert_transitions=self.notifier.notify)
+        self.learners = LearnerPool(settings, self.session_factory, on_alert_transitions=self.silence_filter.notify)
         self.log_writer = ReadingLogWriter(self.session_factory, settings.log_write_batch,
                                            on_committed=self.learners.notify)
         self.ingest = IngestHub(self.session_factory, self.log_writer)
-        self.ingest.metrics.collect_state(StateCollector(self.session_factory, self.learners.all,
-                                                         self._stored_top))
+        self.ingest.metrics.collect_state(StateCollector(
+            self.session_factory, self.learners.all, self._stored_top,
+            silenced_total=lambda: self.silence_filter.silenced_total))
 
     def start(self) -> None:
         # Learner threads run numpy in many short GIL-releasing calls; with Python's default

@@ -245,7 +245,7 @@ def test_unknown_ids_are_404(server, alerts, method, path, detail):
     assert response.status_code == 404 and response.json()["detail"] == detail
 
 
-def test_reading_needs_a_token_and_acknowledging_the_admin_token(server, alerts):
+def test_reading_needs_a_token_and_acknowledging_an_operator_or_admin_token(server, alerts):
     alert_path = f"/api/alerts/{alerts['two']}"
     viewer = {"Authorization": f"Bearer {VIEWER_TOKEN}"}
     with server.http() as http:
@@ -254,15 +254,17 @@ def test_reading_needs_a_token_and_acknowledging_the_admin_token(server, alerts)
             assert http.get(path, headers=viewer).status_code == 200
         assert http.post(f"{alert_path}/acknowledge", headers={"Authorization": ""}).status_code == 401
         refused = http.post(f"{alert_path}/acknowledge", headers=viewer)
-        assert refused.status_code in (401, 403) and refused.json()["detail"]
+        assert refused.status_code == 403 and "operator" in refused.json()["detail"]
         assert http.get(alert_path).json()["acknowledged_at"] is None
 
-        acknowledged = http.post(f"{alert_path}/acknowledge")
+        acknowledged = http.post(f"{alert_path}/acknowledge")  # no body: the comment is optional
         assert acknowledged.status_code == 200, acknowledged.text
         first_time = acknowledged.json()["acknowledged_at"]
         assert first_time is not None and acknowledged.json()["state"] == "pending"  # not a state change
-        again = http.post(f"{alert_path}/acknowledge").json()
-        assert again["acknowledged_at"] == first_time
+        assert acknowledged.json()["acknowledged_by"] == "admin"  # the bootstrap token's name
+        assert acknowledged.json()["acknowledge_comment"] is None
+        again = http.post(f"{alert_path}/acknowledge", json={"comment": "later"}).json()
+        assert again["acknowledged_at"] == first_time and again["acknowledge_comment"] is None  # the first counts
     counts = get(server, "/api/alerts/counts", device_id=alerts["d1"])
     assert counts["acknowledged_open"] == 1 and counts["pending"] == 1
 

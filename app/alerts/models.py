@@ -13,7 +13,8 @@ from engine.alerting import SENSORS_KEY_MAX_CHARS, SEVERITIES
 # (engine.alerting); the table checks them. SENSORS_KEY_MAX_CHARS: Postgres refuses btree
 # index entries above ~2700 bytes; a longer key (a device with very many or long sensor
 # names) is stored as "sha256:<hex>" of the joined names, still one key per set of sensors.
-__all__ = ["KINDS", "SEVERITIES", "STATES", "OPEN_STATES", "OPEN_PREDICATE", "SENSORS_KEY_MAX_CHARS", "Alert"]
+__all__ = ["KINDS", "SEVERITIES", "STATES", "OPEN_STATES", "OPEN_PREDICATE", "SENSORS_KEY_MAX_CHARS", "Alert",
+           "Silence", "MATCHER_NAMES"]
 
 STATES = ("pending", "firing", "resolved")
 OPEN_STATES = ("pending", "firing")
@@ -67,4 +68,32 @@ class Alert(Base):
     fired_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
     resolved_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
     acknowledged_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
+    # Who acknowledged (the API token's name) and why; set with acknowledged_at, the first time.
+    acknowledged_by: Mapped[str | None] = mapped_column(String(100), nullable=True)
+    acknowledge_comment: Mapped[str | None] = mapped_column(String(500), nullable=True)
     summary: Mapped[str] = mapped_column(String(500))
+
+
+#: What a silence's matchers may name: the alert's labels (as in its webhook notification).
+MATCHER_NAMES = ("device", "device_id", "sensor", "kind", "severity")
+
+
+class Silence(Base):
+    """An Alertmanager-style silence: alerts matching every matcher, while it is active
+    (starts_at <= now < ends_at), are marked silenced and not notified. Expiring one sets
+    ends_at to now; silences are never deleted."""
+
+    __tablename__ = "silences"
+    __table_args__ = (
+        Index("ix_silences_ends_at", "ends_at"),
+        CheckConstraint("ends_at > starts_at", name="ends_after_start"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    # [{"name": one of MATCHER_NAMES, "value": str, "is_regex": bool}, ...]
+    matchers: Mapped[list] = mapped_column(JSON)
+    starts_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    ends_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    comment: Mapped[str] = mapped_column(String(500))
+    created_by: Mapped[str] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)

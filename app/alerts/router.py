@@ -2,12 +2,13 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Body, Query, status
 from pydantic import AwareDatetime
 
-from app.alerts import service
-from app.alerts.schemas import Alert, AlertCounts, AlertKind, AlertSeverity, AlertSort, AlertsPage, AlertState
-from app.deps import AdminDep, ReaderDep, SessionDep
+from app.alerts import service, silences
+from app.alerts.schemas import (AcknowledgeRequest, Alert, AlertCounts, AlertKind, AlertSeverity, AlertSort,
+                                AlertsPage, AlertState, SilenceCreate, SilenceRead, SilenceState)
+from app.deps import OperatorCaller, OperatorDep, ReaderDep, SessionDep
 
 router = APIRouter(tags=["alerts"])
 
@@ -25,6 +26,15 @@ PageLimitQuery = Annotated[int, Query(ge=1, le=1000, description="Most alerts re
 OffsetQuery = Annotated[int, Query(ge=0, le=2**31 - 1, description="Alerts skipped (paging).")]
 
 
+def _marked(session, page: AlertsPage) -> AlertsPage:
+    silences.mark_silenced(session, page.items)
+    return page
+
+
+def _one(session, alert) -> Alert:
+    return silences.mark_silenced(session, [Alert.model_validate(alert)])[0]
+
+
 @router.get("/api/alerts", dependencies=[ReaderDep])
 def list_alerts(
     session: SessionDep,
@@ -33,10 +43,11 @@ def list_alerts(
     start: StartedFromQuery = None, end: StartedToQuery = None, sort: SortQuery = "started_at",
     order: OrderQuery = "desc", limit: PageLimitQuery = 100, offset: OffsetQuery = 0,
 ) -> AlertsPage:
-    """Alerts matching every filter given, newest first by default, with the total over all pages."""
-    return service.list_alerts(session, device_id=device_id, states=state, kind=kind, severity=severity,
-                               sensor=sensor, start=start, end=end, sort=sort, order=order, limit=limit,
-                               offset=offset)
+    """Alerts matching every filter given, newest first by default, with the total over all pages.
+    Each carries `silenced`/`silenced_by` against the silences active now."""
+    return _marked(session, service.list_alerts(
+        session, device_id=device_id, states=state, kind=kind, severity=severity, sensor=sensor, start=start,
+        end=end, sort=sort, order=order, limit=limit, offset=offset))
 
 
 @router.get("/api/alerts/counts", dependencies=[ReaderDep])
@@ -49,13 +60,16 @@ def alert_counts(
 
 @router.get("/api/alerts/{alert_id}", dependencies=[ReaderDep])
 def get_alert(alert_id: int, session: SessionDep) -> Alert:
-    return Alert.model_validate(service.get_alert(session, alert_id))
+    return _one(session, service.get_alert(session, alert_id))
 
 
-@router.post("/api/alerts/{alert_id}/acknowledge", dependencies=[AdminDep])
-def acknowledge_alert(alert_id: int, session: SessionDep) -> Alert:
-    """Record that someone has seen the alert (the first time counts; the state is unchanged)."""
-    return Alert.model_validate(service.acknowledge(session, alert_id))
+@router.post("/api/alerts/{alert_id}/acknowledge")
+def acknowledge_alert(alert_id: int, session: SessionDep, caller: OperatorCaller,
+                      request: Annotated[AcknowledgeRequest | None, Body()] = None) -> Alert:
+    """Record that someone has seen the alert: when, who (the token's name) and an optional
+    comment; the first time counts; the state is unchanged. Operator or admin."""
+    comment = request.comment if request is not None else None
+    return _one(session, service.acknowledge(session, alert_id, caller.name, comment))
 
 
 @router.get("/api/devices/{device_id}/alerts", dependencies=[ReaderDep])
@@ -66,6 +80,33 @@ def list_device_alerts(
     order: OrderQuery = "desc", limit: PageLimitQuery = 100, offset: OffsetQuery = 0,
 ) -> AlertsPage:
     """The device's alerts: the same as ``/api/alerts?device_id=``."""
-    return service.list_alerts(session, device_id=device_id, states=state, kind=kind, severity=severity,
-                               sensor=sensor, start=start, end=end, sort=sort, order=order, limit=limit,
-                               offset=offset)
+    return _marked(session, service.list_alerts(
+        session, device_id=device_id, states=state, kind=kind, severity=severity, sensor=sensor, start=start,
+        end=end, sort=sort, order=order, limit=limit, offset=offset))
+
+
+# ------------------------------------------------------------------------ silences
+@router.post("/api/silences", status_code=status.HTTP_201_CREATED, tags=["silences"])
+def create_silence(request: SilenceCreate, session: SessionDep, caller: OperatorCaller) -> SilenceRead:
+    """A silence (Alertmanager-style): alerts matching EVERY matcher, while it is active
+    (starts_at <= now < ends_at), are marked silenced and their webhook notifications are not
+    sent. Records the token's name as created_by. Operator or admin."""
+    return silences.create_silence(session, request, caller.name)
+
+
+@router.get("/api/silences", dependencies=[ReaderDep], tags=["silences"])
+def list_silences(session: SessionDep, state: Annotated[SilenceState | None, Query(
+        description="Only pending, active or expired silences.")] = None) -> list[SilenceRead]:
+    """Silences, newest first."""
+    return silences.list_silences(session, state)
+
+
+@router.get("/api/silences/{silence_id}", dependencies=[ReaderDep], tags=["silences"])
+def get_silence(silence_id: int, session: SessionDep) -> SilenceRead:
+    return silences.get_silence(session, silence_id)
+
+
+@router.delete("/api/silences/{silence_id}", dependencies=[OperatorDep], tags=["silences"])
+def expire_silence(silence_id: int, session: SessionDep) -> SilenceRead:
+    """Expire the silence now (ends_at = now); it is kept, as expired. Operator or admin."""
+    return silences.expire_silence(session, silence_id)

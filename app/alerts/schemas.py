@@ -3,9 +3,9 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field
 
-from app.alerts.models import STATES
+from app.alerts.models import MATCHER_NAMES, STATES
 from engine.alerting import ALERT_KINDS, SEVERITIES
 
 # Literal of a tuple is the Literal of its members: the kinds and severities are
@@ -42,7 +42,17 @@ class Alert(BaseModel):
     fired_at: datetime | None
     resolved_at: datetime | None
     acknowledged_at: datetime | None
+    acknowledged_by: str | None = Field(None, description="The name of the API token that acknowledged it.")
+    acknowledge_comment: str | None = Field(None, description="The comment given when acknowledging.")
     summary: str
+    silenced: bool = Field(False, description="A silence active now matches the alert.")
+    silenced_by: list[int] = Field(default_factory=list, description="The ids of the active silences matching it.")
+
+
+class AcknowledgeRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    comment: str | None = Field(None, max_length=500, description="Why, or what is being done (optional).")
 
 
 class AlertsPage(BaseModel):
@@ -63,3 +73,40 @@ class AlertCounts(BaseModel):
     resolved: int = 0
     acknowledged_open: int = Field(0, description="Open (pending or firing) alerts already acknowledged.")
     by_severity: SeverityCounts = Field(default_factory=SeverityCounts, description="Open alerts by severity.")
+
+
+MatcherName = Literal[MATCHER_NAMES]
+SilenceState = Literal["pending", "active", "expired"]
+
+
+class Matcher(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: MatcherName = Field(description="The alert label matched: device (its name), device_id, sensor "
+                                          "(matches if any of the alert's sensors does), kind, severity.")
+    value: str = Field(max_length=200, pattern=r"^[^\x00]*$",
+                       description="Equal to the label, or with is_regex a Python regular expression that must "
+                                   "match the whole label (anchored, as Alertmanager's).")
+    is_regex: bool = False
+
+
+class SilenceCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    matchers: list[Matcher] = Field(min_length=1, max_length=20,
+                                    description="An alert is silenced when EVERY matcher matches it.")
+    starts_at: AwareDatetime | None = Field(None, description="Default: now.")
+    ends_at: AwareDatetime = Field(description="After starts_at (and after now).")
+    comment: str = Field("", max_length=500)
+
+
+class SilenceRead(BaseModel):
+    id: int
+    matchers: list[Matcher]
+    starts_at: datetime
+    ends_at: datetime
+    comment: str
+    created_by: str = Field(description="The name of the API token that created it.")
+    created_at: datetime
+    state: SilenceState = Field(description="pending: starts later; active: now within [starts_at, ends_at); "
+                                            "expired: ended (or expired by DELETE).")

@@ -373,10 +373,14 @@ def get_alert(session: Session, alert_id: int) -> Alert:
     return alert
 
 
-def acknowledge(session: Session, alert_id: int, now: datetime | None = None) -> Alert:
-    """Mark the alert seen by someone. Acknowledging again keeps the first time."""
+def acknowledge(session: Session, alert_id: int, by: str, comment: str | None = None,
+                now: datetime | None = None) -> Alert:
+    """Mark the alert seen by ``by`` (an API token's name), with an optional comment.
+    Acknowledging again keeps the first time, name and comment."""
     alert = get_alert(session, alert_id)
     if alert.acknowledged_at is None:
         alert.acknowledged_at = now or utc_now()
+        alert.acknowledged_by = by
+        alert.acknowledge_comment = comment
         session.commit()
     return alert

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 from app.alerts.models import OPEN_STATES, Alert
 from app.alerts.schemas import Alert as AlertRead
 from app.alerts.schemas import SeverityCounts
+from app.alerts.silences import mark_silenced
 from app.config import Settings
 from app.dashboard.schemas import FleetDevice, LastReading
 from app.devices.models import Device
@@ -25,7 +26,7 @@ from app.monitoring.models import StepSizeSnapshot
 from app.monitoring.schemas import BaselineStatus, DivergencePage, PredictionsPage, SnapshotSummary
 from app.ingest.service import IngestHub
 from app.learning.pool import LearnerPool
-from app.security import tokens_equal
+from app.tokens.service import bootstrap_caller, identify
 
 #: Most prediction rows one push carries; a longer backlog follows on the next pushes.
 PREDICTIONS_PER_PUSH = 2000
@@ -33,15 +34,16 @@ PREDICTIONS_PER_PUSH = 2000
 DIVERGENCE_PER_PUSH = 2000
 
 
-def role_for_token(token: str | None, admin_token: str | None, viewer_token: str | None) -> str | None:
-    """"admin" or "viewer" for a valid dashboard token, None otherwise (the same tokens as REST)."""
+def role_for_token(token: str | None, admin_token: str | None, viewer_token: str | None,
+                   session_factory=None) -> str | None:
+    """The role ("admin", "operator" or "viewer") of a valid dashboard token, None otherwise (the
+    same tokens as REST). Without ``session_factory`` only the two bootstrap tokens are known."""
     if not token:
         return None
-    if admin_token is not None and tokens_equal(token, admin_token):
-        return "admin"
-    if viewer_token is not None and tokens_equal(token, viewer_token):
-        return "viewer"
-    return None
+    caller = bootstrap_caller(token, admin_token, viewer_token)
+    if caller is None and session_factory is not None:
+        caller = identify(session_factory, token, admin_token, viewer_token)
+    return caller.role if caller is not None else None
 
 
 def last_reading(session: Session, device_id: int, seq: int | None) -> LastReading | None:
@@ -115,13 +117,15 @@ def alerts_changed_since(session: Session, since: datetime) -> list[AlertRead]:
     and every open one."""
     changed = or_(Alert.state.in_(OPEN_STATES), Alert.started_at >= since, Alert.fired_at >= since,
                   Alert.resolved_at >= since, Alert.acknowledged_at >= since)
-    return [AlertRead.model_validate(alert) for alert in session.scalars(select(Alert).where(changed).order_by(Alert.id))]
+    alerts = [AlertRead.model_validate(alert) for alert in session.scalars(select(Alert).where(changed).order_by(Alert.id))]
+    return mark_silenced(session, alerts)  # silenced, silenced_by: against the silences active now
 
 
 def alert_fingerprint(alert: AlertRead) -> tuple:
     """What the dashboard shows changing about an alert (its statistic moves every evaluation:
     pushing that would be a push per alert per second for nothing)."""
-    return alert.state, alert.severity, alert.acknowledged_at, alert.resolved_t
+    return (alert.state, alert.severity, alert.acknowledged_at, alert.acknowledged_by, alert.resolved_t,
+            tuple(alert.silenced_by))
 
 
 def baseline_state(learners: LearnerPool, device: Device) -> BaselineStatus:
