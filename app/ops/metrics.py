@@ -17,7 +17,10 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.alerts.models import Alert
+from app.devices.models import Device
 from app.ingest.models import Reading
+from app.monitoring.models import StepSizeSnapshot
+from engine.alerting import ALERT_KINDS, SEVERITIES
 
 log = logging.getLogger("hordewatch.ops")
 
@@ -58,18 +61,21 @@ class IngestMetrics:
 
 
 class StateCollector:
-    """Learner work, per-device lag and open alerts, read when scraped.
+    """Learner work, per-device lag, detection state and open alerts, read when scraped.
 
     ``learners()`` gives every learner by device id (objects with ``steps_learned_total``,
-    ``learn_seconds_total`` and ``learned_seq``); ``stored_top(device_id)`` the ingest side's
-    newest stored seq of a device, if it knows one.
+    ``learn_seconds_total``, ``learned_seq`` and ``policy``, the detector's baseline policy with
+    ``baseline_version``); ``stored_top(device_id)`` the ingest side's newest stored seq of a
+    device, if it knows one; ``silenced_total()`` the webhook notifications not sent because of a
+    silence.
     """
 
     def __init__(self, session_factory: sessionmaker[Session], learners: Callable[[], dict[int, Any]],
-                 stored_top: Callable[[int], int | None]):
+                 stored_top: Callable[[int], int | None], silenced_total: Callable[[], int] | None = None):
         self.session_factory = session_factory
         self.learners = learners
         self.stored_top = stored_top
+        self.silenced_total = silenced_total
 
     def describe(self):
         return []  # series depend on the devices present; no fixed description
@@ -94,9 +100,20 @@ class StateCollector:
         yield steps
         yield seconds
         yield lag
-        alerts = self._open_alerts()
-        if alerts is not None:
-            yield alerts
+        if self.silenced_total is not None:
+            yield CounterMetricFamily("hordewatch_webhook_notifications_silenced",
+                                      "Webhook notifications not sent because a silence matched the alert.",
+                                      value=float(self.silenced_total()))
+        try:
+            with self.session_factory() as session:
+                names = dict(session.execute(select(Device.id, Device.name).order_by(Device.id)).all())
+                detection = self._detection(session, names, learners)
+                alerts = self._open_alerts(session, names)
+        except Exception as error:  # a scrape must not fail over these; /ready reports the database
+            log.warning("detection state and open alerts not read for /metrics: %s", type(error).__name__)
+            return
+        yield from detection
+        yield alerts
 
     def _last_stored_seqs(self) -> dict[int, int]:
         with self.session_factory() as session:
@@ -109,19 +126,47 @@ class StateCollector:
                 stored[device_id] = max(stored[device_id], top)
         return stored
 
-    def _open_alerts(self) -> GaugeMetricFamily | None:
+    def _detection(self, session: Session, names: dict[int, str], learners: dict[int, Any]) -> list:
+        """Per device: the newest snapshot's statistic and threshold (none while its baseline warms
+        up), whether a baseline is active and its version (as GET .../baseline-status says)."""
+        labels = ["device_id", "device"]
+        statistic = GaugeMetricFamily("hordewatch_device_statistic", "The detector's device statistic at the "
+                                      "newest step-size snapshot (absent while warming up).", labels=labels)
+        threshold = GaugeMetricFamily("hordewatch_device_threshold", "The detector's threshold at the newest "
+                                      "step-size snapshot; |statistic| above it raises an alert.", labels=labels)
+        active = GaugeMetricFamily("hordewatch_device_baseline_active", "1 if the device's detector has an "
+                                   "active healthy baseline, 0 while warming up or with no learner.", labels=labels)
+        version = GaugeMetricFamily("hordewatch_device_baseline_version", "The active baseline's version "
+                                    "(absent while warming up).", labels=labels)
+        for device_id, name in names.items():
+            label = [str(device_id), name]
+            newest = session.execute(select(StepSizeSnapshot.device_statistic, StepSizeSnapshot.threshold)
+                                     .where(StepSizeSnapshot.device_id == device_id)
+                                     .order_by(StepSizeSnapshot.step.desc()).limit(1)).first()
+            if newest is not None and newest.device_statistic is not None:
+                statistic.add_metric(label, float(newest.device_statistic))
+                if newest.threshold is not None:
+                    threshold.add_metric(label, float(newest.threshold))
+            policy = getattr(learners.get(device_id), "policy", None)
+            baseline_version = getattr(policy, "baseline_version", None)
+            active.add_metric(label, 1.0 if baseline_version else 0.0)
+            if baseline_version:
+                version.add_metric(label, float(baseline_version))
+        return [statistic, threshold, active, version]
+
+    def _open_alerts(self, session: Session, names: dict[int, str]) -> GaugeMetricFamily:
+        """Open alerts per device, kind, severity and state (zeros included, so that a
+        Grafana panel sees a series go back to 0)."""
         family = GaugeMetricFamily("hordewatch_alerts_open", "Open (pending or firing) alerts.",
-                                   labels=["state", "severity"])
-        try:
-            with self.session_factory() as session:
-                rows = session.execute(select(Alert.state, Alert.severity, func.count())
-                                       .where(Alert.state.in_(OPEN_ALERT_STATES))
-                                       .group_by(Alert.state, Alert.severity)).all()
-        except Exception as error:  # a scrape must not fail over one family; /ready reports the database
-            log.warning("open alerts not counted for /metrics: %s", type(error).__name__)
-            return None
-        counts = {(state, severity): n for state, severity, n in rows}
-        for state in OPEN_ALERT_STATES:
-            for severity in ("warning", "critical"):
-                family.add_metric([state, severity], float(counts.get((state, severity), 0)))
+                                   labels=["device_id", "device", "kind", "severity", "state"])
+        rows = session.execute(select(Alert.device_id, Alert.kind, Alert.severity, Alert.state, func.count())
+                               .where(Alert.state.in_(OPEN_ALERT_STATES))
+                               .group_by(Alert.device_id, Alert.kind, Alert.severity, Alert.state)).all()
+        counts = {(device_id, kind, severity, state): n for device_id, kind, severity, state, n in rows}
+        for device_id, name in names.items():
+            for kind in ALERT_KINDS:
+                for severity in SEVERITIES:
+                    for state in OPEN_ALERT_STATES:
+                        family.add_metric([str(device_id), name, kind, severity, state],
+                                          float(counts.get((device_id, kind, severity, state), 0)))
         return family

@@ -37,5 +37,9 @@ def _metrics_access(runtime: RuntimeDep, credentials: BearerDep) -> None:
             responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format."}})
 def metrics(runtime: RuntimeDep) -> Response:
     """Prometheus text format: readings received/accepted, rejections by reason, ack latency, learner
-    work, per-device lag, open alerts. Needs a reader token unless `HORDEWATCH_METRICS_PUBLIC=true`."""
+    work, per-device lag; per device its detection state (`hordewatch_device_statistic`,
+    `hordewatch_device_threshold`, `hordewatch_device_baseline_active`, `hordewatch_device_baseline_version`,
+    labels device_id and device); open alerts by device, kind, severity and state (`hordewatch_alerts_open`);
+    webhook notifications muted by silences (`hordewatch_webhook_notifications_silenced_total`).
+    Needs a reader token (any role) unless `HORDEWATCH_METRICS_PUBLIC=true`."""
     return Response(runtime.ingest.metrics.exposition(), media_type=CONTENT_TYPE_LATEST)
