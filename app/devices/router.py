@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import anyio.from_thread
 from fastapi import APIRouter, HTTPException, status
+from pydantic import BaseModel, Field
 
 from app.deps import AdminDep, IngestHubDep, LearnersDep, ReaderDep, RuntimeDep, SessionDep, SettingsDep
 from app.devices import service
@@ -38,6 +39,30 @@ def delete_device(device_id: int, session: SessionDep, hub: IngestHubDep, learne
     """Delete a device with its readings, model, predictions and histograms; close its sockets."""
     service.delete_device(session, device_id, learners.remove)
     anyio.from_thread.run(hub.forget, device_id, "device deleted")
+
+
+async def _close_sockets(hub: IngestHubDep, device_id: int, reason: str) -> None:
+    """Close the device's open ingest sockets with 4401 (their token is no longer valid)."""
+    state = hub.peek(device_id)
+    for websocket in list(state.connections) if state is not None else []:
+        try:
+            await websocket.close(code=4401, reason=reason)
+        except Exception:  # already closing
+            pass
+
+
+class IngestTokenRotated(BaseModel):
+    # Here, not in app/devices/schemas.py, only because that file has another owner this session.
+    ingest_token: str = Field(description="The device's new ingest token, shown this once only.")
+
+
+@router.post("/api/devices/{device_id}/ingest-token", dependencies=[AdminDep])
+def rotate_ingest_token(device_id: int, session: SessionDep, hub: IngestHubDep) -> IngestTokenRotated:
+    """Give the device a new ingest token (a lost or leaked one): the old token is refused from
+    now on (sockets open with it are closed, 4401) and its readings, model and alerts are kept."""
+    token = service.rotate_ingest_token(session, device_id)
+    anyio.from_thread.run(_close_sockets, hub, device_id, "ingest token rotated: connect with the new token")
+    return IngestTokenRotated(ingest_token=token)
 
 
 @router.get("/api/sensor-specs/{spec_name}", tags=["devices"], dependencies=[ReaderDep])

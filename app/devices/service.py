@@ -137,6 +137,16 @@ def delete_device(session: Session, device_id: int, stop_learner: Callable[[int]
     session.commit()
 
 
+def rotate_ingest_token(session: Session, device_id: int) -> str:
+    """A new ingest token for the device (shown once); the old one opens nothing from now on.
+    The device's readings, model and alerts are untouched."""
+    device = get_device(session, device_id)
+    token = new_token()
+    device.ingest_token_sha256 = token_sha256(token)
+    session.commit()
+    return token
+
+
 def device_for_token(session: Session, device_id: int, token: str | None) -> tuple[Device | None, int, str]:
     """The device an ingest token opens, or why not: (device, HTTP status, detail)."""
     if not token:
