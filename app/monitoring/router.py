@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from typing import Annotated
+
 from fastapi import APIRouter, Query
 
 from app.deps import AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, SessionDep, StartQuery
@@ -8,6 +10,10 @@ from app.monitoring import service
 from app.monitoring.schemas import BaselineRead, DivergencePage, PredictionsPage, SnapshotJudged, SnapshotSummary
 
 router = APIRouter(tags=["monitoring"], dependencies=[ReaderDep])
+
+MaxPointsQuery = Annotated[int | None, Query(ge=2, le=10_000, description=(
+    "Downsample: at most this many rows, evenly spaced over the range (every k-th reading, the first kept). "
+    "Default: every row."))]
 # The baseline status and the baseline requests (capture, reset) are the learner's: app/learning/router.py.
 
 
@@ -16,9 +22,14 @@ def get_predictions(
     device_id: int, session: SessionDep,
     sensor: list[str] | None = Query(None, description="Sensor name(s); default: all."),
     start: StartQuery = None, end: EndQuery = None, after_seq: AfterSeqQuery = None, limit: LimitQuery = 1000,
+    max_points: MaxPointsQuery = None,
 ) -> PredictionsPage:
-    """Readings and each GVF's prediction per sensor over a time range, in seq order."""
-    return service.predictions_page(session, get_device(session, device_id), sensor, start, end, after_seq, limit)
+    """Readings and each GVF's prediction per sensor over a time range, in seq order. With
+    `max_points`, at most that many rows, evenly spaced over the range (every k-th, k = ceil(rows in
+    range / max_points)): a 24 h range draws fast. `limit` still bounds the page: pass
+    `max_points` <= `limit` to get the whole range thinned in one page."""
+    return service.predictions_page(session, get_device(session, device_id), sensor, start, end, after_seq, limit,
+                                    max_points)
 
 
 @router.get("/api/devices/{device_id}/step-size-snapshots")

@@ -34,14 +34,38 @@ def sensor_indices(device: Device, names: list[str] | None) -> list[int]:
     return [all_names.index(name) for name in names]
 
 
+def every_kth(session: Session, query, seq_column, max_points: int | None):
+    """``query`` (rows in seq order) thinned to at most ``max_points`` rows: every k-th row of
+    the range, k = ceil(rows / max_points), the first row kept (None: the query unchanged).
+
+    Returns (query, k). The database numbers the rows (a window function, on SQLite and
+    Postgres) and only the kept ones are fetched and decoded: a 24 h range at 100 Hz draws
+    from ``max_points`` rows. A plain stride: a spike between two kept rows is not shown.
+    """
+    if max_points is None:
+        return query.order_by(seq_column), 1
+    n = session.scalar(select(func.count()).select_from(query.subquery()))
+    k = max(1, -(-n // max_points))
+    if k == 1:
+        return query.order_by(seq_column), 1
+    numbered = query.add_columns(func.row_number().over(order_by=seq_column).label("row_number")).subquery()
+    columns = [column for column in numbered.c if column.name != "row_number"]
+    return (select(*columns).where((numbered.c.row_number - 1) % k == 0)
+            .order_by(numbered.c[seq_column.name])), k
+
+
 def predictions_page(session: Session, device: Device, sensors: list[str] | None, start: float | None,
-                     end: float | None, after_seq: int | None, limit: int) -> PredictionsPage:
+                     end: float | None, after_seq: int | None, limit: int,
+                     max_points: int | None = None) -> PredictionsPage:
+    """Readings and predictions in seq order; ``max_points``: at most that many, evenly spaced
+    over the range (see :func:`every_kth`; ``limit`` still bounds the page)."""
     indices = sensor_indices(device, sensors)
     query = (select(Prediction.seq, Prediction.t, Prediction.values, Reading.values.label("readings"))
              .join(Reading, (Reading.device_id == Prediction.device_id) & (Reading.seq == Prediction.seq))
              .where(Prediction.device_id == device.id))
     query = in_range(query, Prediction.t, Prediction.seq, start, end, after_seq)
-    rows, more = one_page(session.execute(query.order_by(Prediction.seq).limit(limit + 1)).all(), limit)
+    query, _ = every_kth(session, query, Prediction.seq, max_points)
+    rows, more = one_page(session.execute(query.limit(limit + 1)).all(), limit)
     n_sensors = len(device.sensors)
     predictions = np.array([np.frombuffer(row.values, VALUES_DTYPE) for row in rows]).reshape(-1, n_sensors)
     readings = np.array([np.frombuffer(row.readings, VALUES_DTYPE) for row in rows]).reshape(-1, n_sensors)
