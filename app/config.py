@@ -68,9 +68,11 @@ ENGINE_SETTINGS = tuple(engine_setting_name(spec.name) for spec in PROFILE_FIELD
 
 # The step-size detector's calibration, from `python bench/detection.py` (see the README's
 # "Detection" section): the threshold for 1 false alarm per 8 h of healthy streaming and the
-# healthy tail it was read off, which gives alerts their p-values.
-DEFAULT_DETECTION_THRESHOLD = 8.05
-DEFAULT_TAIL = {"level": 5.316, "scale": 1.106, "excursions_per_hour": 1.474, "snapshots_per_hour": 135.7}
+# healthy tail it was read off, which gives alerts their p-values. Since the benchmark learns
+# through the service's own pipeline and baseline policy (a 40-snapshot healthy sample, where
+# its former copy took 41), it calibrates 7.96 where the copy gave 8.05.
+DEFAULT_DETECTION_THRESHOLD = 7.96
+DEFAULT_TAIL = {"level": 5.285, "scale": 1.086, "excursions_per_hour": 1.474, "snapshots_per_hour": 135.7}
 
 
 class Settings(EngineSettings):

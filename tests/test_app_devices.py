@@ -194,7 +194,7 @@ def test_builtin_spec_and_health_and_docs(server):
         assert http.get("/health").json() == {"status": "ok"}
         assert http.get("/docs").status_code == 200
         paths = http.get("/openapi.json").json()["paths"]
-    documentation = {"/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
+    documentation = {"/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc", "/docs-assets"}
     # The dashboard's pages and assets hold no data (they call the API like any client): the
     # only routes not in the API's description.
     pages = {"/", "/dashboard", "/dashboard/", "/dashboard/sign-in", "/dashboard/devices/{device_id}",
