@@ -76,8 +76,11 @@ def caller_for(runtime: Runtime, credentials: HTTPAuthorizationCredentials | Non
 
 
 def _requiring(role: str, what: str):
-    def require(runtime: RuntimeDep, credentials: BearerDep) -> Caller:
-        caller = caller_for(runtime, credentials)
+    def require(request: Request, runtime: RuntimeDep, credentials: BearerDep) -> Caller:
+        # Once per request: a router's reader requirement and its route's admin one share it.
+        caller = getattr(request.state, "caller", None)
+        if caller is None:
+            caller = request.state.caller = caller_for(runtime, credentials)
         if not caller.may(role):
             raise HTTPException(status.HTTP_403_FORBIDDEN,
                                 detail=f"{what} needs the {role} role; token {caller.name!r} is {caller.role}")

@@ -98,7 +98,7 @@ def get_fleet(session: SessionDep, hub: IngestHubDep, learners: LearnersDep,
 def dashboard_websocket_protocol() -> Response:
     """**WebSocket** (documented here because OpenAPI has no WebSockets): the dashboard's live feed.
 
-    Authenticate with the admin or the viewer token: `?token=<token>`, `Authorization: Bearer <token>`,
+    Authenticate with an API token of any role (admin, operator, viewer): `?token=<token>`, `Authorization: Bearer <token>`,
     or a first message `{"token": "<token>"}` within `dashboard_auth_timeout_seconds`. A missing or
     invalid token closes the socket with code **4401** and a reason.
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
@@ -26,11 +26,11 @@ def ready(runtime: RuntimeDep) -> JSONResponse:
     return JSONResponse(body)
 
 
-def _metrics_access(runtime: RuntimeDep, credentials: BearerDep) -> None:
+def _metrics_access(request: Request, runtime: RuntimeDep, credentials: BearerDep) -> None:
     # Public only if the operator says so (a scraper inside a private network); otherwise a
-    # reader token, which Prometheus sends with `authorization: {credentials: ...}`.
+    # reader token (any role), which Prometheus sends with `authorization: {credentials: ...}`.
     if not runtime.settings.metrics_public:
-        require_reader(runtime, credentials)
+        require_reader(request, runtime, credentials)
 
 
 @router.get("/metrics", dependencies=[Depends(_metrics_access)], response_class=Response,
