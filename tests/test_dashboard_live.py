@@ -92,15 +92,15 @@ def test_plotly_comes_from_the_installed_plotly_package(server):
 
 def test_whoami_tells_the_two_tokens_apart_and_refuses_others(server):
     with server.http() as http:
-        assert http.get("/api/dashboard/whoami").json() == {"role": "admin"}
+        assert http.get("/api/dashboard/whoami").json() == {"name": "admin", "role": "admin"}
         viewer = http.get("/api/dashboard/whoami", headers={"Authorization": f"Bearer {VIEWER_TOKEN}"})
-        assert viewer.json() == {"role": "viewer"}
+        assert viewer.json() == {"name": "viewer", "role": "viewer"}
         for headers in ({"Authorization": "Bearer wrong"}, {"Authorization": ""}):
             refused = http.get("/api/dashboard/whoami", headers=headers)
             assert refused.status_code == 401 and "detail" in refused.json()
         # The viewer reads the fleet but cannot acknowledge.
         assert http.get("/api/dashboard/fleet", headers={"Authorization": f"Bearer {VIEWER_TOKEN}"}).status_code == 200
-        assert http.post("/api/alerts/1/acknowledge", headers={"Authorization": f"Bearer {VIEWER_TOKEN}"}).status_code == 401
+        assert http.post("/api/alerts/1/acknowledge", headers={"Authorization": f"Bearer {VIEWER_TOKEN}"}).status_code == 403
 
 
 def test_fleet_lists_the_device_with_its_newest_reading(server, device, mpl_session):
@@ -127,6 +127,21 @@ def test_feed_takes_the_admin_or_viewer_token(server, how):
                 socket.send(json.dumps({"token": token}))
             hello = receive_until(socket, lambda m: True)
             assert hello["type"] == "hello" and hello["role"] == role
+
+
+def test_feed_takes_a_named_operator_token_and_refuses_it_once_revoked(server):
+    with server.http() as http:
+        created = http.post("/api/tokens", json={"name": f"operator-{uuid.uuid4().hex[:6]}", "role": "operator"})
+        assert created.status_code == 201, created.text
+        token = created.json()
+        with connect(feed_url(server)) as socket:
+            socket.send(json.dumps({"token": token["token"]}))
+            hello = receive_until(socket, lambda m: True)
+            assert hello["type"] == "hello" and hello["role"] == "operator"
+        assert http.delete(f"/api/tokens/{token['id']}").status_code == 204
+    with connect(feed_url(server, token["token"])) as socket:
+        code, reason = closed_with(socket)
+    assert code == 4401 and reason.startswith("invalid token")
 
 
 @pytest.mark.parametrize("first_message", [json.dumps({"token": "wrong"}), "not json", json.dumps(["token"]),
@@ -189,6 +204,18 @@ def test_feed_pushes_the_fleet_and_the_subscribed_sensors_predictions(server, de
         resumed = receive_until(socket, lambda m: m["type"] == "divergence")
         assert resumed["points"]["step"] == [s["step"] for s in snapshots[1:]]
         assert [series["name"] for series in resumed["points"]["sensors"]] == ["elbow_load"]
+        # Sensors overlaid on the page's chart come in the same rows as the subscribed one's.
+        socket.send(json.dumps({"type": "subscribe", "device_id": device["id"], "sensor": "elbow_load",
+                                "sensors": ["elbow_position", "elbow_load", "wrist_rotation_position"],
+                                "after_seq": 116}))
+        overlaid = receive_until(socket, lambda m: m["type"] == "predictions")
+        assert overlaid["sensor"] == "elbow_load"
+        assert overlaid["sensors"] == ["elbow_position", "wrist_rotation_position"]
+        assert overlaid["page"]["seq"] == [117, 118, 119]
+        assert [x["name"] for x in overlaid["page"]["sensors"]] == ["elbow_load", "elbow_position", "wrist_rotation_position"]
+        socket.send(json.dumps({"type": "subscribe", "device_id": device["id"], "sensor": "elbow_load",
+                                "sensors": ["no_such_overlay"]}))
+        assert "no_such_overlay" in receive_until(socket, lambda m: m["type"] == "error")["detail"]
         socket.send(json.dumps({"type": "unsubscribe"}))
         assert "subscribe" in receive_until(socket, lambda m: m["type"] == "error")["detail"]
 

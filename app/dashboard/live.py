@@ -6,14 +6,17 @@ ingestion or learning. Protocol (JSON text messages):
 
 client -> server
     ``{"token": "..."}``  first, unless the URL had ``?token=``; then, any number of times,
-    ``{"type": "subscribe", "device_id": int | null, "sensor": str | null, "after_seq": int | null,
-    "after_snapshot_id": int | null, "after_divergence_step": int | null}``: what the page shows
-    (a device page: its device and sensor; the fleet and alerts pages: no device) and what it
-    already has (the cursors; after a reconnect the page resumes from them).
+    ``{"type": "subscribe", "device_id": int | null, "sensor": str | null, "sensors": [str] | null,
+    "after_seq": int | null, "after_snapshot_id": int | null, "after_divergence_step": int | null}``:
+    what the page shows (a device page: its device, its sensor and the sensors overlaid on its
+    chart, at most MAX_OVERLAY; the fleet and alerts pages, and a device page showing a past time
+    range: no device) and what it already has (the cursors; after a reconnect the page resumes
+    from them).
 
 server -> client
     ``hello`` (role, push interval), ``fleet`` (every device, when anything changed),
-    ``predictions`` (the subscribed sensor's new rows, the REST ``PredictionsPage`` shape),
+    ``predictions`` (the subscribed sensor's new rows, and the overlaid ``sensors``' in the same
+    rows, the REST ``PredictionsPage`` shape),
     ``snapshots`` (new step-size snapshot summaries of the subscribed device),
     ``divergence`` (new points of the subscribed device's divergence statistic),
     ``alerts`` (alerts that opened or changed state, severity or acknowledgement),
@@ -33,7 +36,7 @@ from datetime import datetime, timedelta
 from typing import Literal
 
 from fastapi import WebSocket
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
@@ -43,6 +46,7 @@ from app.database import utc_now
 from app.devices.models import Device
 from app.ingest.service import IngestHub
 from app.learning.pool import LearnerPool
+from app.monitoring import service as monitoring
 from app.runtime import Runtime
 from app.security import bearer_token
 
@@ -52,6 +56,8 @@ log = logging.getLogger("hordewatch.dashboard")
 UNAUTHORISED = 4401
 #: How far before the last poll alert changes are looked for (see DashboardFeed._alert_messages).
 ALERT_COMMIT_MARGIN = timedelta(seconds=30)
+#: Sensors a page may overlay on its chart besides the subscribed one.
+MAX_OVERLAY = 16
 
 
 class Subscribe(BaseModel):
@@ -60,6 +66,7 @@ class Subscribe(BaseModel):
     type: Literal["subscribe"] = "subscribe"
     device_id: int | None = None
     sensor: str | None = None
+    sensors: list[str] | None = Field(None, max_length=MAX_OVERLAY)
     after_seq: int | None = None
     after_snapshot_id: int | None = None
     after_divergence_step: int | None = None
@@ -75,6 +82,7 @@ class View:
     after_snapshot_id: int | None = None
     after_divergence_step: int | None = None
     generation: int = 0
+    overlay: tuple[str, ...] = ()
 
 
 class DashboardFeed:
@@ -95,8 +103,9 @@ class DashboardFeed:
 
     def subscribe(self, request: Subscribe) -> None:
         with self._lock:
+            overlay = tuple(dict.fromkeys(name for name in request.sensors or () if name != request.sensor))
             self._view = View(request.device_id, request.sensor, request.after_seq, request.after_snapshot_id,
-                              request.after_divergence_step, self._view.generation + 1)
+                              request.after_divergence_step, self._view.generation + 1, overlay)
 
     def _advance(self, view: View, **cursors) -> None:
         # A subscribe that arrived during the poll wins over the poll's cursors.
@@ -124,8 +133,9 @@ class DashboardFeed:
                 self._reject(view, f"no device with id {view.device_id}", messages)
                 return messages
             names = [sensor["name"] for sensor in device.sensors]
-            if view.sensor is not None and view.sensor not in names:
-                self._reject(view, f"device {device.id} has no sensor {view.sensor!r}", messages)
+            unknown = [name for name in (view.sensor, *view.overlay) if name is not None and name not in names]
+            if unknown:
+                self._reject(view, f"device {device.id} has no sensor {unknown[0]!r}", messages)
                 return messages
             if view.sensor is not None:
                 self._part("predictions", session, messages, lambda: self._prediction_messages(session, device, view))
@@ -156,11 +166,15 @@ class DashboardFeed:
         return [{"type": "fleet", "devices": fleet}]
 
     def _prediction_messages(self, session, device: Device, view: View) -> list[dict]:
-        page = service.new_predictions(session, device, view.sensor, view.after_seq)
+        if view.overlay:
+            page = monitoring.predictions_page(session, device, [view.sensor, *view.overlay], None, None,
+                                               view.after_seq, service.PREDICTIONS_PER_PUSH)
+        else:
+            page = service.new_predictions(session, device, view.sensor, view.after_seq)
         if not page.seq:
             return []
         self._advance(view, after_seq=page.seq[-1])
-        return [{"type": "predictions", "device_id": device.id, "sensor": view.sensor,
+        return [{"type": "predictions", "device_id": device.id, "sensor": view.sensor, "sensors": list(view.overlay),
                  "page": page.model_dump(mode="json")}]
 
     def _snapshot_messages(self, session, device: Device, view: View) -> list[dict]:
@@ -182,7 +196,7 @@ class DashboardFeed:
     def _reject(self, view: View, detail: str, messages: list[dict]) -> None:
         messages.append({"type": "error", "detail": detail})
         # Stop polling the bad view: the page has to subscribe again.
-        self._advance(view, device_id=None, sensor=None)
+        self._advance(view, device_id=None, sensor=None, overlay=())
 
     def _alert_messages(self, session) -> list[dict]:
         # Rows are stamped with a wall-clock time before their transaction commits, so look a
@@ -216,9 +230,12 @@ async def _authenticate(websocket: WebSocket, runtime: Runtime) -> str | None:
         if not isinstance(token, str):
             await websocket.close(UNAUTHORISED, "the first message must be {\"token\": \"...\"}")
             return None
-    role = service.role_for_token(token, runtime.admin_token, runtime.viewer_token)
+    # With the session factory: named API tokens too (an operator's page has a feed as well).
+    role = await asyncio.to_thread(service.role_for_token, token, runtime.admin_token, runtime.viewer_token,
+                                   runtime.session_factory)
     if role is None:
-        await websocket.close(UNAUTHORISED, "invalid token: the dashboard takes the admin or the viewer token")
+        await websocket.close(UNAUTHORISED, "invalid token: the dashboard takes an API token (admin, operator or "
+                              "viewer), revoked ones refused")
     return role
 
 
