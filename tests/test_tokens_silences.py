@@ -416,3 +416,28 @@ def test_predictions_are_downsampled_to_at_most_max_points(server, learned):
         assert http.get(path, params={"start": start, "end": end, "max_points": 1000}).json()["seq"] == \
             full["seq"][100:200]
         assert http.get(path, params={"max_points": 1}).status_code == 422
+
+
+def test_odd_inputs_are_refused_not_failed(server):
+    """A NUL (Postgres refuses it in text), ids beyond the 32-bit columns, dates at the ends of
+    the calendar: 4xx with a detail, never a 500."""
+    ends = (datetime.now(timezone.utc) + timedelta(hours=1)).isoformat()
+    with server.http() as http:
+        for method, path, body, expected in (
+            ("POST", "/api/silences", {"matchers": [{"name": "kind", "value": "rising"}], "ends_at": ends,
+                                       "comment": "a\x00b"}, 422),
+            ("POST", "/api/silences", {"matchers": [{"name": "kind", "value": "a\x00"}], "ends_at": ends}, 422),
+            ("POST", "/api/silences", {"matchers": [{"name": "kind", "value": "rising"}],
+                                       "starts_at": "0001-01-01T00:00:00+14:00", "ends_at": ends}, 422),
+            ("POST", "/api/silences", {"matchers": [{"name": "kind", "value": "rising"}],
+                                       "ends_at": "9999-12-31T23:59:59-14:00"}, 422),
+            ("POST", "/api/alerts/1/acknowledge", {"comment": "a\x00b"}, 422),
+            ("POST", "/api/tokens", {"name": "a\x00b", "role": "viewer"}, 422),
+            ("DELETE", f"/api/tokens/{2**40}", None, 404),
+            ("GET", f"/api/silences/{2**40}", None, 404),
+            ("DELETE", f"/api/silences/{2**40}", None, 404),
+            ("POST", f"/api/devices/{2**40}/ingest-token", None, 404),
+        ):
+            response = http.request(method, path, json=body)
+            assert response.status_code == expected, (method, path, body, response.status_code, response.text)
+            assert response.json()["detail"]

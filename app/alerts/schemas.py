@@ -52,7 +52,8 @@ class Alert(BaseModel):
 class AcknowledgeRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    comment: str | None = Field(None, max_length=500, description="Why, or what is being done (optional).")
+    comment: str | None = Field(None, max_length=500, pattern=r"^[^\x00]*$",
+                                description="Why, or what is being done (optional).")
 
 
 class AlertsPage(BaseModel):
@@ -97,7 +98,7 @@ class SilenceCreate(BaseModel):
                                     description="An alert is silenced when EVERY matcher matches it.")
     starts_at: AwareDatetime | None = Field(None, description="Default: now.")
     ends_at: AwareDatetime = Field(description="After starts_at (and after now).")
-    comment: str = Field("", max_length=500)
+    comment: str = Field("", max_length=500, pattern=r"^[^\x00]*$")
 
 
 class SilenceRead(BaseModel):

@@ -140,6 +140,8 @@ def delete_device(session: Session, device_id: int, stop_learner: Callable[[int]
 def rotate_ingest_token(session: Session, device_id: int) -> str:
     """A new ingest token for the device (shown once); the old one opens nothing from now on.
     The device's readings, model and alerts are untouched."""
+    if not 0 < device_id <= 2**31 - 1:  # a 32-bit id column: a larger id names nothing
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no device with id {device_id}")
     device = get_device(session, device_id)
     token = new_token()
     device.ingest_token_sha256 = token_sha256(token)
