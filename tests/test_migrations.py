@@ -42,3 +42,36 @@ def test_upgrade_from_empty_gives_the_models_schema_and_round_trips(database_url
     with engine.connect() as connection:
         assert MigrationContext.configure(connection).get_current_revision() == head_revision()
     engine.dispose()
+
+
+def test_0004_keeps_the_alerts_across_its_upgrade_and_downgrade(database_url):
+    """0004 (named tokens, silences, who acknowledged): an alert written at 0003 is still there
+    at head with no acknowledger, and again after going back down to 0003."""
+    from sqlalchemy import text
+
+    downgrade(database_url, "base")
+    upgrade(database_url, "0003")
+    engine = create_engine(database_url)
+    try:
+        with engine.begin() as connection:
+            connection.execute(text(
+                "INSERT INTO devices (id, name, sensor_spec_name, sensors, engine_profile, ingest_token_sha256, "
+                "created_at) VALUES (1, 'arm', 'custom', '[]', '{}', 'x', CURRENT_TIMESTAMP)"))
+            connection.execute(text(
+                "INSERT INTO alerts (device_id, kind, severity, state, sensors, sensors_key, statistic, threshold, "
+                "started_t, last_seen_t, started_at, last_seen_at, acknowledged_at, summary) VALUES (1, 'rising', "
+                "'warning', 'firing', '[\"a\"]', 'a', 3.0, 2.5, 0, 1, CURRENT_TIMESTAMP, CURRENT_TIMESTAMP, "
+                "CURRENT_TIMESTAMP, 'arm: rising')"))
+        upgrade(database_url)
+        with engine.connect() as connection:
+            row = connection.execute(text("SELECT summary, acknowledged_by, acknowledge_comment FROM alerts")).one()
+            assert tuple(row) == ("arm: rising", None, None)
+            assert {"api_tokens", "silences"} <= set(inspect(connection).get_table_names())
+        downgrade(database_url, "0003")
+        with engine.connect() as connection:
+            assert connection.execute(text("SELECT summary FROM alerts")).scalar_one() == "arm: rising"
+            assert not {"api_tokens", "silences"} & set(inspect(connection).get_table_names())
+            assert "acknowledged_by" not in {c["name"] for c in inspect(connection).get_columns("alerts")}
+    finally:
+        engine.dispose()
+    upgrade(database_url)
