@@ -1,4 +1,5 @@
-"""The detection benchmark's machinery on a tiny configuration (bench/detection.py).
+"""The detection benchmark's machinery on a tiny configuration (bench/detection.py and its
+bench/detection_*.py parts).
 
 Short sessions and a small coder, so that it runs in seconds; the figures it produces are
 not the benchmark's, but the checks could fail: a broken fault must be detected (and named)
@@ -15,12 +16,15 @@ import pytest
 
 from app.config import Settings
 from bench import detection as bench
+from bench import detection_methods as methods
+from bench import detection_scoring as scoring
+from bench import detection_streams as streams
 from engine.alerting import AlertBook
 from engine.monitoring import HordeMonitor
 from engine.mpl import MPLSession
 from engine.profile import EngineProfile
 
-TINY = bench.BenchConfig(
+TINY = streams.BenchConfig(
     profile=EngineProfile(prototypes=400, active_ratio=0.06), snapshot_every=25, warmup_steps=500, span_steps=1000,
     window=5, pending_s=20.0, resolve_s=40.0, detect_within_s=600.0,
     calibration_seeds=(101, 102), calibration_hours=0.4, eval_seeds=(1,), healthy_hours=0.4,
@@ -40,7 +44,7 @@ def results(sessions):
 
 
 def test_the_benchmark_runs_the_services_settings():
-    config = bench.BenchConfig()
+    config = streams.BenchConfig()
     service = Settings(_env_file=None)
     assert config.profile == service.engine_profile() and config.profile.n_active == 128
     settings = config.settings()
@@ -51,13 +55,13 @@ def test_the_benchmark_runs_the_services_settings():
                  "alert_pending_seconds", "alert_resolve_seconds"):
         assert getattr(settings, name) == Settings.model_fields[name].default, name
     assert config.baseline_steps == 10_000
-    device = bench.MonitoredStream.for_benchmark(TINY)
+    device = streams.MonitoredStream.for_benchmark(TINY)
     assert isinstance(device.monitor, HordeMonitor) and isinstance(device.book, AlertBook)
     assert device.monitor.pipeline.profile == TINY.profile and device.monitor.pipeline.snapshot_every == 25
     assert device.monitor.policy.warmup_steps == 500 and device.monitor.policy.span_steps == 1000
     # No second copy of the pipeline's parts: the benchmark's own normaliser and alert book are gone.
-    assert not hasattr(bench, "normalise") and not hasattr(bench, "StreamLearner")
-    assert bench.AlertBook is AlertBook
+    assert not hasattr(streams, "normalise") and not hasattr(streams, "StreamLearner")
+    assert streams.AlertBook is AlertBook
 
 
 def test_report_has_every_figure_for_every_method(results):
@@ -73,7 +77,7 @@ def test_report_has_every_figure_for_every_method(results):
         assert result["faults"]["all"]["n_faults"] == 4
     assert {"threshold", "level", "scale", "excursions_per_hour"} <= set(results["calibration"]["step_size"])
     assert results["timing"]["steps_learned"] > 0
-    text = bench.markdown(results)
+    text = scoring.markdown(results)
     assert "| step_size | broken/elbow |" in text and "shipped threshold" in text
 
 
@@ -95,11 +99,11 @@ def test_broken_fault_detected_by_step_sizes_and_healthy_quieter(results):
 
 def test_rejudging_the_recorded_snapshots_is_the_live_monitor_and_alert_book(sessions):
     evaluation = sessions[len(TINY.calibration_seeds):]
-    live = bench.live_runs(evaluation)
+    live = scoring.live_runs(evaluation)
     assert sum(len(fired) for run in live for fired in run["branches"]) > 0  # not vacuous: the faults fired
-    assert bench.alert_runs(TINY, evaluation, bench.StepSizeMethod(TINY, TINY.settings())) == live
+    assert scoring.alert_runs(TINY, evaluation, methods.StepSizeMethod(TINY, TINY.settings())) == live
     # Another window gives other alerts: the re-judging does depend on the settings it is given.
-    other = bench.alert_runs(TINY, evaluation, bench.StepSizeMethod(TINY, TINY.settings(window=3)))
+    other = scoring.alert_runs(TINY, evaluation, methods.StepSizeMethod(TINY, TINY.settings(window=3)))
     assert other != live
     healthy = evaluation[0]["healthy"]
     (baseline,) = healthy["baselines"]
@@ -108,7 +112,7 @@ def test_rejudging_the_recorded_snapshots_is_the_live_monitor_and_alert_book(ses
 
 
 def test_faults_relative_to_range_and_branching_continue_the_healthy_run():
-    faults = bench.draw_faults(TINY, seed=1, n_healthy=5000)
+    faults = streams.draw_faults(TINY, seed=1, n_healthy=5000)
     assert [f.category for f in faults].count("stuck/elbow") == 1
     assert all(TINY.baseline_steps <= f.onset < 5000 for f in faults)
     stuck = next(f for f in faults if f.kind == "stuck")
@@ -116,13 +120,13 @@ def test_faults_relative_to_range_and_branching_continue_the_healthy_run():
     injected = stuck.build()
     stream = MPLSession(duration_s=60.0, seed=1).generate()
     row = injected(stuck.onset, stream.values[0])
-    low, high = bench.LOW[list(stuck.sensors)], bench.HIGH[list(stuck.sensors)]
+    low, high = streams.LOW[list(stuck.sensors)], streams.HIGH[list(stuck.sensors)]
     assert np.all(np.abs(row[list(stuck.sensors)] - (low + stuck.level * (high - low))) < 0.05 * (high - low))
 
     # A branch (deep copies of the HordeMonitor, AlertBook and raw baselines) learns the same
     # as the run it left, until the fault.
     small = replace(TINY, profile=EngineProfile(prototypes=200, active_ratio=0.06))
-    device = bench.MonitoredStream.for_benchmark(small)
+    device = streams.MonitoredStream.for_benchmark(small)
     device.learn(stream.times[:110], stream.values[:110])
     branch = device.clone()
     assert branch.monitor is not device.monitor and branch.book is not device.book

@@ -1,5 +1,5 @@
 """One stream, two paths, the same decisions: a real server (WebSocket ingestion, the learner,
-the database) and the detection benchmark's in-memory path (bench/detection.py's
+the database) and the detection benchmark's in-memory path (bench/detection_streams.py's
 MonitoredStream: engine.monitoring.HordeMonitor + engine.alerting.AlertBook, built from the
 benchmark's BenchConfig) give the same step-size snapshots' statistics, the same baseline and
 the same alert transitions, on SQLite and on Postgres.
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import pytest
 
-from bench import detection as bench
+from bench.detection_streams import BenchConfig, MonitoredStream
 from engine.faults import Broken
 from engine.mpl import MPL_SENSORS, SENSOR_GROUPS, SENSOR_NAMES, MPLSession
 from engine.profile import EngineProfile
@@ -31,10 +31,10 @@ ENV = {
     "HORDEWATCH_NO_DATA_SECONDS": "3600",  # the device stops at the end: not what this tests
 }
 # The same configuration as the server's environment (SMALL_ENGINE and ENV), as the benchmark spells it.
-CONFIG = bench.BenchConfig(profile=EngineProfile(prototypes=int(SMALL_ENGINE["HORDEWATCH_ENGINE_PROTOTYPES"]),
-                                                 active_ratio=float(SMALL_ENGINE["HORDEWATCH_ENGINE_ACTIVE_RATIO"])),
-                           snapshot_every=int(SMALL_ENGINE["HORDEWATCH_HISTOGRAM_EVERY_STEPS"]), warmup_steps=WARMUP,
-                           span_steps=SPAN, window=5, pending_s=20.0, resolve_s=30.0)
+CONFIG = BenchConfig(profile=EngineProfile(prototypes=int(SMALL_ENGINE["HORDEWATCH_ENGINE_PROTOTYPES"]),
+                                           active_ratio=float(SMALL_ENGINE["HORDEWATCH_ENGINE_ACTIVE_RATIO"])),
+                     snapshot_every=int(SMALL_ENGINE["HORDEWATCH_HISTOGRAM_EVERY_STEPS"]), warmup_steps=WARMUP,
+                     span_steps=SPAN, window=5, pending_s=20.0, resolve_s=30.0)
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,7 @@ def stream():
 def in_memory(stream):
     """The benchmark's path: the HordeMonitor and AlertBook bench/detection.py learns with."""
     times, values = stream
-    device = bench.MonitoredStream.for_benchmark(CONFIG, raw=False, keep_statistics=True)
+    device = MonitoredStream.for_benchmark(CONFIG, raw=False, keep_statistics=True)
     device.learn(times, values)
     return device
 
