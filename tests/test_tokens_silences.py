@@ -223,6 +223,9 @@ def test_a_silence_is_created_with_its_author_and_validated(server, silenced, to
               "ends_at": (now + timedelta(hours=1)).isoformat()}, "is_regex"),
             ({"matchers": [{"name": "kind", "value": "(", "is_regex": True}],
               "ends_at": (now + timedelta(hours=1)).isoformat()}, "regular expression"),
+            # Matching runs in the learners' threads without a timeout: no catastrophic backtracking.
+            ({"matchers": [{"name": "device", "value": "(a+)+$", "is_regex": True}],
+              "ends_at": (now + timedelta(hours=1)).isoformat()}, "repetition inside a repetition"),
             ({"matchers": [{"name": "colour", "value": "red"}], "ends_at": (now + timedelta(hours=1)).isoformat()},
              "colour"),
             ({"matchers": [{"name": "kind", "value": "rising"}], "starts_at": (now + timedelta(hours=2)).isoformat(),

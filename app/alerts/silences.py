@@ -54,6 +54,73 @@ def _pattern(value: str) -> re.Pattern:
     return re.compile(value)
 
 
+def _risky(items, in_repeat: bool = False) -> str | None:
+    """Why a parsed pattern could backtrack exponentially, or None. Matching runs in the
+    learners' and the notifier's threads with no timeout, so the constructs behind
+    catastrophic backtracking are refused: a repetition inside an unbounded repetition
+    (``(a+)+``, ``(.*)*``), an alternation inside one (``(a|aa)*``), and backreferences."""
+    for op, av in items:
+        name = str(op)
+        if name in ("MAX_REPEAT", "MIN_REPEAT", "POSSESSIVE_REPEAT"):
+            low, high, sub = av
+            if in_repeat and high > 1:
+                return "a repetition inside a repetition"
+            why = _risky(sub, in_repeat or high > 1)
+            if why:
+                return why
+        elif name == "BRANCH":
+            if in_repeat:
+                return "an alternation inside a repetition"
+            for branch in av[1]:
+                why = _risky(branch, in_repeat)
+                if why:
+                    return why
+        elif name in ("GROUPREF", "GROUPREF_EXISTS"):
+            return "a backreference"
+        elif name == "SUBPATTERN":
+            why = _risky(av[3], in_repeat)
+            if why:
+                return why
+        elif name in ("ASSERT", "ASSERT_NOT", "ATOMIC_GROUP"):
+            why = _risky(av[1] if name != "ATOMIC_GROUP" else av, in_repeat)
+            if why:
+                return why
+    return None
+
+
+#: Even unnested, k unbounded repetitions can take (label length)^k steps on a near miss.
+MAX_UNBOUNDED_REPEATS = 3
+
+
+def _unbounded_repeats(items) -> int:
+    count = 0
+    for op, av in items:
+        if str(op) in ("MAX_REPEAT", "MIN_REPEAT", "POSSESSIVE_REPEAT"):
+            count += (av[1] == re._constants.MAXREPEAT) + _unbounded_repeats(av[2])
+        elif str(op) == "SUBPATTERN":
+            count += _unbounded_repeats(av[3])
+        elif str(op) == "BRANCH":
+            count += sum(_unbounded_repeats(branch) for branch in av[1])
+        elif str(op) in ("ASSERT", "ASSERT_NOT"):
+            count += _unbounded_repeats(av[1])
+        elif str(op) == "ATOMIC_GROUP":
+            count += _unbounded_repeats(av)
+    return count
+
+
+def check_pattern(value: str) -> str | None:
+    """Why ``value`` is refused as a matcher's regex, or None."""
+    try:
+        _pattern(value)
+        parsed = re._parser.parse(value)
+    except re.error as error:
+        return f"not a regular expression: {error}"
+    why = _risky(parsed.data)
+    if why is None and _unbounded_repeats(parsed.data) > MAX_UNBOUNDED_REPEATS:
+        why = f"more than {MAX_UNBOUNDED_REPEATS} unbounded repetitions (* + {{n,}})"
+    return f"{why} could make matching very slow (catastrophic backtracking): not allowed in a silence" if why else None
+
+
 def _matches_value(matcher: dict, value: str) -> bool:
     if matcher.get("is_regex"):
         return _pattern(matcher["value"]).fullmatch(value) is not None
@@ -125,12 +192,9 @@ def create_silence(session: Session, request: SilenceCreate, created_by: str,
                    now: datetime | None = None) -> SilenceRead:
     now = now or utc_now()
     for index, matcher in enumerate(request.matchers):
-        if matcher.is_regex:
-            try:
-                _pattern(matcher.value)
-            except re.error as error:
-                raise _invalid(("matchers", index, "value"), f"not a regular expression: {error}",
-                               matcher.value) from None
+        why = check_pattern(matcher.value) if matcher.is_regex else None
+        if why:
+            raise _invalid(("matchers", index, "value"), why, matcher.value)
     starts_at = request.starts_at or now
     for name, moment in (("starts_at", starts_at), ("ends_at", request.ends_at)):
         if moment.year < 1971 or moment.year > 9998:
