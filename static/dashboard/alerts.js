@@ -1,5 +1,9 @@
-// The alerts page: a filterable, sortable, paged table over GET /api/alerts, with acknowledge.
-// The filters live in the URL (shareable); the live feed reloads the page of results on a change.
+// The alerts page: a filterable, sortable, paged table over GET /api/alerts, with acknowledge
+// (and a comment). The filters live in the URL (shareable); the live feed reloads the page of
+// results on a change. Sorting by the statistic sorts by its strength |statistic| (a falling
+// alert's statistic is negative: signed, the strongest falling alert came last): the API sorts
+// by the signed value, so for that sort the page loads up to STRENGTH_SORT_MAX matching alerts
+// and sorts and pages them itself.
 "use strict";
 (() => {
   if (!HW.requireSignIn()) return;
@@ -8,8 +12,9 @@
   const form = document.getElementById("filters");
   const table = document.getElementById("alerts");
   const PAGE = 50;
+  const STRENGTH_SORT_MAX = 1000;
   // Columns the API sorts by (sort=started_at|last_seen_at|severity|statistic|id).
-  const SORTABLE = { severity: "severity", started: "started_at", "statistic / threshold": "statistic" };
+  const SORTABLE = { severity: "severity", started: "started_at", "|statistic| / threshold": "statistic" };
   let sort = "started_at", order = "desc", offset = 0, deviceNames = {}, loading = null;
 
   function readUrl() {
@@ -42,10 +47,15 @@
     const url = { ...f, start: form.elements.start.value, end: form.elements.end.value, sort, order, offset: offset || null };
     history.replaceState(null, "", location.pathname + HW.query(url));
     header();
-    const request = HW.apiOptional("/api/alerts" + HW.query({ ...f, sort, order, limit: PAGE, offset }));
+    const byStrength = sort === "statistic";
+    const request = HW.apiOptional("/api/alerts" + HW.query({ ...f, sort, order,
+      limit: byStrength ? STRENGTH_SORT_MAX : PAGE, offset: byStrength ? 0 : offset }));
     loading = request;
     let page;
-    try { page = await request; } catch (error) {
+    try {
+      page = await request;
+      if (page && byStrength) page = strengthPage(page);
+    } catch (error) {
       if (error.status !== 401) table.tBodies[0].replaceChildren(el("tr", {}, el("td", { colspan: 9, class: "error" }, error.detail || String(error))));
       return;
     }
@@ -55,12 +65,21 @@
       return;
     }
     table.tBodies[0].replaceChildren(...(page.items.length ? page.items.map((alert) => HW.alertRow(alert, {
-      deviceNames, onAcknowledge: async (a) => { await HW.acknowledge(a.id); await Promise.all([load(), loadCounts()]); },
+      deviceNames, onAcknowledge: async (a, comment) => { await HW.acknowledge(a.id, comment); await Promise.all([load(), loadCounts()]); },
     })) : [el("tr", {}, el("td", { colspan: 9, class: "empty" }, "No alerts match these filters."))]));
     const lastShown = Math.min(page.total, offset + page.items.length);
-    document.getElementById("page-info").textContent = page.total ? `${offset + 1}–${lastShown} of ${page.total}` : "0 alerts";
+    document.getElementById("page-info").textContent = (page.total ? `${offset + 1}–${lastShown} of ${page.total}` : "0 alerts") +
+      (page.partial ? ` (sorted by strength among the first ${STRENGTH_SORT_MAX.toLocaleString()} by signed statistic)` : "");
     document.getElementById("previous").disabled = offset === 0;
     document.getElementById("next").disabled = lastShown >= page.total;
+  }
+
+  /** One page of alerts sorted by |statistic| (ties: newest first), from up to STRENGTH_SORT_MAX. */
+  function strengthPage(all) {
+    const sign = order === "asc" ? 1 : -1;
+    const items = [...all.items].sort((a, b) => sign * (Math.abs(a.statistic) - Math.abs(b.statistic)) || b.id - a.id);
+    return { total: all.total, items: items.slice(offset, offset + PAGE), limit: PAGE, offset,
+             partial: all.total > all.items.length };
   }
 
   async function loadCounts() {

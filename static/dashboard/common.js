@@ -9,19 +9,24 @@
 const HW = (() => {
   const TOKEN_KEY = "hordewatch.token";
   const ROLE_KEY = "hordewatch.role";
+  const NAME_KEY = "hordewatch.name";
 
   function token() { return sessionStorage.getItem(TOKEN_KEY); }
   function role() { return sessionStorage.getItem(ROLE_KEY); }
   function isAdmin() { return role() === "admin"; }
 
-  function signIn(newToken, newRole) {
+  function name() { return sessionStorage.getItem(NAME_KEY); }
+
+  function signIn(newToken, newRole, newName) {
     sessionStorage.setItem(TOKEN_KEY, newToken);
     sessionStorage.setItem(ROLE_KEY, newRole);
+    if (newName) sessionStorage.setItem(NAME_KEY, newName); else sessionStorage.removeItem(NAME_KEY);
   }
 
   function toSignIn(reason) {
     sessionStorage.removeItem(TOKEN_KEY);
     sessionStorage.removeItem(ROLE_KEY);
+    sessionStorage.removeItem(NAME_KEY);
     const next = location.pathname + location.search + location.hash;
     const query = new URLSearchParams({ next });
     if (reason) query.set("reason", reason);
@@ -86,8 +91,10 @@ const HW = (() => {
   /** One WebSocket to /ws/dashboard that comes back after a server restart.
    *  `view()` gives the subscription (with the page's cursors) sent on every (re)connect. */
   class LiveFeed {
-    constructor({ onMessage, view = () => null, statusElement }) {
+    constructor({ onMessage, view = () => null, statusElement, onStatus }) {
       this.onMessage = onMessage;
+      this.onStatus = onStatus;
+      this.state = "connecting";
       this.view = view;
       this.statusElement = statusElement;
       this.attempt = 0;
@@ -144,7 +151,13 @@ const HW = (() => {
       }
     }
 
+    /** True while the page has a working feed: what it shows is current. */
+    get live() { return this.state === "live"; }
+
     setStatus(state, text) {
+      const changed = state !== this.state;
+      this.state = state;
+      if (changed && this.onStatus) this.onStatus(state);
       if (!this.statusElement) return;
       this.statusElement.dataset.state = state;
       this.statusElement.textContent = text;
@@ -160,12 +173,14 @@ const HW = (() => {
       <nav>
         <a href="/dashboard/" data-nav="fleet">Fleet</a>
         <a href="/dashboard/alerts" data-nav="alerts">Alerts</a>
+        <a href="/static/dashboard/silences.html" data-nav="silences">Silences</a>
+        <a href="/static/dashboard/compare.html" data-nav="compare">Compare</a>
       </nav>
       <span class="live-status" id="live-status" data-state="connecting" role="status" aria-live="polite">connecting…</span>
       <span class="role" id="role"></span>
       <button type="button" class="link-button" id="sign-out">Sign out</button>`;
     bar.querySelector(`[data-nav="${active}"]`)?.classList.add("active");
-    bar.querySelector("#role").textContent = role() || "";
+    bar.querySelector("#role").textContent = name() && name() !== role() ? `${name()} (${role()})` : (role() || "");
     bar.querySelector("#sign-out").addEventListener("click", () => toSignIn());
     document.body.prepend(bar);
     return bar.querySelector("#live-status");
@@ -218,42 +233,106 @@ const HW = (() => {
   // ------------------------------------------------------------------ alerts (shared by two pages)
   const SEVERITY_ORDER = { critical: 2, warning: 1 };
 
-  function alertRow(alert, { onAcknowledge, showDevice = true, deviceNames = {} } = {}) {
+  /** Who may acknowledge and silence: the admin and operator roles (viewer reads only). */
+  function canAct() { return role() === "admin" || role() === "operator"; }
+
+  /** The sensor an alert is about (the first implicated one; none for no_data). */
+  function alertSensor(alert) { return (alert.sensors || [])[0] || null; }
+
+  /** The device page focused on an alert: its sensor selected and its time in view. */
+  function alertLink(alert, sensor) {
+    const params = new URLSearchParams();
+    const name = sensor === undefined ? alertSensor(alert) : sensor;
+    if (name) params.set("sensor", name);
+    if (alert.started_t != null) params.set("t", String(alert.started_t));
+    params.set("alert", String(alert.id));
+    return `/dashboard/devices/${alert.device_id}?${params.toString()}`;
+  }
+
+  /** "|z| 28.3 / 7.96": the statistic's strength against the threshold, its sign as the kind
+   *  (falling alerts have a negative statistic: "-28.3 / 8.05" read as below the threshold). */
+  function strengthText(alert) {
+    if (alert.kind === "no_data") return `${number(alert.statistic, 1)} s / ${number(alert.threshold, 1)} s`;
+    return `|z| ${number(Math.abs(alert.statistic), 1)} / ${number(alert.threshold, 2)}`;
+  }
+
+  function silencedBadge(alert) {
+    if (!alert.silenced) return null;
+    const ids = alert.silenced_by || [];
+    return el("a", { class: "badge silenced", href: "/static/dashboard/silences.html" + (ids.length ? `#silence-${ids[0]}` : ""),
+                     title: ids.length ? `silenced by silence ${ids.map((i) => "#" + i).join(", ")}` : "silenced",
+                     dataset: { testid: "silenced" } }, "silenced");
+  }
+
+  function acknowledgedCell(alert) {
+    const who = alert.acknowledged_by ? ` by ${alert.acknowledged_by}` : "";
+    return el("span", { class: "acknowledged", title: dateTime(alert.acknowledged_at), dataset: { testid: "acknowledged" } },
+              el("span", { class: "muted" }, `acknowledged${who}`),
+              alert.acknowledge_comment ? el("span", { class: "comment" }, ` “${alert.acknowledge_comment}”`) : null);
+  }
+
+  /** Acknowledge with an optional comment: a small inline form in the row's last cell. */
+  function acknowledgeForm(alert, onAcknowledge) {
+    const box = el("span", { class: "ack-box" });
+    const start = el("button", { type: "button", class: "ack", dataset: { alertId: alert.id } }, "Acknowledge");
+    start.addEventListener("click", () => {
+      const comment = el("input", { type: "text", class: "ack-comment", maxlength: 500, placeholder: "comment (optional)",
+                                    "aria-label": "acknowledge comment" });
+      const confirm = el("button", { type: "button", class: "ack ack-confirm" }, "Acknowledge");
+      const cancel = el("button", { type: "button", class: "link-button muted" }, "cancel");
+      const submit = async () => {
+        confirm.disabled = true;
+        try { await onAcknowledge(alert, comment.value.trim()); } catch (error) {
+          confirm.disabled = false; alertMessage(String(error.detail || error));
+        }
+      };
+      confirm.addEventListener("click", submit);
+      comment.addEventListener("keydown", (event) => { if (event.key === "Enter") { event.preventDefault(); submit(); } });
+      cancel.addEventListener("click", () => box.replaceChildren(start));
+      box.replaceChildren(comment, confirm, cancel);
+      comment.focus();
+    });
+    box.append(start);
+    return box;
+  }
+
+  function alertRow(alert, { onAcknowledge, showDevice = true, deviceNames = {}, onFollow } = {}) {
     const acknowledged = Boolean(alert.acknowledged_at);
     const open = alert.state === "pending" || alert.state === "firing";
+    const follow = (event) => { if (onFollow) { event.preventDefault(); onFollow(alert, event.currentTarget.dataset.sensor || null); } };
+    const sensorLinks = (alert.sensors || []).flatMap((name, i) => [i ? ", " : null,
+      el("a", { href: alertLink(alert, name), class: "sensor-link", dataset: { sensor: name }, onclick: follow }, name)]);
     const cells = [
       el("td", {}, el("span", { class: `badge severity-${alert.severity}` }, alert.severity)),
-      el("td", {}, el("span", { class: `badge state-${alert.state}` }, alert.state)),
+      el("td", {}, el("span", { class: `badge state-${alert.state}` }, alert.state), " ", silencedBadge(alert)),
       el("td", {}, alert.kind),
-      showDevice ? el("td", {}, el("a", { href: `/dashboard/devices/${alert.device_id}` },
+      showDevice ? el("td", {}, el("a", { href: alertLink(alert), class: "device-link", onclick: follow },
                                    deviceNames[alert.device_id] || `device ${alert.device_id}`)) : null,
-      el("td", { class: "sensors" }, (alert.sensors || []).join(", ")),
-      el("td", { title: dateTime(alert.started_at) }, ago(alert.started_at)),
-      el("td", { class: "num" }, `${number(alert.statistic)} / ${number(alert.threshold)}`),
+      el("td", { class: "sensors" }, sensorLinks.length ? sensorLinks : el("span", { class: "muted" }, "whole device")),
+      el("td", { title: dateTime(alert.started_at) },
+         el("a", { href: alertLink(alert), class: "time-link", onclick: follow }, ago(alert.started_at)),
+         alert.started_t != null ? el("span", { class: "muted" }, ` · t = ${number(alert.started_t, 1)} s`) : null),
+      el("td", { class: "num", title: `signed statistic ${number(alert.statistic)}`, dataset: { testid: "strength" } }, strengthText(alert)),
       el("td", { class: "summary" }, alert.summary || ""),
     ];
     let action;
-    if (acknowledged) action = el("span", { class: "muted", title: dateTime(alert.acknowledged_at) }, "acknowledged");
-    else if (isAdmin() && onAcknowledge) {
-      action = el("button", { type: "button", class: "ack", dataset: { alertId: alert.id },
-                              onclick: async (event) => {
-                                event.target.disabled = true;
-                                try { await onAcknowledge(alert); } catch (error) {
-                                  event.target.disabled = false; alertMessage(String(error.detail || error));
-                                }
-                              } }, "Acknowledge");
-    } else action = el("span", { class: "muted" }, open ? "not acknowledged" : "");
-    return el("tr", { dataset: { alertId: alert.id, state: alert.state }, class: open ? "open" : "" },
-              cells, el("td", {}, action));
+    if (acknowledged) action = acknowledgedCell(alert);
+    else if (canAct() && onAcknowledge) action = acknowledgeForm(alert, onAcknowledge);
+    else action = el("span", { class: "muted" }, open ? "not acknowledged" : "");
+    const silence = canAct() && open && !alert.silenced
+      ? el("a", { class: "silence-link", href: "/static/dashboard/silences.html" + query({ device_id: alert.device_id,
+                  sensor: alertSensor(alert), kind: alert.kind, comment: `alert #${alert.id}` }) }, "silence…") : null;
+    return el("tr", { dataset: { alertId: alert.id, state: alert.state, silenced: alert.silenced ? "yes" : "no" },
+                      class: open ? "open" : "" }, cells, el("td", { class: "actions" }, action, silence ? " " : null, silence));
   }
 
   function alertHeaderCells(showDevice = true) {
     return ["severity", "state", "kind", showDevice ? "device" : null, "sensors", "started",
-            "statistic / threshold", "summary", ""].filter((x) => x !== null);
+            "|statistic| / threshold", "summary", ""].filter((x) => x !== null);
   }
 
-  async function acknowledge(alertId) {
-    return api(`/api/alerts/${alertId}/acknowledge`, { method: "POST" });
+  async function acknowledge(alertId, comment) {
+    return api(`/api/alerts/${alertId}/acknowledge`, { method: "POST", body: comment ? { comment } : undefined });
   }
 
   function alertMessage(text) {
@@ -263,7 +342,7 @@ const HW = (() => {
     setTimeout(() => { box.hidden = true; }, 6000);
   }
 
-  return { token, role, isAdmin, signIn, toSignIn, requireSignIn, api, apiOptional, ApiError, query,
+  return { token, role, name, isAdmin, canAct, signIn, toSignIn, requireSignIn, api, apiOptional, ApiError, query,
            LiveFeed, header, el, ago, dateTime, number, showError, alertRow, alertHeaderCells, acknowledge,
-           alertMessage, SEVERITY_ORDER };
+           alertMessage, alertLink, alertSensor, strengthText, SEVERITY_ORDER };
 })();

@@ -5,6 +5,8 @@
   const status = HW.header("fleet");
   const body = document.getElementById("fleet-body");
   let devices = [];
+  let feed = null;
+  let loaded = false;
 
   function baselineText(baseline) {
     if (!baseline) return "–";
@@ -22,7 +24,18 @@
     return parts.length ? el("span", { class: "counts" }, parts) : el("span", { class: "muted" }, "none");
   }
 
+  /** While this page's own feed is down, what it shows is stale: a row must not say "streaming". */
+  function stateBadge(device) {
+    if (feed && !feed.live && feed.state !== "connecting") {
+      return el("span", { class: "badge state-reconnecting", dataset: { testid: "device-state" },
+                          title: `last known: ${device.state}; this page is reconnecting to the server` }, "reconnecting");
+    }
+    return el("span", { class: `badge state-${device.state.replace(" ", "-")}`, dataset: { testid: "device-state" } },
+              device.state);
+  }
+
   function render() {
+    if (!loaded) return;
     if (!devices.length) {
       body.replaceChildren(el("tr", {}, el("td", { colspan: 6, class: "empty" },
         "No devices yet. Register one with POST /api/devices, or run `hordewatch demo`.")));
@@ -32,10 +45,9 @@
       const last = device.last_reading;
       return el("tr", { dataset: { deviceId: device.id } },
         el("td", { class: "name", "data-label": "device" },
-           el("a", { href: `/dashboard/devices/${device.id}` }, device.name)),
-        el("td", { "data-label": "state" },
-           el("span", { class: `badge state-${device.state.replace(" ", "-")}`, dataset: { testid: "device-state" } },
-              device.state),
+           el("a", { href: `/dashboard/devices/${device.id}` }, device.name),
+           el("span", { class: "muted" }, ` · ${device.n_sensors} sensors`)),
+        el("td", { "data-label": "state" }, stateBadge(device),
            device.status.connections ? ` ${device.status.connections} socket${device.status.connections > 1 ? "s" : ""}` : ""),
         el("td", { class: "num", "data-label": "steps learned", dataset: { testid: "steps" } },
            device.status.steps.toLocaleString(),
@@ -47,14 +59,16 @@
     }));
   }
 
-  HW.api("/api/dashboard/fleet").then((list) => { devices = list; render(); })
+  HW.api("/api/dashboard/fleet").then((list) => { devices = list; loaded = true; render(); })
     .catch((error) => {
       if (error.status !== 401) body.replaceChildren(el("tr", {}, el("td", { colspan: 6, class: "error" }, error.detail || String(error))));
     });
-  new HW.LiveFeed({
+  feed = new HW.LiveFeed({
     statusElement: status,
     view: () => ({ device_id: null }),
-    onMessage: (message) => { if (message.type === "fleet") { devices = message.devices; render(); } },
-  }).connect();
+    onStatus: () => render(),
+    onMessage: (message) => { if (message.type === "fleet") { devices = message.devices; loaded = true; render(); } },
+  });
+  feed.connect();
   setInterval(render, 5000);  // keeps "x s ago" current between pushes
 })();

@@ -15,10 +15,10 @@
     button.disabled = true;
     try {
       const response = await fetch("/api/dashboard/whoami", { headers: { Authorization: "Bearer " + given } });
-      if (response.status === 401) throw new Error("This token is neither the admin nor the viewer token.");
+      if (response.status === 401) throw new Error("This token is neither the admin nor the viewer token, nor a valid named token.");
       if (!response.ok) throw new Error(`The server answered ${response.status}.`);
-      const { role } = await response.json();
-      HW.signIn(given, role);
+      const { role, name } = await response.json();
+      HW.signIn(given, role, name);
       location.replace(next);
     } catch (error) {
       reason.textContent = error.message;
