@@ -44,14 +44,14 @@ def every_kth(session: Session, query, seq_column, max_points: int | None):
     """
     if max_points is None:
         return query.order_by(seq_column), 1
-    n = session.scalar(select(func.count()).select_from(query.subquery()))
+    seqs = query.with_only_columns(seq_column)  # the same rows, without their blobs
+    n = session.scalar(select(func.count()).select_from(seqs.subquery()))
     k = max(1, -(-n // max_points))
     if k == 1:
         return query.order_by(seq_column), 1
-    numbered = query.add_columns(func.row_number().over(order_by=seq_column).label("row_number")).subquery()
-    columns = [column for column in numbered.c if column.name != "row_number"]
-    return (select(*columns).where((numbered.c.row_number - 1) % k == 0)
-            .order_by(numbered.c[seq_column.name])), k
+    numbered = seqs.add_columns(func.row_number().over(order_by=seq_column).label("row_number")).subquery()
+    kept = select(numbered.c[0]).where((numbered.c.row_number - 1) % k == 0)
+    return query.where(seq_column.in_(kept)).order_by(seq_column), k
 
 
 def predictions_page(session: Session, device: Device, sensors: list[str] | None, start: float | None,
