@@ -248,10 +248,12 @@ def test_dashboard_in_a_browser(server, browser):
         page.fill("#sensor-search", "elbow")
         assert page.locator("#sensor-select option").count() == 4 + 1  # the 4 elbow sensors and the current one
         page.select_option("#sensor-select", "elbow_position")
-        page.wait_for_function("location.hash === '#sensor=elbow_position'")
+        page.wait_for_function("new URLSearchParams(location.search).get('sensor') === 'elbow_position'")
         page.wait_for_function("Number(document.querySelector('#chart-signal').dataset.points) > 0")
-        before = points(page, "#chart-signal")
-        page.wait_for_function(f"Number(document.querySelector('#chart-signal').dataset.points) > {before + 50}")
+        # Live: the window (the last 10 min of device time) slides as readings arrive.
+        before = float(page.get_attribute("#chart-signal", "data-end"))
+        page.wait_for_function(f"Number(document.querySelector('#chart-signal').dataset.end) > {before + 10}")
+        assert page.get_attribute("#range-mode", "data-mode") == "live"
         assert "elbow_position (rad)" in page.locator("#chart-signal .ytitle").text_content()
         assert "device time t (s)" in page.locator("#chart-signal .xtitle").text_content()
         # Three traces: reading, prediction, realised return (which lags, so it has fewer points).
@@ -265,9 +267,9 @@ def test_dashboard_in_a_browser(server, browser):
         # --- the baseline is captured after the warm-up: the divergence chart starts
         wait_baseline(server, device_id)
         page.wait_for_function("Number(document.querySelector('#chart-divergence').dataset.points) > 0")
-        divergence_before = points(page, "#chart-divergence")
+        divergence_before = float(page.get_attribute("#chart-divergence", "data-end"))
         page.wait_for_function(
-            f"Number(document.querySelector('#chart-divergence').dataset.points) > {divergence_before}")
+            f"Number(document.querySelector('#chart-divergence').dataset.end) > {divergence_before}")
         assert page.locator("#chart-divergence .legendtext:has-text('threshold')").count() == 1
 
         # --- the fault: the elbow's four sensors break, from the next streamed frame on
@@ -295,7 +297,7 @@ def test_dashboard_in_a_browser(server, browser):
         page.wait_for_selector("#chart-divergence .shapelayer path", state="attached")
         alerting = sorted(set(alert["sensors"]) & ELBOW)[0]
         page.click(f"#multiples .multiple[data-sensor='{alerting}']")
-        page.wait_for_function(f"location.hash === '#sensor={alerting}'")
+        page.wait_for_function(f"new URLSearchParams(location.search).get('sensor') === '{alerting}'")
         page.wait_for_selector("#chart-signal .shapelayer path", state="attached")
         assert page.locator(f"#multiples .multiple[data-sensor='{alerting}']").get_attribute("data-direction") == "falling"
         page.wait_for_timeout(1500)  # let a few more points land before the screenshot
@@ -304,7 +306,9 @@ def test_dashboard_in_a_browser(server, browser):
 
         # --- acknowledge it on the page; the REST API agrees
         alert_row.get_by_role("button", name="Acknowledge").click()
-        alert_row.get_by_text("acknowledged").wait_for()
+        alert_row.locator("input.ack-comment").fill("seen in the browser test")
+        alert_row.locator("button.ack-confirm").click()
+        alert_row.locator("[data-testid=acknowledged]:has-text('acknowledged by admin')").wait_for()
         with server.http() as http:
             acknowledged = http.get(f"/api/alerts/{alert_id}").json()
         assert acknowledged["acknowledged_at"] is not None and acknowledged["state"] == alert["state"]
@@ -316,7 +320,7 @@ def test_dashboard_in_a_browser(server, browser):
         page.get_by_role("link", name="Alerts").click()
         page.wait_for_url(re.compile(r"/dashboard/alerts"))
         listed = page.locator(f"#alerts tbody tr[data-alert-id='{alert_id}']")
-        listed.get_by_text("acknowledged").wait_for()
+        listed.locator("[data-testid=acknowledged]").wait_for()
         page.locator("#alert-counts:has-text('1 open acknowledged')").wait_for()
         screenshot(page, "alerts")
         assert fits_phone_width(page)
