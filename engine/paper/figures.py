@@ -182,8 +182,8 @@ def _fault_figure(results, go, make_subplots):
     figure.update_yaxes(type="log", title_text="fraction of (GVF, feature) pairs", col=1)
     figure.update_yaxes(type="log")
     figure.update_layout(barmode="overlay", height=300 * len(faults) + 120,
-                         title="Experiments 2 and 3 (Figures 4 and 6): final step sizes of the updated features, "
-                               "faulty (red) against the normal run (grey), trial 0, under both normalisations")
+                         title="Experiments 2 and 3 (Figures 4, 6): final step sizes of the updated features, faulty "
+                               "(red) vs normal (grey), trial 0")
     return figure
 
 
