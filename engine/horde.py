@@ -2,8 +2,8 @@
 
 One GVF per cumulant, all updated at once by TD(lambda) with a fixed step size per GVF
 or by TD(lambda) with AutoStep TIDBD(lambda), which learns one step size per feature
-per GVF (Algorithm 1 of Günther et al., 2020, with the two errata listed in the
-project's ``shared/paper/README.md``).
+per GVF (Algorithm 1 of Günther et al., 2020, with its two errata: see
+``docs/algorithm.md``, "Algorithm 1 as implemented, with the errata").
 
 Layout and sparsity
 -------------------
@@ -177,6 +177,10 @@ class Horde:
             else None
         )
         self.steps = 0
+        # Scratch of the compiled step, and the number of rows with a non-zero trace
+        # (derived from ``traces``; None: to be counted).
+        self._scratch = None
+        self._n_traced = None
 
     # ------------------------------------------------------------------ public API
     def update(self, active, next_active, cumulants) -> np.ndarray:
@@ -198,6 +202,10 @@ class Horde:
         next_active = self._validated_indices("next_active", next_active)
         cumulants = self._validated_cumulants(cumulants)
 
+        if self.learner == "tidbd" and self.backend == "numba":
+            td_errors = self._numba_step(active, next_active, cumulants)
+            self.steps += 1
+            return td_errors
         support, is_active, is_next = self._advance_traces(active, next_active)
         gamma = self.gamma.astype(self.dtype)
         values = self.weights[active].sum(axis=0)
@@ -207,15 +215,6 @@ class Horde:
             weights = self.weights[support]
             weights += (self.step_size * td_errors) * self._support_traces(support, is_active)
             self.weights[support] = weights
-        elif self.backend == "numba":
-            overshoot = kernels.tidbd_step(
-                support, is_active, is_next,
-                self.traces if self.traces is not None else np.empty((0, 0), dtype=self.dtype),
-                self.trace_index, self.weights, self.relative_step_sizes, self.update_traces,
-                self.normalisers, np.exp(self.log_step_size_scale), self.gamma, td_errors,
-                self.theta, self.tau, np.empty((support.size, self.n_gvfs)),
-            )
-            self._rescale(overshoot)
         else:
             self._rescale(self._tidbd_step(support, is_active, is_next, td_errors, gamma))
         self.visited[active] = True
@@ -309,6 +308,46 @@ class Horde:
         return sum(value.nbytes for value in self.state_dict().values() if isinstance(value, np.ndarray))
 
     # ----------------------------------------------------------------- the learning
+    def _numba_step(self, active, next_active, cumulants):
+        """The TIDBD step as the compiled kernels of ``engine.kernels`` (same mathematics)."""
+        scratch = self._scratch
+        if scratch is None or scratch[0].size < self.n_features + active.size + next_active.size:
+            size = 2 * self.n_features + 2
+            # support, kind, td errors, one trace row, and the traced rows (two buffers)
+            scratch = (np.empty(size, np.int64), np.empty(size, np.int8), np.empty(self.n_gvfs),
+                       np.empty(self.n_gvfs), np.empty(self.n_features, np.int64),
+                       np.empty(self.n_features, np.int64))
+            self._scratch = scratch
+            self._n_traced = None
+        support, kind, td_errors, trace_row = scratch[:4]
+        scale = np.exp(self.log_step_size_scale)
+        if self.traces is None:
+            overshoot = kernels.tidbd_lambda0(
+                active, next_active, cumulants, self.weights, self.relative_step_sizes,
+                self.update_traces, self.normalisers, self.visited, scale, self.gamma,
+                self.theta, self.tau, support, kind, td_errors,
+            )
+        else:
+            traced, spare = scratch[4], scratch[5]
+            if self._n_traced is None:  # a new or restored Horde: the rows with a trace
+                rows = np.flatnonzero(self.traces.any(axis=1))
+                traced[: rows.size] = rows
+                self._n_traced = rows.size
+            decay = (self.trace_gammas * self.lam).astype(self.dtype)
+            n_traced = kernels.advance_traces(
+                traced, self._n_traced, active, self.traces, decay, self.trace_tolerance, spare
+            )
+            self._scratch = scratch[:4] + (spare, traced)
+            self._n_traced = n_traced
+            overshoot = kernels.tidbd_traced(
+                spare, n_traced, active, next_active, cumulants, self.traces, self.trace_index,
+                self.weights, self.relative_step_sizes, self.update_traces, self.normalisers,
+                self.visited, scale, self.gamma, self.theta, self.tau, support, kind, td_errors,
+                trace_row,
+            )
+        self._rescale(overshoot)
+        return td_errors.astype(self.dtype)
+
     def _advance_traces(self, active, next_active):
         """Decay and bump the traces; return the support and its rows' x(S_t), x(S_t+1)."""
         if self.traces is None:

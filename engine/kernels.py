@@ -1,11 +1,40 @@
-"""Compiled TIDBD step: the numpy step of ``engine.horde`` fused into two loops.
+"""Compiled TIDBD step: Algorithm 1 of ``engine.horde`` in three short passes.
 
-numba is optional. When it is importable, ``tidbd_step`` is the compiled kernel and
-``AVAILABLE`` is True; without it the Horde uses its numpy path (the same mathematics;
-the two agree to rounding, about 1e-15 relative). The kernel reads and writes the
-state arrays in place at the support rows, so it needs no gathered copies and no
-temporaries: at the paper's size it is several times faster than the numpy path.
-No fast-math: the result is deterministic, bit for bit, for the same inputs.
+numba is optional. When it is importable, ``AVAILABLE`` is True and the functions here
+are compiled; without it the Horde uses its numpy path (the same mathematics; the two
+agree to rounding, about 1e-15 relative) and nothing here is called.
+
+One step touches only the rows of the *support* (``engine.horde``). The kernels read
+and write the state arrays in place at those rows, with no gathered copies and no
+per-step allocation, in three passes over the support:
+
+1. the two predictions (the weights of the rows of S_t and of S_{t+1}), hence the TD
+   errors;
+2. the normaliser and the meta step of every (feature, GVF), and ``M``;
+3. the weights and the update traces of the rows whose trace is not zero.
+
+``M`` is a sum over every row, needed by pass 3 before any weight can change: pass 2
+and 3 cannot be one pass. Pass 3 runs over the rows in reverse, so that it starts with
+the rows pass 2 left in the cache. Every inner loop runs over the GVFs of one row
+(contiguous memory) with no branch, so it is vectorised. The meta step's exponential
+``exp(-theta * m / xi)`` has ``|m / xi| <= 1`` (the normaliser is at least the
+magnitude), so for ``theta <= 0.25`` it is a Taylor polynomial (degree 8 up to
+``theta = 0.05``, degree 12 above), exact to rounding (truncation below 1e-17 relative)
+and vectorised; above 0.25, ``math.exp``.
+
+No fast-math: the result is deterministic, bit for bit, for the same inputs. Arithmetic
+is float64 whatever the state's dtype; float32 state is rounded once per store.
+
+Examples
+--------
+The support of a transition with lambda = 0: ``S_t U S_{t+1}``, with each row's kind
+(1: in S_t only, 2: in S_{t+1} only, 3: in both).
+
+>>> import numpy as np
+>>> support, kind = np.empty(6, np.int64), np.empty(6, np.int8)
+>>> n = merge_support(np.array([1, 4, 6]), np.array([4, 5]), support, kind)
+>>> support[:n].tolist(), kind[:n].tolist()
+([1, 4, 5, 6], [1, 3, 2, 1])
 """
 
 from __future__ import annotations
@@ -19,77 +48,367 @@ try:
 except ImportError:  # pragma: no cover - exercised where numba is not installed
     numba = None
 
-__all__ = ["AVAILABLE", "tidbd_step"]
+__all__ = ["AVAILABLE", "POLYNOMIAL_EXP_LIMIT", "merge_support", "tidbd_lambda0", "tidbd_traced",
+           "advance_traces"]
 
 AVAILABLE = numba is not None
 
+#: Largest theta for which the meta step's exponential is a Taylor polynomial (degree 8
+#: up to ``_DEGREE_8_LIMIT``, degree 12 above).
+POLYNOMIAL_EXP_LIMIT = 0.25
+_DEGREE_8_LIMIT = 0.05
 
-def _tidbd_step(
-    support,
-    is_active,
-    is_next,
-    traces,
-    trace_index,
-    weights,
-    relative_step_sizes,
-    update_traces,
-    normalisers,
-    step_size_scale,
-    gamma,
-    td_errors,
-    theta,
-    tau,
-    step_size_scratch,
-):
-    """Algorithm 1 (errata applied) on the support rows, in place.
+# 1/k! for k = 12 .. 1, for Horner's scheme.
+_C12, _C11, _C10, _C9 = 1 / 479001600, 1 / 39916800, 1 / 3628800, 1 / 362880
+_C8, _C7, _C6, _C5 = 1 / 40320, 1 / 5040, 1 / 720, 1 / 120
+_C4, _C3, _C2 = 1 / 24, 1 / 6, 1 / 2
 
-    ``traces`` is ``n_features x n_trace_gammas``, or an empty ``0 x 0`` array when
-    lambda is 0 (then the trace of a feature is its activity in S_t). The step size of
-    feature i in GVF g is ``relative_step_sizes[i, g] * step_size_scale[g]``. Returns
-    the overshoot ``M`` of every GVF; the caller folds ``1 / M`` into the scale.
+
+def _exp_8(u):
+    """exp(u) for |u| <= 0.05: Taylor to degree 8 (remainder below 6e-18 relative)."""
+    p = _C8
+    p = p * u + _C7
+    p = p * u + _C6
+    p = p * u + _C5
+    p = p * u + _C4
+    p = p * u + _C3
+    p = p * u + _C2
+    p = p * u + 1.0
+    return p * u + 1.0
+
+
+def _exp_small(u):
+    """exp(u) for |u| <= 0.25: Taylor to degree 12 (remainder below 3e-18 relative)."""
+    p = _C12
+    p = p * u + _C11
+    p = p * u + _C10
+    p = p * u + _C9
+    p = p * u + _C8
+    p = p * u + _C7
+    p = p * u + _C6
+    p = p * u + _C5
+    p = p * u + _C4
+    p = p * u + _C3
+    p = p * u + _C2
+    p = p * u + 1.0
+    return p * u + 1.0
+
+
+def _meta_row_degree8(td_change, decay, share, h, xi, rel, theta, effective):
+    for g in range(td_change.shape[0]):
+        normaliser = xi[g]
+        meta_gradient = td_change[g] * h[g]
+        magnitude = abs(meta_gradient)
+        normaliser = max(magnitude, normaliser - rel[g] * decay[g] * (magnitude - normaliser))
+        xi[g] = normaliser
+        relative = rel[g] * _exp_8(-theta * (meta_gradient / (normaliser if normaliser > 0.0 else 1.0)))
+        rel[g] = relative
+        effective[g] -= relative * share[g]
+
+
+def _meta_row_degree12(td_change, decay, share, h, xi, rel, theta, effective):
+    for g in range(td_change.shape[0]):
+        normaliser = xi[g]
+        meta_gradient = td_change[g] * h[g]
+        magnitude = abs(meta_gradient)
+        normaliser = max(magnitude, normaliser - rel[g] * decay[g] * (magnitude - normaliser))
+        xi[g] = normaliser
+        relative = rel[g] * _exp_small(-theta * (meta_gradient / (normaliser if normaliser > 0.0 else 1.0)))
+        rel[g] = relative
+        effective[g] -= relative * share[g]
+
+
+def _meta_row_exp(td_change, decay, share, h, xi, rel, theta, effective):
+    for g in range(td_change.shape[0]):
+        normaliser = xi[g]
+        meta_gradient = td_change[g] * h[g]
+        magnitude = abs(meta_gradient)
+        normaliser = max(magnitude, normaliser - rel[g] * decay[g] * (magnitude - normaliser))
+        xi[g] = normaliser
+        relative = rel[g] * math.exp(-theta * (meta_gradient / (normaliser if normaliser > 0.0 else 1.0)))
+        rel[g] = relative
+        effective[g] -= relative * share[g]
+
+
+def _meta_row(td_change, decay, share, h, xi, rel, theta, effective):
+    """Normaliser, meta step and share of ``M`` of one row, for every GVF (Algorithm 1).
+
+    With ``c = gamma x_i(S_{t+1}) - x_i(S_t)``, ``z`` the trace and ``a`` the GVF's
+    step-size scale: ``td_change = delta * c``, ``decay = a * c * z / tau`` and
+    ``share = a * c * z``, constant over the rows of one kind. Per element::
+
+        m = delta c h;  xi <- max(|m|, xi - alpha c z (|m| - xi) / tau)
+        beta <- beta - theta m / xi  (as rel *= exp(-theta m / xi));  M += -alpha c z
+
+    the products regrouped (``alpha = rel * a``), so one rounding apart from the
+    printed order.
+    """
+    if theta <= _DEGREE_8_LIMIT:
+        _meta_row_degree8(td_change, decay, share, h, xi, rel, theta, effective)
+    elif theta <= POLYNOMIAL_EXP_LIMIT:
+        _meta_row_degree12(td_change, decay, share, h, xi, rel, theta, effective)
+    else:
+        _meta_row_exp(td_change, decay, share, h, xi, rel, theta, effective)
+
+
+def _weight_row(td_errors, step_scale, change, trace, w, h, rel):
+    """Weights and update traces of one row: ``alpha = rel * step_scale`` (scale over M)."""
+    for g in range(td_errors.shape[0]):
+        step_size = rel[g] * step_scale[g]
+        weight_step = step_size * td_errors[g] * trace[g]
+        w[g] += weight_step
+        h[g] = h[g] * max(1.0 + step_size * trace[g] * change[g], 0.0) + weight_step
+
+
+def _merge_support(active, next_active, support, kind):
+    """Merge two sorted index arrays into ``support``; ``kind``: bit 1 in S_t, bit 2 in S_t+1."""
+    n_a, n_b = active.shape[0], next_active.shape[0]
+    i = j = n = 0
+    while i < n_a and j < n_b:
+        a = active[i]
+        b = next_active[j]
+        if a < b:
+            support[n] = a
+            kind[n] = 1
+            i += 1
+        elif b < a:
+            support[n] = b
+            kind[n] = 2
+            j += 1
+        else:
+            support[n] = a
+            kind[n] = 3
+            i += 1
+            j += 1
+        n += 1
+    while i < n_a:
+        support[n] = active[i]
+        kind[n] = 1
+        i += 1
+        n += 1
+    while j < n_b:
+        support[n] = next_active[j]
+        kind[n] = 2
+        j += 1
+        n += 1
+    return n
+
+
+def _td_errors(support, kind, n, weights, cumulants, gamma, td_errors):
+    """Pass 1: the predictions of S_t and S_{t+1} from the support rows, and the TD errors."""
+    n_gvfs = gamma.shape[0]
+    values = np.zeros(n_gvfs)
+    next_values = np.zeros(n_gvfs)
+    for row in range(n):
+        k = kind[row]
+        w = weights[support[row]]
+        if k & 1:
+            for g in range(n_gvfs):
+                values[g] += w[g]
+        if k & 2:
+            for g in range(n_gvfs):
+                next_values[g] += w[g]
+    for g in range(n_gvfs):
+        td_errors[g] = cumulants[g] + gamma[g] * next_values[g] - values[g]
+
+
+def _tidbd_lambda0(active, next_active, cumulants, weights, relative_step_sizes, update_traces,
+                   normalisers, visited, step_size_scale, gamma, theta, tau, support, kind, td_errors):
+    """One TIDBD(0) step (errata applied) in place; returns the overshoot ``M`` per GVF.
+
+    With lambda = 0 the trace of a feature is its activity in S_t (erratum 1), so the
+    support is ``S_t U S_{t+1}`` and no trace array is needed. ``td_errors`` receives the
+    TD errors; ``support`` and ``kind`` are scratch of length at least
+    ``len(active) + len(next_active)``.
     """
     n_gvfs = gamma.shape[0]
-    dense_traces = traces.shape[0] > 0
+    n = _merge_support(active, next_active, support, kind)
+    _td_errors(support, kind, n, weights, cumulants, gamma, td_errors)
+    inv_tau = 1.0 / tau
+    # Per kind of row (x, x') = (1, 0), (1, 1), (0, 1): c = gamma x' - x (bit for bit as
+    # computed per element), and the constants of ``_meta_row``.
+    change_active = np.full(n_gvfs, -1.0)
+    change_both = gamma - 1.0
+    ones = np.ones(n_gvfs)
+    zeros = np.zeros(n_gvfs)
+    td_active = td_errors * change_active
+    td_both = td_errors * change_both
+    td_next = td_errors * gamma
+    share_active = step_size_scale * change_active
+    share_both = step_size_scale * change_both
+    decay_active = share_active * inv_tau
+    decay_both = share_both * inv_tau
     effective = np.zeros(n_gvfs)
-    for row in range(support.shape[0]):
+    # Pass 2: normalisers, meta steps, the overshoot.
+    for row in range(n):
         feature = support[row]
-        x = 1.0 if is_active[row] else 0.0
-        x_next = 1.0 if is_next[row] else 0.0
-        for gvf in range(n_gvfs):
-            trace = traces[feature, trace_index[gvf]] if dense_traces else x
-            change = x_next * gamma[gvf] - x
-            relative = relative_step_sizes[feature, gvf]
-            step_size = relative * step_size_scale[gvf]
-            normaliser = normalisers[feature, gvf]
-            meta_gradient = td_errors[gvf] * change * update_traces[feature, gvf]
-            magnitude = abs(meta_gradient)
-            decayed = normaliser - (step_size * change * trace) * (magnitude - normaliser) / tau
-            normaliser = max(magnitude, decayed)
-            normalisers[feature, gvf] = normaliser
-            if normaliser > 0 and meta_gradient != 0:
-                # beta -= theta * meta_gradient / xi, taken on the step size itself.
-                relative *= math.exp(-theta * (meta_gradient / normaliser))
-                relative_step_sizes[feature, gvf] = relative
-                step_size = relative * step_size_scale[gvf]
-            step_size_scratch[row, gvf] = step_size
-            effective[gvf] -= step_size * change * trace
+        k = kind[row]
+        h = update_traces[feature]
+        xi = normalisers[feature]
+        rel = relative_step_sizes[feature]
+        if k == 3:
+            _meta_row(td_both, decay_both, share_both, h, xi, rel, theta, effective)
+        elif k == 1:
+            _meta_row(td_active, decay_active, share_active, h, xi, rel, theta, effective)
+        else:
+            # Not in S_t: trace 0, so the decay term of xi and the share of M are 0.
+            _meta_row(td_next, zeros, zeros, h, xi, rel, theta, effective)
     overshoot = np.maximum(effective, 1.0)
-    for row in range(support.shape[0]):
+    step_scale = step_size_scale / overshoot
+    # Pass 3, rows in reverse (the last ones are still in the cache): weights, update traces.
+    for row in range(n - 1, -1, -1):
+        k = kind[row]
+        if not k & 1:
+            continue  # trace 0: nothing to add, and h * max(1, 0) is h
         feature = support[row]
-        x = 1.0 if is_active[row] else 0.0
-        x_next = 1.0 if is_next[row] else 0.0
-        for gvf in range(n_gvfs):
-            trace = traces[feature, trace_index[gvf]] if dense_traces else x
-            if trace == 0.0:
-                continue  # nothing to add, and h * max(1, 0) is h
-            step_size = step_size_scratch[row, gvf] / overshoot[gvf]
-            weight_step = step_size * td_errors[gvf] * trace
-            weights[feature, gvf] += weight_step
-            change = x_next * gamma[gvf] - x
-            update_traces[feature, gvf] = (
-                update_traces[feature, gvf] * max(1.0 + step_size * trace * change, 0.0) + weight_step
-            )
+        visited[feature] = True
+        _weight_row(td_errors, step_scale, change_both if k == 3 else change_active, ones,
+                    weights[feature], update_traces[feature], relative_step_sizes[feature])
     return overshoot
 
 
-tidbd_step = numba.njit(cache=True, nogil=True)(_tidbd_step) if AVAILABLE else None
+def _advance_traces(traced, n_traced, active, traces, decay, tolerance, out):
+    """Decay the traces of the traced rows, cut them below ``tolerance``, add S_t.
+
+    ``traced[:n_traced]`` is the sorted list of rows with a non-zero trace; ``out``
+    receives the new list (rows whose traces all reached 0 leave it). Returns its length.
+    The arithmetic is the numpy path's: ``z *= gamma * lambda``, cut, ``z += x``.
+    """
+    n_groups = decay.shape[0]
+    n_a = active.shape[0]
+    i = j = n = 0
+    while i < n_traced or j < n_a:
+        if j >= n_a or (i < n_traced and traced[i] < active[j]):
+            feature = traced[i]
+            is_active = False
+            i += 1
+        elif i >= n_traced or active[j] < traced[i]:
+            feature = active[j]
+            is_active = True
+            j += 1
+        else:
+            feature = active[j]
+            is_active = True
+            i += 1
+            j += 1
+        z = traces[feature]
+        alive = False
+        for c in range(n_groups):
+            value = z[c] * decay[c]
+            if value < tolerance:
+                value = 0.0
+            if is_active:
+                value += 1.0
+            z[c] = value
+            alive = alive or value != 0.0
+        if alive:
+            out[n] = feature
+            n += 1
+    return n
+
+
+def _merge_traced(traced, n_traced, active, next_active, support, kind):
+    """Support of a step with traces: ``traced U S_{t+1}``.
+
+    ``kind``: bit 1 in S_t, bit 2 in S_{t+1}, bit 4 a non-zero trace (S_t is traced).
+    """
+    n_b = next_active.shape[0]
+    n_a = active.shape[0]
+    i = j = a = n = 0
+    while i < n_traced or j < n_b:
+        if j >= n_b or (i < n_traced and traced[i] < next_active[j]):
+            feature = traced[i]
+            k = 4
+            i += 1
+        elif i >= n_traced or next_active[j] < traced[i]:
+            feature = next_active[j]
+            k = 2
+            j += 1
+        else:
+            feature = traced[i]
+            k = 6
+            i += 1
+            j += 1
+        while a < n_a and active[a] < feature:
+            a += 1
+        if a < n_a and active[a] == feature:
+            k |= 1
+        support[n] = feature
+        kind[n] = k
+        n += 1
+    return n
+
+
+def _tidbd_traced(traced, n_traced, active, next_active, cumulants, traces, trace_index, weights,
+                  relative_step_sizes, update_traces, normalisers, visited, step_size_scale, gamma,
+                  theta, tau, support, kind, td_errors, trace_row):
+    """One TIDBD(lambda) step, traces already advanced (erratum 1); returns ``M`` per GVF.
+
+    The support is ``traced U S_{t+1}``. A row in neither S_t nor S_{t+1} has change 0,
+    so its normaliser, step size and share of ``M`` are exactly unchanged (pass 2 skips
+    it); only its weights and update traces move. The cost is bounded by the support:
+    ``O((n_traced + n_active) * n_gvfs)`` per step, no pass over all features.
+    """
+    n_gvfs = gamma.shape[0]
+    n = _merge_traced(traced, n_traced, active, next_active, support, kind)
+    _td_errors(support, kind, n, weights, cumulants, gamma, td_errors)
+    inv_tau = 1.0 / tau
+    change = np.empty(n_gvfs)
+    td_change = np.empty(n_gvfs)
+    decay = np.empty(n_gvfs)
+    share = np.empty(n_gvfs)
+    effective = np.zeros(n_gvfs)
+    for row in range(n):
+        k = kind[row]
+        if not k & 3:
+            continue  # change 0: xi, beta and M are left exactly as they are
+        feature = support[row]
+        x = 1.0 if k & 1 else 0.0
+        x_next = 1.0 if k & 2 else 0.0
+        z = traces[feature]
+        for g in range(n_gvfs):
+            c = x_next * gamma[g] - x
+            td_change[g] = td_errors[g] * c
+            share[g] = step_size_scale[g] * c * z[trace_index[g]]
+            decay[g] = share[g] * inv_tau
+        _meta_row(td_change, decay, share, update_traces[feature], normalisers[feature],
+                  relative_step_sizes[feature], theta, effective)
+    overshoot = np.maximum(effective, 1.0)
+    step_scale = step_size_scale / overshoot
+    for row in range(n - 1, -1, -1):
+        k = kind[row]
+        if not k & 4:
+            continue  # trace 0: nothing to add, and h * max(1, 0) is h
+        feature = support[row]
+        if k & 1:
+            visited[feature] = True
+        z = traces[feature]
+        x = 1.0 if k & 1 else 0.0
+        x_next = 1.0 if k & 2 else 0.0
+        for g in range(n_gvfs):
+            change[g] = x_next * gamma[g] - x
+            trace_row[g] = z[trace_index[g]]
+        _weight_row(td_errors, step_scale, change, trace_row, weights[feature], update_traces[feature],
+                    relative_step_sizes[feature])
+    return overshoot
+
+
+if AVAILABLE:
+    _jit = numba.njit(cache=True, nogil=True)
+    _exp_small = _jit(_exp_small)
+    _exp_8 = _jit(_exp_8)
+    _meta_row_degree8 = _jit(_meta_row_degree8)
+    _meta_row_degree12 = _jit(_meta_row_degree12)
+    _meta_row_exp = _jit(_meta_row_exp)
+    _meta_row = _jit(_meta_row)
+    _weight_row = _jit(_weight_row)
+    merge_support = _jit(_merge_support)
+    _merge_support = merge_support
+    _td_errors = _jit(_td_errors)
+    tidbd_lambda0 = _jit(_tidbd_lambda0)
+    advance_traces = _jit(_advance_traces)
+    _merge_traced = _jit(_merge_traced)
+    tidbd_traced = _jit(_tidbd_traced)
+else:  # pragma: no cover - exercised where numba is not installed
+    merge_support = _merge_support
+    tidbd_lambda0 = tidbd_traced = advance_traces = None
