@@ -8,14 +8,65 @@ coded by the ``n_active`` prototypes closest to it in Euclidean distance, so exa
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
-__all__ = ["SelectiveKanervaCoder"]
+from engine import kernels
 
-# Candidates beyond n_active that the float32 stage keeps for the exact float64 ranking.
-_CANDIDATE_MARGIN = 64
-# Observations ranked together in the float64 stage (bounds its temporary array).
-_ROWS_PER_CHUNK = 16
+__all__ = ["SelectiveKanervaCoder", "encode_pending", "exact_keys"]
+
+# Up to this many prototypes every key is computed exactly: no approximate stage.
+_EXACT_UP_TO = 2048
+# Observations per matrix product in the batched stage (bounds its temporary array).
+_ROWS_PER_CHUNK = 64
+# Levels of the uint8 quantisation of the prototypes (q = round(255 p), p in [0, 1)).
+_LEVELS = 255
+_U32 = 2.0**-24
+_U64 = 2.0**-53
+
+
+def _gamma(n: int, unit: float) -> float:
+    """Higham's gamma_n = n u / (1 - n u): the relative error bound of an n-term sum."""
+    return n * unit / (1.0 - n * unit)
+
+
+def exact_keys(prototypes, half_squared_norms, observation, rows=None) -> np.ndarray:
+    """The float64 ranking keys ``0.5 |p_i|^2 - p_i . x`` in one fixed order of operations.
+
+    The reference of the coder: the nearest prototypes are the ``n_active`` smallest keys,
+    ties to the lower index. Each key is the same bits however many are computed and in
+    whichever batch (eight running sums over ``j mod 8``, combined pairwise, then the
+    remaining dimensions), and the compiled selection (``engine.kernels``) computes the
+    same bits.
+
+    Examples
+    --------
+    >>> prototypes = np.array([[0.0, 0.0], [1.0, 1.0]])
+    >>> exact_keys(prototypes, 0.5 * (prototypes**2).sum(axis=1), np.array([0.25, 0.5]))
+    array([0.  , 0.25])
+    """
+    prototypes = prototypes if rows is None else prototypes[rows]
+    norms = half_squared_norms if rows is None else half_squared_norms[rows]
+    n_dims = prototypes.shape[1]
+    blocks = n_dims // 8
+    sums = np.zeros((prototypes.shape[0], 8))
+    for block in range(blocks):
+        sums += prototypes[:, 8 * block:8 * block + 8] * observation[8 * block:8 * block + 8]
+    dot = ((sums[:, 0] + sums[:, 1]) + (sums[:, 2] + sums[:, 3])) + (
+        (sums[:, 4] + sums[:, 5]) + (sums[:, 6] + sums[:, 7]))
+    for j in range(8 * blocks, n_dims):
+        dot += prototypes[:, j] * observation[j]
+    return norms - dot
+
+
+def _choose(keys, indices, n_active):
+    """The ``n_active`` smallest keys by (key, index); ``indices`` increasing. (numpy path)"""
+    worst = np.partition(keys, n_active - 1)[n_active - 1]
+    chosen = keys < worst
+    ties = np.flatnonzero(keys == worst)[: n_active - int(chosen.sum())]
+    chosen[ties] = True
+    return indices[chosen], worst
 
 
 class SelectiveKanervaCoder:
@@ -99,13 +150,51 @@ class SelectiveKanervaCoder:
         self.bias = bool(bias)
         self.input_margin = float(input_margin)
         self.prototypes = np.random.default_rng(self.seed).random((self.n_prototypes, self.n_dims))
+        self.n_features = self.n_prototypes + int(self.bias)
+        self._derive()
+
+    def _derive(self) -> None:
+        """Everything computed from ``prototypes`` (call again after changing them)."""
         # |p - x|^2 = |p|^2 - 2 p.x + |x|^2; the last term is the same for every
         # prototype, so the ranking needs only the first two: one matrix-vector product.
         self._half_squared_norms = 0.5 * np.einsum("ij,ij->i", self.prototypes, self.prototypes)
         self._max_half_squared_norm = float(self._half_squared_norms.max())
-        self._prototypes32 = self.prototypes.astype(np.float32)
-        self._half_squared_norms32 = self._half_squared_norms.astype(np.float32)
-        self.n_features = self.n_prototypes + int(self.bias)
+        self._quantised = None  # blocked uint8 prototypes and their error norm, on first use
+        self._prototypes32_cache = None
+        self._zeros = np.zeros(self.n_prototypes)
+
+    @property
+    def _prototypes32(self) -> np.ndarray:
+        """float32 prototypes, for the batched (matrix-product) stage; made on first use."""
+        if self._prototypes32_cache is None:
+            self._prototypes32_cache = self.prototypes.astype(np.float32)
+        return self._prototypes32_cache
+
+    @_prototypes32.setter
+    def _prototypes32(self, value) -> None:
+        self._prototypes32_cache = np.asarray(value, dtype=np.float32)
+
+    def _quantisation(self):
+        """uint8 prototypes ``q = round(255 p)`` blocked for the scan, the bound E, sum(e_i).
+
+        With ``e_i = p_i - q_i / 255``: ``e_i . x = mean(x) sum(e_i) + (e_i - mean(e_i)) . (x - mean(x))``
+        (the cross terms vanish), so E is the largest ``|e_i - mean(e_i)|_2``.
+        """
+        if self._quantised is None:
+            lanes = kernels.SCAN_LANES
+            q = np.rint(self.prototypes * _LEVELS)
+            residual = self.prototypes - q / _LEVELS
+            # p.x = q.x / 255 + e.x, and e.x = mean(x) sum(e) + e.(x - mean(x)): the first
+            # term is computed (``centring`` = sum(e)), the second bounded.
+            centring = residual.sum(axis=1)
+            residual -= residual.mean(axis=1, keepdims=True)
+            error = float(np.sqrt((residual**2).sum(axis=1)).max())
+            n_blocks = -(-self.n_prototypes // lanes)
+            padded = np.zeros((n_blocks * lanes, self.n_dims), dtype=np.uint8)
+            padded[: self.n_prototypes] = q.astype(np.uint8)
+            blocks = np.ascontiguousarray(padded.reshape(n_blocks, lanes, self.n_dims).transpose(0, 2, 1))
+            self._quantised = (blocks, error * (1.0 + 1e-9), centring)
+        return self._quantised
 
     def state_dict(self) -> dict:
         """The settings that rebuild this coder exactly (the prototypes come from the seed)."""
@@ -127,14 +216,56 @@ class SelectiveKanervaCoder:
         return f"{type(self).__name__}({settings})"
 
     def encode(self, observation) -> np.ndarray:
-        """Sorted indices of the active features for one observation."""
+        """Sorted indices of the active features for one observation.
+
+        Exactly the reference: the ``n_active`` smallest float64 keys of ``exact_keys``
+        (ties to the lower index), whatever the path that found them.
+        """
         observation = self._validated(observation, batch=False)
-        return self._nearest(observation[None, :])[0]
+        return self._finish(self._nearest_one(observation)[None, :])[0]
 
     def encode_batch(self, observations) -> np.ndarray:
-        """Active feature indices for many observations: ``n_obs x n_active(+bias)``."""
+        """Active feature indices for many observations: ``n_obs x n_active(+bias)``.
+
+        One matrix product per chunk of rows; row k is exactly ``encode(observations[k])``
+        whatever the batch's size (the product's rounding is bounded, and every row's
+        choice is proven or ranked again, see ``encode``).
+        """
         observations = self._validated(observations, batch=True)
-        return self._nearest(observations)
+        return self._finish(self._nearest_many(observations))
+
+    def encode_pending(self, pending: Sequence) -> list[np.ndarray]:
+        """Encode the pending readings of several devices that share this coder, together.
+
+        ``pending`` holds one ``n_k x n_dims`` array (or list of readings) per device; all
+        are encoded as one batch (one matrix product per chunk of rows), and the result is
+        split back: one ``n_k x n_active(+bias)`` array per device, each row exactly what
+        ``encode`` gives for it alone (proven, see ``encode_batch``), so the features do not
+        depend on how readings were grouped.
+
+        Examples
+        --------
+        >>> coder = SelectiveKanervaCoder(n_dims=3, n_prototypes=4000, n_active=40, seed=2)
+        >>> readings = np.random.default_rng(0).random((5, 3))
+        >>> first, second = coder.encode_pending([readings[:2], readings[2:]])
+        >>> first.shape, second.shape
+        ((2, 40), (3, 40))
+        >>> all(np.array_equal(row, coder.encode(r)) for row, r in zip(second, readings[2:]))
+        True
+        """
+        arrays = [np.asarray(readings, dtype=np.float64).reshape(-1, self.n_dims) for readings in pending]
+        sizes = [len(array) for array in arrays]
+        if not arrays or sum(sizes) == 0:
+            return [np.empty((0, self.n_active + int(self.bias)), dtype=np.int64) for _ in arrays]
+        everything = self.encode_batch(np.vstack(arrays))
+        return np.split(everything, np.cumsum(sizes)[:-1])
+
+    def _finish(self, nearest: np.ndarray) -> np.ndarray:
+        nearest = nearest.astype(np.int64, copy=False)
+        if self.bias:
+            bias_column = np.full((len(nearest), 1), self.n_prototypes, dtype=np.int64)
+            nearest = np.hstack([nearest, bias_column])
+        return nearest
 
     def _validated(self, values, batch: bool) -> np.ndarray:
         values = np.asarray(values, dtype=np.float64)
@@ -156,55 +287,137 @@ class SelectiveKanervaCoder:
             values = self.input_margin + (1.0 - 2.0 * self.input_margin) * values
         return values
 
-    def _nearest(self, observations: np.ndarray) -> np.ndarray:
-        if self.n_active + _CANDIDATE_MARGIN >= self.n_prototypes:
-            nearest = self._nearest_exact(observations)
-        else:
-            nearest = np.vstack([
-                self._nearest_two_stage(observations[start:start + _ROWS_PER_CHUNK])
-                for start in range(0, len(observations), _ROWS_PER_CHUNK)
-            ])
-        nearest = np.sort(nearest, axis=1).astype(np.int64, copy=False)
-        if self.bias:
-            bias_column = np.full((len(nearest), 1), self.n_prototypes, dtype=np.int64)
-            nearest = np.hstack([nearest, bias_column])
-        return nearest
+    # ------------------------------------------------------------------ the search
+    def _bounds(self, observations: np.ndarray, quantised: bool) -> np.ndarray:
+        """``B`` per row with ``|a_i - k_i| <= B`` for every prototype (see ``_nearest_one``).
 
-    def _nearest_exact(self, observations: np.ndarray) -> np.ndarray:
-        # Ranking key: 0.5 |p|^2 - p.x, the squared distance halved, less 0.5 |x|^2.
-        scores = self._half_squared_norms[None, :] - observations @ self.prototypes.T
-        if self.n_active == self.n_prototypes:
-            return np.broadcast_to(np.arange(self.n_prototypes), scores.shape)
-        return np.argpartition(scores, self.n_active - 1, axis=1)[:, : self.n_active]
+        k_i is the float64 key (``exact_keys``); its own error against the exact real
+        ``0.5 |p_i|^2 - p_i . x`` is at most ``gamma_{d+2} (h_max + |x|_1)`` in float64
+        (prototypes lie in [0, 1)). The approximate score a_i is float32 work:
 
-    def _nearest_two_stage(self, observations: np.ndarray) -> np.ndarray:
-        """float32 scores pick candidates, float64 ranks them; proven exact or redone.
+        - uint8 scan: ``a_i = h_i - (q_i . x32) / 255 - mean(x) sum(e_i)`` with
+          ``q_i = round(255 p_i)``, ``e_i = p_i - q_i/255``. The rest of ``e_i . x`` is
+          ``(e_i - mean(e_i)) . (x - mean(x))``, at most ``E |x - mean(x)|_2``
+          (Cauchy-Schwarz, E the largest ``|e_i - mean(e_i)|_2``);
+          ``|q_i/255 . (x - x32)| <= u |x|_1``; the float32 sum, in any order and
+          fused or not, is within ``gamma_d |x32|_1`` (q_i <= 255).
+        - float32 product: ``a_i = h_i - p32_i . x32``: ``u |x|_1`` for p32, ``u |x|_1``
+          for x32 and ``gamma_d |x32|_1`` for the sum, whatever the BLAS kernel or batch.
 
-        Reading the prototypes in float32 halves the memory traffic of the one large
-        product. The ``n_active + margin`` best float32 candidates are ranked again in
-        float64. Every other prototype's float32 score is at least the partition's
-        pivot, so its exact score is at least ``pivot - bound``, where ``bound`` bounds
-        the float32 rounding; when the chosen ones' exact scores are all below that,
-        no prototype left out can be nearer, and the answer is the exact one. Rows
-        where that cannot be shown (near-ties at the boundary) are ranked in float64.
+        Both sides' float64 terms are bounded together, generously, and the whole is
+        widened by 1e-6 relative.
         """
-        n_candidates = self.n_active + _CANDIDATE_MARGIN
-        observations32 = observations.astype(np.float32)
-        scores32 = self._half_squared_norms32[None, :] - observations32 @ self._prototypes32.T
-        candidates = np.argpartition(scores32, n_candidates - 1, axis=1)[:, :n_candidates]
-        pivot = np.take_along_axis(scores32, candidates, axis=1).max(axis=1).astype(np.float64)
-        exact = self._half_squared_norms[candidates] - np.matmul(
-            self.prototypes[candidates], observations[:, :, None]
-        )[:, :, 0]
-        best = np.argpartition(exact, self.n_active - 1, axis=1)[:, : self.n_active]
-        worst_chosen = np.take_along_axis(exact, best, axis=1).max(axis=1)
-        # Rounding of the float32 score, bounded generously: (n + 2) roundings of terms
-        # no larger than |x|_1 * max|p| (prototypes lie in [0, 1)) plus the half norm.
-        bound = 4.0 * (self.n_dims + 2) * 2.0**-24 * (
-            np.abs(observations).sum(axis=1) + self._max_half_squared_norm
+        d = self.n_dims
+        x1 = np.abs(observations).sum(axis=-1) * (1.0 + 4 * _U32)
+        float64_terms = 4.0 * _gamma(d + 4, _U64) * (self._max_half_squared_norm + x1 + 1.0)
+        float32_sum = _gamma(d, _U32) * (1.0 + _U32) * x1
+        if quantised:
+            error, centring = self._quantisation()[1:]
+            centred = observations - observations.mean(axis=-1, keepdims=True)
+            x2 = np.sqrt((centred**2).sum(axis=-1)) * (1.0 + 4 * d * _U64)
+            # the float64 centring term: |mean(x) sum(e_i)| <= |x|_1 max|sum(e_i)| / d
+            centring_terms = 4 * _gamma(d + 4, _U64) * x1 * (float(np.abs(centring).max()) + 1.0)
+            bound = error * x2 + _U32 * x1 + float32_sum + float64_terms + centring_terms
+        else:
+            bound = 2.0 * _U32 * x1 + float32_sum + float64_terms
+        return bound * (1.0 + 1e-6)
+
+    def _nearest_one(self, observation: np.ndarray) -> np.ndarray:
+        """The exact nearest prototypes of one observation, by a proven approximate scan.
+
+        The scan reads the prototypes quantised to uint8 (a quarter of float32's memory
+        traffic) and scores them approximately, within a proven bound ``B`` of their
+        float64 keys. The prototypes scoring within ``2 B`` of the ``n_active``-th best
+        are ranked by their exact keys; the choice is proven exact when the worst chosen
+        key is at most ``tau - B`` (``tau`` the candidates' score limit: every other
+        prototype's key exceeds it), and otherwise ranked again with a wider limit.
+        """
+        if self.n_prototypes <= _EXACT_UP_TO:
+            return self._nearest_reference(observation)
+        if not kernels.AVAILABLE:
+            return self._nearest_many(observation[None, :])[0]
+        blocks, _, centring = self._quantisation()
+        out = np.empty(self.n_active, dtype=np.int64)
+        kernels.encode_one(
+            blocks, observation.astype(np.float32), 1.0 / _LEVELS, self._half_squared_norms,
+            centring, float(observation.mean()), self.prototypes, observation,
+            float(self._bounds(observation, quantised=True)), self.n_active, *self._buffers(), out,
         )
-        nearest = np.take_along_axis(candidates, best, axis=1)
-        unproven = np.flatnonzero(worst_chosen > pivot - bound)
-        if unproven.size:
-            nearest[unproven] = self._nearest_exact(observations[unproven])
+        return out
+
+    def _nearest_many(self, observations: np.ndarray) -> np.ndarray:
+        """Exact nearest prototypes of many observations: float32 products, proven choices."""
+        if self.n_prototypes <= _EXACT_UP_TO:
+            return np.array([self._nearest_reference(row) for row in observations],
+                            dtype=np.int64).reshape(len(observations), self.n_active)
+        nearest = np.empty((len(observations), self.n_active), dtype=np.int64)
+        for start in range(0, len(observations), _ROWS_PER_CHUNK):
+            rows = observations[start:start + _ROWS_PER_CHUNK]
+            products = rows.astype(np.float32) @ self._prototypes32.T
+            bounds = self._bounds(rows, quantised=False)
+            if kernels.AVAILABLE:
+                kernels.select_rows(
+                    products, 1.0, self._half_squared_norms, self._zeros, self.prototypes, rows, bounds,
+                    self.n_active, *self._buffers()[1:], nearest[start:start + len(rows)],
+                    np.empty(len(rows), dtype=np.int64),
+                )
+            else:
+                for k, row in enumerate(rows):
+                    nearest[start + k] = self._select_numpy(products[k], row, bounds[k])
         return nearest
+
+    def _buffers(self):
+        """Scratch of the compiled scan and selection (fresh per call: thread-safe)."""
+        n = self.n_prototypes
+        n_scanned = -(-n // kernels.SCAN_LANES) * kernels.SCAN_LANES
+        return (np.empty(n_scanned, np.float32), np.empty(n), np.empty(n, np.int64), np.empty(n),
+                np.empty(4096, np.int64))
+
+    def _select_numpy(self, products, observation, bound):
+        """The numpy transcription of ``kernels._select`` (same proof, same result)."""
+        approx = self._half_squared_norms - products.astype(np.float64)
+        tau = np.partition(approx, self.n_active - 1)[self.n_active - 1] + 2.0 * bound
+        for _ in range(3):
+            candidates = np.flatnonzero(approx <= tau)
+            keys = exact_keys(self.prototypes, self._half_squared_norms, observation, candidates)
+            chosen, worst = _choose(keys, candidates, self.n_active)
+            if worst <= tau - bound:
+                return chosen
+            tau = worst + 2.0 * bound
+        return self._nearest_reference(observation)
+
+    def _nearest_reference(self, observation: np.ndarray) -> np.ndarray:
+        """The reference itself: every key in float64, the ``n_active`` smallest."""
+        keys = exact_keys(self.prototypes, self._half_squared_norms, observation)
+        if self.n_active == self.n_prototypes:
+            return np.arange(self.n_prototypes)
+        return _choose(keys, np.arange(self.n_prototypes), self.n_active)[0]
+
+
+def encode_pending(coders: Sequence[SelectiveKanervaCoder], pending: Sequence) -> list[np.ndarray]:
+    """Encode the pending readings of several devices whose coders are the same, together.
+
+    ``coders[k]`` is device k's coder and ``pending[k]`` its readings; the coders must
+    have the same settings (seed, sizes, dims, bias, margin), so the same prototypes.
+    All readings are encoded by the first coder as one batch
+    (``SelectiveKanervaCoder.encode_pending``), each row exactly as ``encode`` alone.
+
+    Examples
+    --------
+    >>> a = SelectiveKanervaCoder(n_dims=2, n_prototypes=3000, n_active=20, seed=7)
+    >>> b = SelectiveKanervaCoder(n_dims=2, n_prototypes=3000, n_active=20, seed=7)
+    >>> out = encode_pending([a, b], [[[0.1, 0.2]], [[0.3, 0.4], [0.5, 0.6]]])
+    >>> [o.shape for o in out]
+    [(1, 20), (2, 20)]
+    >>> bool(np.array_equal(out[1][0], b.encode([0.3, 0.4])))
+    True
+    """
+    if len(coders) != len(pending):
+        raise ValueError(f"expected one coder per device, got {len(coders)} coders and {len(pending)} devices")
+    if not coders:
+        return []
+    settings = coders[0].state_dict()
+    for k, coder in enumerate(coders[1:], start=1):
+        if coder.state_dict() != settings:
+            raise ValueError(f"coder {k} has settings {coder.state_dict()}, not those of coder 0: {settings}")
+    return coders[0].encode_pending(pending)

@@ -48,8 +48,8 @@ try:
 except ImportError:  # pragma: no cover - exercised where numba is not installed
     numba = None
 
-__all__ = ["AVAILABLE", "POLYNOMIAL_EXP_LIMIT", "merge_support", "tidbd_lambda0", "tidbd_traced",
-           "advance_traces"]
+__all__ = ["AVAILABLE", "POLYNOMIAL_EXP_LIMIT", "SCAN_LANES", "advance_traces", "encode_one",
+           "merge_support", "scan_u8", "select_rows", "tidbd_lambda0", "tidbd_traced"]
 
 AVAILABLE = numba is not None
 
@@ -393,6 +393,217 @@ def _tidbd_traced(traced, n_traced, active, next_active, cumulants, traces, trac
     return overshoot
 
 
+# --------------------------------------------------------------------------------------
+# Selective Kanerva coding (engine.coding): the quantised scan and the proven selection.
+
+#: Prototypes per block of the quantised layout (``engine.coding``).
+SCAN_LANES = 32
+#: Bins of the histogram that places the selection's threshold.
+_BINS = 4096
+
+
+def _scan_u8(blocks, x32, out):
+    """``out[i] = sum_j q_ij x32_j`` in float32, for the blocked uint8 prototypes.
+
+    ``blocks`` is ``n_blocks x n_dims x SCAN_LANES``: block b holds prototypes
+    ``b * SCAN_LANES ...``, dimension-major, so the loop over the lanes is contiguous
+    and vectorised. Compiled with floating-point contraction (FMA): the caller's error
+    bound holds for any order and any fusing of the sum.
+    """
+    n_blocks, n_dims, lanes = blocks.shape
+    acc = np.empty(lanes, np.float32)
+    for b in range(n_blocks):
+        for lane in range(lanes):
+            acc[lane] = 0.0
+        for j in range(n_dims):
+            xj = x32[j]
+            column = blocks[b, j]
+            for lane in range(lanes):
+                acc[lane] += np.float32(column[lane]) * xj
+        base = b * lanes
+        for lane in range(lanes):
+            out[base + lane] = acc[lane]
+
+
+def _exact_key(prototypes, half_squared_norms, index, x):
+    """The float64 ranking key ``0.5 |p|^2 - p.x`` of one prototype, in a fixed order.
+
+    Eight running sums over ``j mod 8``, combined pairwise, then the remaining
+    dimensions in order: the same bits for a prototype whatever else is computed
+    (``engine.coding.exact_keys`` is the numpy transcription, bit for bit).
+    """
+    row = prototypes[index]
+    n_dims = row.shape[0]
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    for block in range(n_dims // 8):
+        j = 8 * block
+        s0 += row[j] * x[j]
+        s1 += row[j + 1] * x[j + 1]
+        s2 += row[j + 2] * x[j + 2]
+        s3 += row[j + 3] * x[j + 3]
+        s4 += row[j + 4] * x[j + 4]
+        s5 += row[j + 5] * x[j + 5]
+        s6 += row[j + 6] * x[j + 6]
+        s7 += row[j + 7] * x[j + 7]
+    dot = ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+    for j in range(8 * (n_dims // 8), n_dims):
+        dot += row[j] * x[j]
+    return half_squared_norms[index] - dot
+
+
+def _exact_key4(prototypes, half_squared_norms, candidates, c, x, keys):
+    """``_exact_key`` of candidates c .. c+3 in one loop, bit for bit the same per key:
+    four rows' loads in flight at once (the rows are scattered: memory latency bound)."""
+    r0 = prototypes[candidates[c]]
+    r1 = prototypes[candidates[c + 1]]
+    r2 = prototypes[candidates[c + 2]]
+    r3 = prototypes[candidates[c + 3]]
+    n_dims = r0.shape[0]
+    a = np.zeros(8)
+    b = np.zeros(8)
+    e = np.zeros(8)
+    f = np.zeros(8)
+    for block in range(n_dims // 8):
+        j = 8 * block
+        for lane in range(8):
+            a[lane] += r0[j + lane] * x[j + lane]
+            b[lane] += r1[j + lane] * x[j + lane]
+            e[lane] += r2[j + lane] * x[j + lane]
+            f[lane] += r3[j + lane] * x[j + lane]
+    for k in range(4):
+        s = a if k == 0 else b if k == 1 else e if k == 2 else f
+        row = r0 if k == 0 else r1 if k == 1 else r2 if k == 2 else r3
+        dot = ((s[0] + s[1]) + (s[2] + s[3])) + ((s[4] + s[5]) + (s[6] + s[7]))
+        for j in range(8 * (n_dims // 8), n_dims):
+            dot += row[j] * x[j]
+        keys[c + k] = half_squared_norms[candidates[c + k]] - dot
+
+
+def _exact_keys_of(prototypes, half_squared_norms, candidates, m, x, keys):
+    """``keys[c] = _exact_key(candidates[c])``, four rows at a time."""
+    for c in range(0, m - 3, 4):
+        _exact_key4(prototypes, half_squared_norms, candidates, c, x, keys)
+    for c in range(m - m % 4, m):
+        keys[c] = _exact_key(prototypes, half_squared_norms, candidates[c], x)
+
+
+def _choose(keys, indices, m, n_active, out):
+    """The ``n_active`` smallest of ``keys[:m]`` by (key, index), in index order.
+
+    ``indices[:m]`` is increasing. Returns the largest chosen key.
+    """
+    worst = np.partition(keys[:m].copy(), n_active - 1)[n_active - 1]
+    below = 0
+    for c in range(m):
+        if keys[c] < worst:
+            below += 1
+    ties = n_active - below
+    n = 0
+    for c in range(m):
+        key = keys[c]
+        if key < worst or (key == worst and ties > 0):
+            if key == worst:
+                ties -= 1
+            out[n] = indices[c]
+            n += 1
+    return worst
+
+
+def _approximate_scores(acc, scale, half_squared_norms, centring, shift, approx):
+    """``approx_i = h_i - acc_i * scale - shift * centring_i``; returns their min and max.
+
+    Eight running minima and maxima (one per lane), so the loop is vectorised without
+    reordering any sum.
+    """
+    n = half_squared_norms.shape[0]
+    lows = np.full(8, np.inf)
+    highs = np.full(8, -np.inf)
+    for start in range(0, n - 7, 8):
+        for lane in range(8):
+            i = start + lane
+            a = half_squared_norms[i] - acc[i] * scale - shift * centring[i]
+            approx[i] = a
+            lows[lane] = min(lows[lane], a)
+            highs[lane] = max(highs[lane], a)
+    for i in range(n - n % 8, n):
+        a = half_squared_norms[i] - acc[i] * scale - shift * centring[i]
+        approx[i] = a
+        lows[0] = min(lows[0], a)
+        highs[0] = max(highs[0], a)
+    return lows.min(), highs.max()
+
+
+def _select(acc, scale, half_squared_norms, centring, shift, prototypes, x, bound, n_active, approx,
+            candidates, keys, counts, out):
+    """Exact nearest prototypes from approximate scores: ``out`` gets their sorted indices.
+
+    The approximate score of prototype i is ``a_i = h_i - acc_i * scale - shift *
+    centring_i``; the caller proves ``|a_i - k_i| <= bound`` for the exact float64 key
+    ``k_i``. With the threshold
+    ``tau`` placed by a histogram just above the ``n_active``-th smallest ``a_i`` plus
+    ``2 bound``, the candidates are the prototypes with ``a_i <= tau``, ranked by their
+    exact keys. Every other prototype has ``k_i > tau - bound``; if the worst chosen key
+    is at most ``tau - bound``, no prototype left out ranks before it and the choice is
+    the exact one (proven). Otherwise tau is raised to ``worst + 2 bound`` and the row
+    is ranked again (at most twice), then over every prototype. Returns the number of
+    rounds (1 when the first choice was proven; 0: every prototype was ranked).
+    """
+    n_prototypes = half_squared_norms.shape[0]
+    low, high = _approximate_scores(acc, scale, half_squared_norms, centring, shift, approx)
+    for b in range(_BINS):
+        counts[b] = 0
+    inverse_width = _BINS / (high - low) if high > low else 0.0
+    for i in range(n_prototypes):
+        b = int((approx[i] - low) * inverse_width)
+        counts[min(b, _BINS - 1)] += 1
+    total = 0
+    top = 0
+    for b in range(_BINS):
+        total += counts[b]
+        if total >= n_active:
+            top = b
+            break
+    # Every a_i in bins <= top is at most this (one bin of slack for the rounding).
+    threshold = low + (top + 2) / inverse_width if inverse_width > 0.0 else high
+    tau = threshold + 2.0 * bound
+    for rounds in range(1, 4):
+        m = 0
+        for i in range(n_prototypes):
+            if approx[i] <= tau:
+                candidates[m] = i
+                m += 1
+        if m < n_active:  # cannot happen with a valid bound; widen
+            tau = high + 2.0 * bound
+            continue
+        _exact_keys_of(prototypes, half_squared_norms, candidates, m, x, keys)
+        worst = _choose(keys, candidates, m, n_active, out)
+        if worst <= tau - bound:
+            return rounds
+        tau = worst + 2.0 * bound
+    for i in range(n_prototypes):
+        candidates[i] = i
+        keys[i] = _exact_key(prototypes, half_squared_norms, i, x)
+    _choose(keys, candidates, n_prototypes, n_active, out)
+    return 0
+
+
+def _encode_one(blocks, x32, scale, half_squared_norms, centring, shift, prototypes, x, bound,
+                n_active, acc, approx, candidates, keys, counts, out):
+    """The quantised scan of one observation, then the proven exact selection."""
+    _scan_u8(blocks, x32, acc)
+    return _select(acc, scale, half_squared_norms, centring, shift, prototypes, x, bound, n_active,
+                   approx, candidates, keys, counts, out)
+
+
+def _select_rows(acc, scale, half_squared_norms, centring, prototypes, observations, bounds, n_active,
+                 approx, candidates, keys, counts, out, rounds):
+    """``_select`` for every row of a matrix of approximate products (the batched path)."""
+    for r in range(acc.shape[0]):
+        rounds[r] = _select(acc[r], scale, half_squared_norms, centring, 0.0, prototypes,
+                            observations[r], bounds[r], n_active, approx, candidates, keys, counts,
+                            out[r])
+
+
 if AVAILABLE:
     _jit = numba.njit(cache=True, nogil=True)
     _exp_small = _jit(_exp_small)
@@ -409,6 +620,17 @@ if AVAILABLE:
     advance_traces = _jit(_advance_traces)
     _merge_traced = _jit(_merge_traced)
     tidbd_traced = _jit(_tidbd_traced)
+    scan_u8 = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_scan_u8)
+    _scan_u8 = scan_u8
+    _exact_key = _jit(_exact_key)
+    _exact_key4 = _jit(_exact_key4)
+    _exact_keys_of = _jit(_exact_keys_of)
+    _approximate_scores = _jit(_approximate_scores)
+    _choose = _jit(_choose)
+    _select = _jit(_select)
+    encode_one = _jit(_encode_one)
+    select_rows = _jit(_select_rows)
 else:  # pragma: no cover - exercised where numba is not installed
     merge_support = _merge_support
     tidbd_lambda0 = tidbd_traced = advance_traces = None
+    scan_u8 = encode_one = select_rows = None

@@ -79,3 +79,145 @@ def test_the_float32_stage_is_checked_and_redone_where_it_cannot_be_proven():
         inactive = np.setdiff1d(np.arange(2000), active)
         assert distances[active].max() <= distances[inactive].min() + 1e-12
     np.testing.assert_array_equal(coder.encode_batch(observations), exact.encode_batch(observations))
+
+
+# --------------------------------------------------------------------------------------
+# Exactness of the fast paths against the float64 reference, near-ties, batch sizes.
+
+from engine import kernels  # noqa: E402
+from engine.coding import encode_pending, exact_keys  # noqa: E402
+
+
+def reference_nearest(coder, observation):
+    """The float64 reference: the n_active smallest exact keys, ties to the lower index."""
+    observation = np.asarray(observation, dtype=np.float64)
+    if coder.input_margin:
+        observation = coder.input_margin + (1.0 - 2.0 * coder.input_margin) * observation
+    keys = exact_keys(coder.prototypes, coder._half_squared_norms, observation)
+    order = np.lexsort((np.arange(coder.n_prototypes), keys))
+    return np.sort(order[: coder.n_active])
+
+
+def observations_of_every_kind(n_dims, rng):
+    walk = np.clip(np.cumsum(rng.normal(0, 0.02, (40, n_dims)), axis=0) + 0.5, 0, 1)
+    return np.vstack([
+        rng.random((30, n_dims)),                     # anywhere in the cube
+        walk,                                         # a moving arm
+        np.repeat(walk[-1:], 5, axis=0) + rng.normal(0, 1e-9, (5, n_dims)),  # resting
+        np.full((2, n_dims), 0.5), np.zeros((1, n_dims)), np.ones((1, n_dims)),
+        rng.normal(0.5, 1.0, (5, n_dims)),            # outside the cube
+    ])
+
+
+@pytest.mark.parametrize("n_dims, n_prototypes, n_active", [(108, 6000, 192), (5, 4000, 7), (30, 9000, 900)])
+def test_fast_paths_equal_the_float64_reference_exactly(n_dims, n_prototypes, n_active):
+    coder = SelectiveKanervaCoder(n_dims, n_prototypes, n_active, seed=3)
+    observations = observations_of_every_kind(n_dims, np.random.default_rng(n_dims))
+    batch = coder.encode_batch(observations)
+    for observation, from_batch in zip(observations, batch):
+        expected = reference_nearest(coder, observation)
+        np.testing.assert_array_equal(coder.encode(observation), expected)
+        np.testing.assert_array_equal(from_batch, expected)
+
+
+def test_exact_keys_are_the_compiled_keys_bit_for_bit():
+    if not kernels.AVAILABLE:
+        pytest.skip("numba not installed")
+    coder = SelectiveKanervaCoder(108, 3000, 96, seed=1)
+    x = np.random.default_rng(0).random(108)
+    keys = exact_keys(coder.prototypes, coder._half_squared_norms, x)
+    compiled = np.array([kernels._exact_key(coder.prototypes, coder._half_squared_norms, i, x) for i in range(3000)])
+    assert compiled.tobytes() == keys.tobytes()
+    fours = np.empty(3000)
+    kernels._exact_keys_of(coder.prototypes, coder._half_squared_norms, np.arange(3000), 3000, x, fours)
+    assert fours.tobytes() == keys.tobytes()
+
+
+def coder_with_ties_at_the_boundary(observation, kind, n_dims=40, n_prototypes=5000, n_active=50):
+    """A coder whose prototypes around the n_active-th nearest are exact or near ties."""
+    coder = SelectiveKanervaCoder(n_dims, n_prototypes, n_active, seed=11)
+    keys = exact_keys(coder.prototypes, coder._half_squared_norms, observation)
+    order = np.lexsort((np.arange(n_prototypes), keys))
+    boundary = order[n_active - 1]
+    rng = np.random.default_rng(5)
+    # Ten prototypes from beyond the boundary become copies (exact ties) or copies moved by
+    # one to a few ulps (near-ties), on both sides of the boundary.
+    for k, index in enumerate(order[n_active + 5:n_active + 15]):
+        copy = coder.prototypes[boundary].copy()
+        if kind == "near":
+            j = rng.integers(n_dims)
+            copy[j] = np.nextafter(copy[j], np.inf if k % 2 else -np.inf)
+            if k % 3 == 0:
+                copy[j] = np.nextafter(copy[j], np.inf if k % 2 else -np.inf)
+        coder.prototypes[index] = copy
+    coder._derive()
+    return coder
+
+
+@pytest.mark.parametrize("kind", ["exact", "near"])
+def test_ties_and_near_ties_at_the_boundary_are_decided_as_the_reference(kind):
+    x = np.random.default_rng(8).random(40)
+    coder = coder_with_ties_at_the_boundary(x, kind)
+    expected = reference_nearest(coder, x)
+    np.testing.assert_array_equal(coder.encode(x), expected)
+    for size in (1, 2, 7, 64, 65):
+        batch = coder.encode_batch(np.vstack([x] + [np.random.default_rng(size).random(40)] * (size - 1)))
+        np.testing.assert_array_equal(batch[0], expected)
+    if kind == "exact":  # copies tie exactly: the lower indices win
+        keys = exact_keys(coder.prototypes, coder._half_squared_norms, x)
+        worst = keys[expected].max()
+        tied = np.flatnonzero(keys == worst)
+        assert tied.size > 1 and set(expected) & set(tied) == set(tied[: len(set(expected) & set(tied))])
+
+
+def test_batch_size_and_grouping_do_not_change_the_features():
+    coder = SelectiveKanervaCoder(108, 6000, 192, seed=0)
+    rng = np.random.default_rng(1)
+    observations = observations_of_every_kind(108, rng)[:70]
+    one_at_a_time = np.array([coder.encode(o) for o in observations])
+    for size in (1, 3, 16, 63, 64, 65, 70):
+        batched = np.vstack([coder.encode_batch(observations[i:i + size]) for i in range(0, 70, size)])
+        np.testing.assert_array_equal(batched, one_at_a_time)
+    shuffled = rng.permutation(70)
+    np.testing.assert_array_equal(coder.encode_batch(observations[shuffled]), one_at_a_time[shuffled])
+    groups = [observations[:1], observations[1:40], observations[40:40], observations[40:]]
+    pending = coder.encode_pending(groups)
+    assert [len(p) for p in pending] == [1, 39, 0, 30]
+    np.testing.assert_array_equal(np.vstack(pending), one_at_a_time)
+    twins = [SelectiveKanervaCoder(108, 6000, 192, seed=0) for _ in range(4)]
+    np.testing.assert_array_equal(np.vstack(encode_pending(twins, groups)), one_at_a_time)
+    with pytest.raises(ValueError, match="settings"):
+        encode_pending([coder, SelectiveKanervaCoder(108, 6000, 192, seed=1)], groups[:2])
+
+
+def test_the_quantised_scan_is_checked_and_ranked_again_where_its_choice_is_not_proven():
+    if not kernels.AVAILABLE:
+        pytest.skip("numba not installed")
+    # Make the proof's first threshold fail: a bound far too small for the uint8 scan.
+    coder = SelectiveKanervaCoder(20, 4000, 30, seed=5)
+    original = coder._bounds
+    coder._bounds = lambda observations, quantised: original(observations, quantised) * 1e-6
+    for observation in np.random.default_rng(2).random((20, 20)):
+        np.testing.assert_array_equal(coder.encode(observation), reference_nearest(coder, observation))
+
+
+def test_the_coder_works_without_numba_and_gives_the_same_features():
+    import subprocess
+    import sys
+
+    script = """
+import sys
+sys.modules["numba"] = None
+import numpy as np
+from engine import kernels
+from engine.coding import SelectiveKanervaCoder
+assert not kernels.AVAILABLE
+coder = SelectiveKanervaCoder(108, 6000, 192, seed=0)
+x = np.random.default_rng(4).random((6, 108))
+print([coder.encode(o).tolist() for o in x] + coder.encode_batch(x).tolist())
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    coder = SelectiveKanervaCoder(108, 6000, 192, seed=0)
+    x = np.random.default_rng(4).random((6, 108))
+    expected = [reference_nearest(coder, o).tolist() for o in x]
+    assert eval(result.stdout) == expected + expected
