@@ -8,7 +8,13 @@ loop over the GVFs, and a coder that sorts all distances. Run on one core:
     python bench/engine.py --quick    # a smaller stream, same sizes
 
 Prints steps/s for each part, the ratio to the naive reference, and bytes of learner
-state per Horde.
+state per Horde; then a roofline: this machine's memory bandwidth (a streaming copy of
+a 256 MB array), and for each stage the bytes it must move per step, the time that
+bandwidth allows, and measured time over that limit; then the batched encoding of 64
+devices' readings (one matrix product) against encoding them one at a time.
+
+The fast variants are timed ``--repeats`` times (best of, default 3: the machine is
+shared, and the best run is the least disturbed); every ratio is measured in this run.
 """
 
 from __future__ import annotations
@@ -104,10 +110,55 @@ def observation_stream(n_steps, n_dims, seed=0, block=100):
     return observations
 
 
-def rate(n_steps, run):
-    start = time.perf_counter()
-    run()
-    return n_steps / (time.perf_counter() - start)
+REPEATS = 3
+
+
+def rate(n_steps, run, repeats=None):
+    """Steps per second of ``run`` (which does ``n_steps``), best of ``repeats`` runs."""
+    best = float("inf")
+    for _ in range(repeats or REPEATS):
+        start = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - start)
+    return n_steps / best
+
+
+def memory_bandwidth(megabytes=256, repeats=5):
+    """Bytes per second of a streaming copy (read + write counted) of a ``megabytes`` array."""
+    source = np.ones(megabytes * 2**20 // 8)
+    target = np.empty_like(source)
+    np.copyto(target, source)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        np.copyto(target, source)
+        best = min(best, time.perf_counter() - start)
+    return 2 * source.nbytes / best
+
+
+def encode_bytes(coder, observations):
+    """Bytes the single-reading encode must read from memory: the uint8 scan of every
+    prototype, and the float64 rows of the candidates ranked exactly (their mean count)."""
+    blocks, _, centring = coder._quantisation()
+    counts = []
+    for observation in observations[:50]:
+        products = blocks.transpose(0, 2, 1).reshape(-1, coder.n_dims)[: coder.n_prototypes] @ observation
+        approx = coder._half_squared_norms - products / 255 - observation.mean() * centring
+        bound = float(coder._bounds(observation, quantised=True))
+        pivot = np.partition(approx, coder.n_active - 1)[coder.n_active - 1]
+        bin_width = (approx.max() - approx.min()) / 4096
+        counts.append(int((approx <= pivot + 2 * bin_width + 2 * bound).sum()))
+    candidates = float(np.mean(counts))
+    return blocks.nbytes + candidates * coder.n_dims * 8, candidates
+
+
+def tidbd_bytes(active, n_gvfs, itemsize):
+    """Bytes one TIDBD(0) step must move: every support row's weights, step sizes,
+    normalisers and update traces read, step sizes and normalisers written, and the
+    weights and update traces of the rows of S_t written."""
+    rows = np.mean([np.union1d(a, b).size for a, b in zip(active[:-1], active[1:])])
+    written = np.mean([a.size for a in active[:-1]])
+    return (rows * 6 + written * 2) * n_gvfs * itemsize, rows
 
 
 def main(argv=None):
@@ -117,10 +168,13 @@ def main(argv=None):
     parser.add_argument("--active", type=int, default=960)
     parser.add_argument("--steps", type=int, default=1_000, help="steps timed per fast variant")
     parser.add_argument("--naive-steps", type=int, default=12, help="steps timed per naive variant")
-    parser.add_argument("--quick", action="store_true", help="300 steps, 4 naive steps")
+    parser.add_argument("--quick", action="store_true", help="300 steps, 4 naive steps, 2 repeats")
+    parser.add_argument("--repeats", type=int, default=3, help="timings of each fast variant (best of)")
     args = parser.parse_args(argv)
     if args.quick:
-        args.steps, args.naive_steps = 300, 4
+        args.steps, args.naive_steps, args.repeats = 300, 4, 2
+    global REPEATS
+    REPEATS = args.repeats
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
@@ -137,8 +191,9 @@ def main(argv=None):
     encode_rate = rate(args.steps, lambda: [coder.encode(o) for o in observations[: args.steps]])
     active = [coder.encode(o) for o in observations]
 
-    def horde_rate(learner, lam, backend, with_encode=False):
-        horde = Horde(n_gvfs, coder.n_features, learner=learner, lam=lam, alpha=alpha, backend=backend)
+    def horde_rate(learner, lam, backend, with_encode=False, dtype=np.float64):
+        horde = Horde(n_gvfs, coder.n_features, learner=learner, lam=lam, alpha=alpha, backend=backend,
+                      dtype=dtype)
         horde.update(active[0], active[1], cumulants[1])  # compile / warm up
 
         def run():
@@ -155,11 +210,16 @@ def main(argv=None):
     rows.append(("TD update, lambda=0", horde_rate("td", 0.0, "numpy"), None))
     for backend in backends:
         rows.append((f"TIDBD update, lambda=0 [{backend}]", horde_rate("tidbd", 0.0, backend), None))
+    rows.append(("TIDBD update, lambda=0 [numba float32]" if kernels.AVAILABLE else
+                 "TIDBD update, lambda=0 [numpy float32]",
+                 horde_rate("tidbd", 0.0, backends[0], dtype=np.float32), None))
     for backend in backends:
         rows.append((f"TIDBD update, lambda=0.9 [{backend}]", horde_rate("tidbd", 0.9, backend), None))
     for backend in backends:
         rows.append((f"full step: encode + TIDBD lambda=0 [{backend}]",
                      horde_rate("tidbd", 0.0, backend, with_encode=True), None))
+    rows.append((f"full step: encode + TIDBD lambda=0 [{backends[0]} float32]",
+                 horde_rate("tidbd", 0.0, backends[0], with_encode=True, dtype=np.float32), None))
 
     # The naive reference, same stream, same process.
     n = args.naive_steps
@@ -186,10 +246,48 @@ def main(argv=None):
         "full step: encode + TIDBD lambda=0": naive_rate(lambda: NaiveAutoTIDBD(coder.n_features, alpha), True),
     }
 
-    print(f"\n{'what':46s} {'steps/s':>10s} {'naive steps/s':>14s} {'ratio':>8s}")
+    print(f"\n{'what':52s} {'steps/s':>10s} {'naive steps/s':>14s} {'ratio':>8s}")
     for name, fast_rate, _ in rows:
         base = naive[name.split(" [")[0]]
-        print(f"{name:46s} {fast_rate:10.1f} {base:14.2f} {fast_rate / base:7.1f}x")
+        print(f"{name:52s} {fast_rate:10.1f} {base:14.2f} {fast_rate / base:7.1f}x")
+
+    # The roofline: bytes each stage must move per step, at this machine's bandwidth.
+    bandwidth = memory_bandwidth()
+    measured = {name: fast for name, fast, _ in rows}
+    encode_moved, candidates = encode_bytes(coder, observations)
+    tidbd64, support_rows = tidbd_bytes(active, n_gvfs, 8)
+    tidbd32, _ = tidbd_bytes(active, n_gvfs, 4)
+    main = backends[0]
+    stages = [
+        ("encode (uint8 scan + exact re-rank)", encode_moved, measured["encode"]),
+        (f"TIDBD update, lambda=0 [{main}]", tidbd64, measured[f"TIDBD update, lambda=0 [{main}]"]),
+        (f"TIDBD update, lambda=0 [{main} float32]", tidbd32,
+         measured[f"TIDBD update, lambda=0 [{main} float32]"]),
+        (f"full step [{main}]", encode_moved + tidbd64, measured[f"full step: encode + TIDBD lambda=0 [{main}]"]),
+        (f"full step [{main} float32]", encode_moved + tidbd32,
+         measured[f"full step: encode + TIDBD lambda=0 [{main} float32]"]),
+    ]
+    print(f"\nroofline: streaming copy of 256 MB: {bandwidth / 1e9:.1f} GB/s (read + write); "
+          f"{candidates:.0f} candidates ranked exactly per reading, {support_rows:.0f} support rows per step")
+    print(f"{'stage':46s} {'MB/step':>8s} {'limit us':>9s} {'measured us':>12s} {'measured/limit':>15s} "
+          f"{'vs naive':>9s}")
+    for name, moved, fast_rate in stages:
+        limit = moved / bandwidth
+        naive_name = "encode" if name.startswith("encode") else (
+            "TIDBD update, lambda=0" if name.startswith("TIDBD") else "full step: encode + TIDBD lambda=0")
+        print(f"{name:46s} {moved / 1e6:8.2f} {limit * 1e6:9.0f} {1e6 / fast_rate:12.0f} "
+              f"{1 / fast_rate / limit:14.1f}x {fast_rate / naive[naive_name]:8.1f}x")
+
+    # Cross-device batching: 64 devices' pending readings as one matrix product.
+    devices = 64
+    pending = observations[:devices]
+    one_at_a_time = rate(devices, lambda: [coder.encode(o) for o in pending])
+    batched = rate(devices, lambda: coder.encode_pending([row[None, :] for row in pending]))
+    assert all(np.array_equal(a, coder.encode(o)) for a, o in
+               zip(np.vstack(coder.encode_pending([row[None, :] for row in pending])), pending))
+    print(f"\nbatched encoding of {devices} devices' readings (one product, same features as one at a time):")
+    print(f"  one at a time {1e6 / one_at_a_time:8.0f} us per reading")
+    print(f"  batched       {1e6 / batched:8.0f} us per reading   ratio {batched / one_at_a_time:.2f}x")
 
     print("\nlearner state per Horde (bytes of numpy arrays):")
     for learner, lam in (("tidbd", 0.0), ("tidbd", 0.9), ("td", 0.0)):
