@@ -273,3 +273,45 @@ print(repr(horde.predict(np.array([0, 2])).tolist()))
     for _ in range(50):
         reference.update(np.array([0, 2]), np.array([2, 4]), [1.0, 0.5])
     assert eval(result.stdout) == reference.predict(np.array([0, 2])).tolist()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_float32_profile_stays_within_its_stated_tolerance_over_a_long_stream(backend):
+    # The tolerance of the float32 profile (Horde docstring): predictions within 1e-4 of
+    # float64, relative to max(1, |prediction|), step sizes within 1e-3 relative.
+    rng = np.random.default_rng(17)
+    n_gvfs, n_features, n_active, n_steps = 6, 300, 12, 10_000
+    states, cumulants = feature_stream(rng, n_features, n_active, n_steps + 1, rest_every=200, rest_length=120)
+    cumulants = [np.resize(c, n_gvfs) * 3.0 for c in cumulants]
+    exact = Horde(n_gvfs, n_features, gamma=0.9, alpha=1 / n_active, backend=backend)
+    compact = Horde(n_gvfs, n_features, gamma=0.9, alpha=1 / n_active, backend=backend, dtype=np.float32)
+    worst_prediction = worst_step_size = 0.0
+    for t in range(n_steps):
+        exact.update(states[t], states[t + 1], cumulants[t])
+        compact.update(states[t], states[t + 1], cumulants[t])
+        if t % 50 == 49:
+            reference = exact.predict(states[t + 1])
+            difference = np.abs(compact.predict(states[t + 1]) - reference)
+            worst_prediction = max(worst_prediction, float((difference / np.maximum(1.0, np.abs(reference))).max()))
+            alphas = exact.step_sizes()
+            worst_step_size = max(worst_step_size, float((np.abs(compact.step_sizes() - alphas) / alphas).max()))
+    assert compact.nbytes < 0.6 * exact.nbytes
+    assert worst_prediction < 1e-4 and worst_step_size < 1e-3, (worst_prediction, worst_step_size)
+
+
+def test_truncated_traces_bound_the_support_and_both_backends_agree():
+    rng = np.random.default_rng(23)
+    n_features, n_active, tolerance, decay = 400, 6, 1e-3, 0.9 * 0.9
+    states, cumulants = feature_stream(rng, n_features, n_active, 601, rest_every=30, rest_length=10)
+    hordes = [Horde(3, n_features, lam=0.9, gamma=0.9, alpha=0.1, trace_tolerance=tolerance, backend=b)
+              for b in BACKENDS]
+    window = math.ceil(math.log(tolerance * (1 - decay)) / math.log(decay))
+    for t in range(600):
+        errors = [h.update(states[t], states[t + 1], cumulants[t]) for h in hordes]
+        np.testing.assert_allclose(errors[0], errors[1], rtol=1e-9, atol=1e-12)
+        traced = np.flatnonzero(hordes[0].traces.any(axis=1))
+        assert traced.size <= n_active * window
+        if hordes[1].backend == "numba":
+            assert hordes[1]._n_traced == traced.size
+    np.testing.assert_array_equal(hordes[0].traces, hordes[1].traces)
+    np.testing.assert_allclose(hordes[0].weights, hordes[1].weights, rtol=1e-9, atol=1e-12)
