@@ -457,6 +457,9 @@ class Horde:
         return values
 
     def _validated_indices(self, name: str, indices) -> np.ndarray:
+        if (kernels.AVAILABLE and type(indices) is np.ndarray and indices.dtype == np.int64
+                and indices.ndim == 1 and kernels.strictly_increasing_below(indices, self.n_features)):
+            return indices  # the coder's output: already sorted, unique and in range
         indices = np.asarray(indices)
         if indices.ndim != 1 or not np.issubdtype(indices.dtype, np.integer):
             raise ValueError(

@@ -160,6 +160,16 @@ def _weight_row(td_errors, step_scale, change, trace, w, h, rel):
         h[g] = h[g] * max(1.0 + step_size * trace[g] * change[g], 0.0) + weight_step
 
 
+def _strictly_increasing_below(indices, limit):
+    """Whether ``indices`` is strictly increasing, from at least 0 to below ``limit``."""
+    previous = -1
+    for index in indices:
+        if index <= previous:
+            return False
+        previous = index
+    return previous < limit
+
+
 def _merge_support(active, next_active, support, kind):
     """Merge two sorted index arrays into ``support``; ``kind``: bit 1 in S_t, bit 2 in S_t+1."""
     n_a, n_b = active.shape[0], next_active.shape[0]
@@ -412,10 +422,27 @@ def _scan_u8(blocks, x32, out):
     """
     n_blocks, n_dims, lanes = blocks.shape
     acc = np.empty(lanes, np.float32)
+    whole = n_dims - n_dims % 8
     for b in range(n_blocks):
         for lane in range(lanes):
             acc[lane] = 0.0
-        for j in range(n_dims):
+        # Eight dimensions per update of the accumulators: the sum's order differs from
+        # left to right, which the bound allows, and the accumulators' store-to-load
+        # chain is paid once per eight dimensions, not once per dimension.
+        for j in range(0, whole, 8):
+            x0, x1, x2, x3 = x32[j], x32[j + 1], x32[j + 2], x32[j + 3]
+            x4, x5, x6, x7 = x32[j + 4], x32[j + 5], x32[j + 6], x32[j + 7]
+            c0, c1, c2, c3 = blocks[b, j], blocks[b, j + 1], blocks[b, j + 2], blocks[b, j + 3]
+            c4, c5, c6, c7 = blocks[b, j + 4], blocks[b, j + 5], blocks[b, j + 6], blocks[b, j + 7]
+            for lane in range(lanes):
+                acc[lane] += (
+                    (np.float32(c0[lane]) * x0 + np.float32(c1[lane]) * x1)
+                    + (np.float32(c2[lane]) * x2 + np.float32(c3[lane]) * x3)
+                ) + (
+                    (np.float32(c4[lane]) * x4 + np.float32(c5[lane]) * x5)
+                    + (np.float32(c6[lane]) * x6 + np.float32(c7[lane]) * x7)
+                )
+        for j in range(whole, n_dims):
             xj = x32[j]
             column = blocks[b, j]
             for lane in range(lanes):
@@ -614,6 +641,7 @@ if AVAILABLE:
     _meta_row = _jit(_meta_row)
     _weight_row = _jit(_weight_row)
     merge_support = _jit(_merge_support)
+    strictly_increasing_below = _jit(_strictly_increasing_below)
     _merge_support = merge_support
     _td_errors = _jit(_td_errors)
     tidbd_lambda0 = _jit(_tidbd_lambda0)
@@ -632,5 +660,6 @@ if AVAILABLE:
     select_rows = _jit(_select_rows)
 else:  # pragma: no cover - exercised where numba is not installed
     merge_support = _merge_support
+    strictly_increasing_below = _strictly_increasing_below
     tidbd_lambda0 = tidbd_traced = advance_traces = None
     scan_u8 = encode_one = select_rows = None
