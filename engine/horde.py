@@ -84,11 +84,13 @@ class Horde:
     dtype
         ``numpy.float64`` (the reference) or ``numpy.float32``: half the memory and half
         the memory traffic per step. The arithmetic is float64 either way; float32 state
-        is rounded once per store. Tolerance of the float32 profile (tested): predictions
-        within 1e-4 of float64's, relative to ``max(1, |prediction|)``, and step sizes
-        within 1e-3 relative. Measured: 2.2e-6 and 1.5e-4 after 100,000 steps of a
-        Kanerva-coded moving/resting stream (16 GVFs, 2,000 features, 64 active), and
-        2e-5 and 2.7e-6 over the test's 10,000 steps.
+        is rounded once per store. Tolerance of the float32 profile, tested over 10,000
+        steps: predictions within 1e-4 of float64's, relative to ``max(1, |prediction|)``,
+        and step sizes within 1e-3 relative. Measured (both backends alike): 2e-5 and
+        2.7e-6 over the test's 10,000 steps of random states; 1.2e-4 and 1.2e-5 over
+        100,000 steps of that stream (the rounding walks: about the square root of the
+        length); 2.2e-6 and 1.5e-4 over 100,000 steps of a Kanerva-coded moving/resting
+        stream (16 GVFs, 2,000 features, 64 active).
     trace_tolerance
         With lambda > 0, traces below this value are cut to zero; 0 keeps the exact
         algorithm.
