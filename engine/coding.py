@@ -4,6 +4,25 @@ The representation of the paper (Günther et al., 2020, after Travnik and Pilars
 2017): ``n_prototypes`` points drawn uniformly in the unit cube; an observation is
 coded by the ``n_active`` prototypes closest to it in Euclidean distance, so exactly
 ``n_active`` binary features are on at every step.
+
+Exactness
+---------
+The reference is float64: prototype i's key is ``0.5 |p_i|^2 - p_i . x`` (the squared
+distance halved, less ``0.5 |x|^2``), computed by ``exact_keys`` in one fixed order of
+operations, and the active features are the ``n_active`` smallest keys, ties to the
+lower index. Every path returns exactly that:
+
+- ``encode`` (one reading, numba): the prototypes, quantised to uint8, are scanned
+  once (3.2 MB at the paper's size, a quarter of float32's traffic); each approximate
+  score is within a proven bound ``B`` of its key; the prototypes within ``2 B`` of
+  the ``n_active``-th best score are ranked by their exact keys, and the choice is
+  proven (no prototype left out can rank before the worst chosen) or ranked again with
+  a wider limit. No full sort or partition over all prototypes.
+- ``encode_batch`` / ``encode_pending`` (many readings, and ``encode`` without numba):
+  one float32 matrix product per chunk of rows, then the same proof per row with the
+  float32 product's bound. The bound holds for any summation order, so for any BLAS
+  kernel and batch size; the exact keys do not depend on the batch; so a row's
+  features do not depend on the batch it was encoded in.
 """
 
 from __future__ import annotations

@@ -25,6 +25,12 @@ and vectorised; above 0.25, ``math.exp``.
 No fast-math: the result is deterministic, bit for bit, for the same inputs. Arithmetic
 is float64 whatever the state's dtype; float32 state is rounded once per store.
 
+The second half of the module is the selective Kanerva coder's search
+(``engine.coding``): the uint8 scan of the prototypes (the one kernel compiled with
+floating-point contraction: its error bound holds for any order and fusing), and the
+proven selection from approximate scores (histogram threshold, candidates, exact float64
+keys in a fixed order, the proof, and the wider second round).
+
 Examples
 --------
 The support of a transition with lambda = 0: ``S_t U S_{t+1}``, with each row's kind
