@@ -581,8 +581,15 @@ def _select(acc, scale, half_squared_norms, centring, shift, prototypes, x, boun
     is ranked again (at most twice), then over every prototype. Returns the number of
     rounds (1 when the first choice was proven; 0: every prototype was ranked).
     """
-    n_prototypes = half_squared_norms.shape[0]
     low, high = _approximate_scores(acc, scale, half_squared_norms, centring, shift, approx)
+    return _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active,
+                          candidates, keys, counts, out)
+
+
+def _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active, candidates,
+                   keys, counts, out):
+    """``_select`` once the approximate scores (and their min and max) are computed."""
+    n_prototypes = half_squared_norms.shape[0]
     for b in range(_BINS):
         counts[b] = 0
     inverse_width = _BINS / (high - low) if high > low else 0.0
@@ -620,12 +627,60 @@ def _select(acc, scale, half_squared_norms, centring, shift, prototypes, x, boun
     return 0
 
 
+def _scan_scores(blocks, x32, scale, half_squared_norms, centring, shift, approx):
+    """``_scan_u8`` with the scores of ``_approximate_scores`` computed as each block ends
+    (no pass over the products); returns the scores' min and max."""
+    n_blocks, n_dims, lanes = blocks.shape
+    n = half_squared_norms.shape[0]
+    acc = np.empty(lanes, np.float32)
+    lows = np.full(lanes, np.inf)
+    highs = np.full(lanes, -np.inf)
+    whole = n_dims - n_dims % 8
+    for b in range(n_blocks):
+        for lane in range(lanes):
+            acc[lane] = 0.0
+        for j in range(0, whole, 8):
+            x0, x1, x2, x3 = x32[j], x32[j + 1], x32[j + 2], x32[j + 3]
+            x4, x5, x6, x7 = x32[j + 4], x32[j + 5], x32[j + 6], x32[j + 7]
+            c0, c1, c2, c3 = blocks[b, j], blocks[b, j + 1], blocks[b, j + 2], blocks[b, j + 3]
+            c4, c5, c6, c7 = blocks[b, j + 4], blocks[b, j + 5], blocks[b, j + 6], blocks[b, j + 7]
+            for lane in range(lanes):
+                acc[lane] += (
+                    (np.float32(c0[lane]) * x0 + np.float32(c1[lane]) * x1)
+                    + (np.float32(c2[lane]) * x2 + np.float32(c3[lane]) * x3)
+                ) + (
+                    (np.float32(c4[lane]) * x4 + np.float32(c5[lane]) * x5)
+                    + (np.float32(c6[lane]) * x6 + np.float32(c7[lane]) * x7)
+                )
+        for j in range(whole, n_dims):
+            xj = x32[j]
+            column = blocks[b, j]
+            for lane in range(lanes):
+                acc[lane] += np.float32(column[lane]) * xj
+        base = b * lanes
+        if base + lanes <= n:
+            for lane in range(lanes):
+                i = base + lane
+                a = half_squared_norms[i] - acc[lane] * scale - shift * centring[i]
+                approx[i] = a
+                lows[lane] = min(lows[lane], a)
+                highs[lane] = max(highs[lane], a)
+        else:
+            for lane in range(n - base):
+                i = base + lane
+                a = half_squared_norms[i] - acc[lane] * scale - shift * centring[i]
+                approx[i] = a
+                lows[lane] = min(lows[lane], a)
+                highs[lane] = max(highs[lane], a)
+    return lows.min(), highs.max()
+
+
 def _encode_one(blocks, x32, scale, half_squared_norms, centring, shift, prototypes, x, bound,
                 n_active, acc, approx, candidates, keys, counts, out):
     """The quantised scan of one observation, then the proven exact selection."""
-    _scan_u8(blocks, x32, acc)
-    return _select(acc, scale, half_squared_norms, centring, shift, prototypes, x, bound, n_active,
-                   approx, candidates, keys, counts, out)
+    low, high = _scan_scores(blocks, x32, scale, half_squared_norms, centring, shift, approx)
+    return _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active,
+                          candidates, keys, counts, out)
 
 
 def _select_rows(acc, scale, half_squared_norms, centring, prototypes, observations, bounds, n_active,
@@ -661,7 +716,9 @@ if AVAILABLE:
     _exact_keys_of = _jit(_exact_keys_of)
     _approximate_scores = _jit(_approximate_scores)
     _choose = _jit(_choose)
+    _select_scored = _jit(_select_scored)
     _select = _jit(_select)
+    _scan_scores = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_scan_scores)
     encode_one = _jit(_encode_one)
     select_rows = _jit(_select_rows)
 else:  # pragma: no cover - exercised where numba is not installed
