@@ -13,9 +13,12 @@ per-step allocation, in three passes over the support:
 2. the normaliser and the meta step of every (feature, GVF), and ``M``;
 3. the weights and the update traces of the rows whose trace is not zero.
 
-``M`` is a sum over every row, needed by pass 3 before any weight can change: pass 2
-and 3 cannot be one pass. Pass 3 runs over the rows in reverse, so that it starts with
-the rows pass 2 left in the cache. Every inner loop runs over the GVFs of one row
+``M`` is a sum over every row, needed by pass 3 before any weight can change. With
+lambda = 0, pass 1 also bounds it: the meta step multiplies a step size by at most
+``exp(theta)``, so ``M <= max(1, exp(theta) sum_{S_t} alpha |c|)``; when that bound
+proves ``M = 1`` for every GVF (the usual case: ``alpha ~ 1 / n_active`` and S_t, S_{t+1}
+overlapping), passes 2 and 3 are one pass, with the same bits. Otherwise pass 3 runs
+over the rows in reverse, so that it starts with the rows pass 2 left in the cache. Every inner loop runs over the GVFs of one row
 (contiguous memory) with no branch, so it is vectorised. The meta step's exponential
 ``exp(-theta * m / xi)`` has ``|m / xi| <= 1`` (the normaliser is at least the
 magnitude), so for ``theta <= 0.25`` it is a Taylor polynomial (degree 8 up to
@@ -228,6 +231,30 @@ def _td_errors(support, kind, n, weights, cumulants, gamma, td_errors):
         td_errors[g] = cumulants[g] + gamma[g] * next_values[g] - values[g]
 
 
+def _td_errors_and_bound(support, kind, n, weights, relative_step_sizes, cumulants, gamma,
+                         magnitude_active, magnitude_both, td_errors):
+    """``_td_errors``, and per GVF ``sum rel |share|`` over the rows of S_t (before the step)."""
+    n_gvfs = gamma.shape[0]
+    values = np.zeros(n_gvfs)
+    next_values = np.zeros(n_gvfs)
+    bound = np.zeros(n_gvfs)
+    for row in range(n):
+        k = kind[row]
+        w = weights[support[row]]
+        if k & 1:
+            rel = relative_step_sizes[support[row]]
+            magnitude = magnitude_both if k == 3 else magnitude_active
+            for g in range(n_gvfs):
+                values[g] += w[g]
+                bound[g] += rel[g] * magnitude[g]
+        if k & 2:
+            for g in range(n_gvfs):
+                next_values[g] += w[g]
+    for g in range(n_gvfs):
+        td_errors[g] = cumulants[g] + gamma[g] * next_values[g] - values[g]
+    return bound
+
+
 def _tidbd_lambda0(active, next_active, cumulants, weights, relative_step_sizes, update_traces,
                    normalisers, visited, step_size_scale, gamma, theta, tau, support, kind, td_errors):
     """One TIDBD(0) step (errata applied) in place; returns the overshoot ``M`` per GVF.
@@ -239,22 +266,50 @@ def _tidbd_lambda0(active, next_active, cumulants, weights, relative_step_sizes,
     """
     n_gvfs = gamma.shape[0]
     n = _merge_support(active, next_active, support, kind)
-    _td_errors(support, kind, n, weights, cumulants, gamma, td_errors)
+    change_active = np.full(n_gvfs, -1.0)
+    change_both = gamma - 1.0
+    share_active = step_size_scale * change_active
+    share_both = step_size_scale * change_both
+    # Pass 1, with a bound on M: M = max(1, sum of rel' |share|) over the rows of S_t, and
+    # the meta step multiplies rel by at most exp(theta) (|m / xi| <= 1).
+    bound = _td_errors_and_bound(support, kind, n, weights, relative_step_sizes, cumulants, gamma,
+                                 -share_active, -share_both, td_errors)
+    growth = math.exp(theta) * (1.0 + 1e-6)  # the polynomial and the sums' rounding, widely
+    fused = True
+    for g in range(n_gvfs):
+        if bound[g] * growth >= 1.0:
+            fused = False
     inv_tau = 1.0 / tau
     # Per kind of row (x, x') = (1, 0), (1, 1), (0, 1): c = gamma x' - x (bit for bit as
     # computed per element), and the constants of ``_meta_row``.
-    change_active = np.full(n_gvfs, -1.0)
-    change_both = gamma - 1.0
     ones = np.ones(n_gvfs)
     zeros = np.zeros(n_gvfs)
     td_active = td_errors * change_active
     td_both = td_errors * change_both
     td_next = td_errors * gamma
-    share_active = step_size_scale * change_active
-    share_both = step_size_scale * change_both
     decay_active = share_active * inv_tau
     decay_both = share_both * inv_tau
     effective = np.zeros(n_gvfs)
+    if fused:
+        # M = 1 for every GVF, proven before any step size moved: the weights can follow
+        # each row's meta step at once, one pass instead of two, the same bits.
+        for row in range(n):
+            feature = support[row]
+            k = kind[row]
+            h = update_traces[feature]
+            rel = relative_step_sizes[feature]
+            if k == 2:
+                _meta_row(td_next, zeros, zeros, h, normalisers[feature], rel, theta, effective)
+                continue
+            visited[feature] = True
+            if k == 3:
+                _meta_row(td_both, decay_both, share_both, h, normalisers[feature], rel, theta, effective)
+                _weight_row(td_errors, step_size_scale, change_both, ones, weights[feature], h, rel)
+            else:
+                _meta_row(td_active, decay_active, share_active, h, normalisers[feature], rel, theta,
+                          effective)
+                _weight_row(td_errors, step_size_scale, change_active, ones, weights[feature], h, rel)
+        return np.maximum(effective, 1.0)
     # Pass 2: normalisers, meta steps, the overshoot.
     for row in range(n):
         feature = support[row]
@@ -705,6 +760,7 @@ if AVAILABLE:
     strictly_increasing_below = _jit(_strictly_increasing_below)
     _merge_support = merge_support
     _td_errors = _jit(_td_errors)
+    _td_errors_and_bound = _jit(_td_errors_and_bound)
     tidbd_lambda0 = _jit(_tidbd_lambda0)
     advance_traces = _jit(_advance_traces)
     _merge_traced = _jit(_merge_traced)

@@ -315,3 +315,38 @@ def test_truncated_traces_bound_the_support_and_both_backends_agree():
             assert hordes[1]._n_traced == traced.size
     np.testing.assert_array_equal(hordes[0].traces, hordes[1].traces)
     np.testing.assert_allclose(hordes[0].weights, hordes[1].weights, rtol=1e-9, atol=1e-12)
+
+
+def test_the_fused_lambda0_pass_gives_the_bits_of_the_two_pass_step():
+    # With M proven to be 1 the lambda = 0 kernel updates the weights in the same pass as
+    # the step sizes; the traced kernel (traces = x(S_t)) always takes two passes.
+    from engine import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(31)
+    n_features, n_gvfs = 500, 7
+    gamma = rng.uniform(0, 1, n_gvfs)
+    state = [rng.normal(0, 0.1, (n_features, n_gvfs)), rng.uniform(0.5, 2, (n_features, n_gvfs)),
+             rng.normal(0, 0.1, (n_features, n_gvfs)), rng.uniform(0, 0.1, (n_features, n_gvfs))]
+    fused = [a.copy() for a in state]
+    two_pass = [a.copy() for a in state]
+    for step in range(30):
+        active = np.sort(rng.choice(n_features, 20, replace=False))
+        next_active = np.sort(np.concatenate([active[:15], rng.choice(np.setdiff1d(np.arange(n_features), active), 5,
+                                                                        replace=False)]))
+        cumulants = rng.normal(size=n_gvfs)
+        scale = np.full(n_gvfs, 1e-3 if step % 2 else 0.2)  # M = 1 proven, then not
+        td_a, td_b = np.empty(n_gvfs), np.empty(n_gvfs)
+        m_a = kernels.tidbd_lambda0(active, next_active, cumulants, *fused, np.zeros(n_features, bool), scale, gamma,
+                                    0.02, 100.0, np.empty(60, np.int64), np.empty(60, np.int8), td_a)
+        traces = np.zeros((n_features, n_gvfs))
+        traces[active] = 1.0
+        m_b = kernels.tidbd_traced(active, active.size, active, next_active, cumulants, traces, np.arange(n_gvfs),
+                                   *two_pass, np.zeros(n_features, bool), scale, gamma, 0.02, 100.0,
+                                   np.empty(60, np.int64), np.empty(60, np.int8), td_b, np.empty(n_gvfs))
+        assert m_a.tobytes() == m_b.tobytes() and td_a.tobytes() == td_b.tobytes()
+        for a, b in zip(fused, two_pass):
+            assert a.tobytes() == b.tobytes()
+        if step % 2 == 0:
+            assert m_a.max() > 1.0  # the unfused branch was taken too
