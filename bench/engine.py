@@ -14,7 +14,9 @@ bandwidth allows, and measured time over that limit; then the batched encoding o
 devices' readings (one matrix product) against encoding them one at a time.
 
 The fast variants are timed ``--repeats`` times (best of, default 3: the machine is
-shared, and the best run is the least disturbed); every ratio is measured in this run.
+shared, and the best run is the least disturbed), in CPU time of the benchmark's thread
+(wall time on a loaded machine measures the waits for a core); every ratio is measured
+in this run. The load average is printed at the start and the end.
 """
 
 from __future__ import annotations
@@ -114,12 +116,17 @@ REPEATS = 3
 
 
 def rate(n_steps, run, repeats=None):
-    """Steps per second of ``run`` (which does ``n_steps``), best of ``repeats`` runs."""
+    """Steps per CPU-second of ``run`` (which does ``n_steps``), best of ``repeats`` runs.
+
+    CPU time of this thread (``time.thread_time``), not wall time: on a shared machine
+    with more runnable processes than cores, wall time mostly measures the waits for a
+    core. On an idle core the two agree.
+    """
     best = float("inf")
     for _ in range(repeats or REPEATS):
-        start = time.perf_counter()
+        start = time.thread_time()
         run()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, time.thread_time() - start)
     return n_steps / best
 
 
@@ -185,7 +192,8 @@ def main(argv=None):
     alpha = 1.0 / args.active
     print(f"hordewatch engine benchmark: {n_gvfs} GVFs, {args.prototypes} prototypes, "
           f"{args.active} active, {n_dims}-d input, {args.steps} steps, one core, "
-          f"numba {'available' if kernels.AVAILABLE else 'not installed'}")
+          f"numba {'available' if kernels.AVAILABLE else 'not installed'}; times are CPU time, best of "
+          f"{REPEATS}; load average {os.getloadavg()[0]:.1f}")
 
     coder.encode(observations[0])  # warm the caches and any compiled kernel
     encode_rate = rate(args.steps, lambda: [coder.encode(o) for o in observations[: args.steps]])
@@ -289,6 +297,7 @@ def main(argv=None):
     print(f"  one at a time {1e6 / one_at_a_time:8.0f} us per reading")
     print(f"  batched       {1e6 / batched:8.0f} us per reading   ratio {batched / one_at_a_time:.2f}x")
 
+    print(f"\nload average at the end: {os.getloadavg()[0]:.1f} (2 cores)")
     print("\nlearner state per Horde (bytes of numpy arrays):")
     for learner, lam in (("tidbd", 0.0), ("tidbd", 0.9), ("td", 0.0)):
         for dtype in (np.float64, np.float32):

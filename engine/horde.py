@@ -84,13 +84,13 @@ class Horde:
     dtype
         ``numpy.float64`` (the reference) or ``numpy.float32``: half the memory and half
         the memory traffic per step. The arithmetic is float64 either way; float32 state
-        is rounded once per store. Tolerance of the float32 profile, tested over 10,000
-        steps: predictions within 1e-4 of float64's, relative to ``max(1, |prediction|)``,
-        and step sizes within 1e-3 relative. Measured (both backends alike): 2e-5 and
-        2.7e-6 over the test's 10,000 steps of random states; 1.2e-4 and 1.2e-5 over
-        100,000 steps of that stream (the rounding walks: about the square root of the
-        length); 2.2e-6 and 1.5e-4 over 100,000 steps of a Kanerva-coded moving/resting
-        stream (16 GVFs, 2,000 features, 64 active).
+        is rounded once per store. Tolerance of the float32 profile: predictions within
+        1e-4 of float64's, relative to ``max(1, |prediction|)``, and step sizes within
+        1e-3 relative, over 10,000 steps (tested; measured 2e-5 and 2.7e-6). The
+        predictions' deviation is a random walk of roundings and grows with the stream:
+        over 100,000 steps ``bench/float32_drift.py`` measures at most 1.04e-4 and
+        1.2e-5 (random states) and 4.0e-5 and 1.1e-4 (a Kanerva-coded moving/resting
+        arm), the same on both backends; allow 2e-4 and 1e-3 there.
     trace_tolerance
         With lambda > 0, traces below this value are cut to zero; 0 keeps the exact
         algorithm.
