@@ -152,9 +152,9 @@ def _meta_row(td_change, decay, share, h, xi, rel, theta, effective):
     the products regrouped (``alpha = rel * a``), so one rounding apart from the
     printed order.
     """
-    if theta <= _DEGREE_8_LIMIT:
+    if abs(theta) <= _DEGREE_8_LIMIT:
         _meta_row_degree8(td_change, decay, share, h, xi, rel, theta, effective)
-    elif theta <= POLYNOMIAL_EXP_LIMIT:
+    elif abs(theta) <= POLYNOMIAL_EXP_LIMIT:
         _meta_row_degree12(td_change, decay, share, h, xi, rel, theta, effective)
     else:
         _meta_row_exp(td_change, decay, share, h, xi, rel, theta, effective)
@@ -274,7 +274,7 @@ def _tidbd_lambda0(active, next_active, cumulants, weights, relative_step_sizes,
     # the meta step multiplies rel by at most exp(theta) (|m / xi| <= 1).
     bound = _td_errors_and_bound(support, kind, n, weights, relative_step_sizes, cumulants, gamma,
                                  -share_active, -share_both, td_errors)
-    growth = math.exp(theta) * (1.0 + 1e-6)  # the polynomial and the sums' rounding, widely
+    growth = math.exp(abs(theta)) * (1.0 + 1e-6)  # the polynomial and the sums' rounding, widely
     fused = True
     for g in range(n_gvfs):
         if bound[g] * growth >= 1.0:

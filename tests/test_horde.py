@@ -350,3 +350,19 @@ def test_the_fused_lambda0_pass_gives_the_bits_of_the_two_pass_step():
             assert a.tobytes() == b.tobytes()
         if step % 2 == 0:
             assert m_a.max() > 1.0  # the unfused branch was taken too
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("theta", [0.005, 0.1, 0.25, 0.6, -0.1])
+def test_every_meta_step_exponential_equals_loop_transcription(theta, backend):
+    # The compiled meta step's exp(-theta m / xi) is a degree-8 polynomial up to
+    # |theta| = 0.05, degree 12 up to 0.25, math.exp above: all to rounding.
+    rng = np.random.default_rng(29)
+    horde = Horde(3, 24, gamma=0.9, alpha=0.25, theta=theta, tau=100.0, backend=backend)
+    loop = LoopHorde(3, 24, "tidbd", 0.9, 0.0, 0.25, theta=theta, tau=100.0)
+    states, cumulants = feature_stream(rng, 24, 4, 301)
+    for t in range(300):
+        np.testing.assert_allclose(horde.update(states[t], states[t + 1], cumulants[t]),
+                                   loop.update(list(states[t]), list(states[t + 1]), cumulants[t]),
+                                   rtol=1e-9, atol=1e-12)
+    assert_same_state(horde, loop)
