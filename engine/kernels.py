@@ -641,6 +641,66 @@ def _select(acc, scale, half_squared_norms, centring, shift, prototypes, x, boun
                           candidates, keys, counts, out)
 
 
+def _select_sure(approx, tau, sure, half_squared_norms, prototypes, x, bound, n_active, candidates,
+                 keys, out):
+    """The proven choice with exact keys only where the scores cannot decide.
+
+    Candidates: ``a_i <= tau``. Of these, those with ``a_i < sure`` are taken without an
+    exact key, the others (the band around the threshold) are ranked by their keys, and
+    ``need = n_active - n_sure`` of them chosen. Proof, checked: every prototype left out
+    has ``k_i >= a_i - bound > tau - bound >= worst``, and every one taken unranked has
+    ``k_i <= a_i + bound < worst``; so the chosen are exactly the ``n_active`` smallest
+    keys, ties to the lower index. Returns False (nothing proven) otherwise.
+    """
+    n_prototypes = approx.shape[0]
+    m = 0
+    n_band = 0
+    sure_max = -np.inf
+    for i in range(n_prototypes):
+        a = approx[i]
+        if a <= tau:
+            candidates[m] = i
+            m += 1
+            if a < sure:
+                sure_max = max(sure_max, a)
+            else:
+                n_band += 1
+    need = n_active - (m - n_band)
+    if need <= 0 or need > n_band:
+        return False
+    band = np.empty(n_band, np.int64)
+    j = 0
+    for c in range(m):
+        if approx[candidates[c]] >= sure:
+            band[j] = candidates[c]
+            j += 1
+    _exact_keys_of(prototypes, half_squared_norms, band, n_band, x, keys)
+    worst = np.partition(keys[:n_band].copy(), need - 1)[need - 1]
+    if not (worst <= tau - bound and sure_max + bound < worst):
+        return False
+    below = 0
+    for j in range(n_band):
+        if keys[j] < worst:
+            below += 1
+    ties = need - below
+    n = 0
+    j = 0
+    for c in range(m):
+        index = candidates[c]
+        if approx[index] < sure:
+            out[n] = index
+            n += 1
+            continue
+        key = keys[j]
+        j += 1
+        if key < worst or (key == worst and ties > 0):
+            if key == worst:
+                ties -= 1
+            out[n] = index
+            n += 1
+    return True
+
+
 def _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active, candidates,
                    keys, counts, out):
     """``_select`` once the approximate scores (and their min and max) are computed."""
@@ -661,6 +721,13 @@ def _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, 
     # Every a_i in bins <= top is at most this (one bin of slack for the rounding).
     threshold = low + (top + 2) / inverse_width if inverse_width > 0.0 else high
     tau = threshold + 2.0 * bound
+    if inverse_width > 0.0 and top > 0:
+        # At most the n_active-th smallest score (one bin of slack): a prototype scoring
+        # 2 bounds below it is chosen whatever its exact key, and needs none.
+        sure = low + (top - 1) / inverse_width - 2.0 * bound
+        if _select_sure(approx, tau, sure, half_squared_norms, prototypes, x, bound, n_active,
+                        candidates, keys, out):
+            return 1
     for rounds in range(1, 4):
         m = 0
         for i in range(n_prototypes):
@@ -772,6 +839,7 @@ if AVAILABLE:
     _exact_keys_of = _jit(_exact_keys_of)
     _approximate_scores = _jit(_approximate_scores)
     _choose = _jit(_choose)
+    _select_sure = _jit(_select_sure)
     _select_scored = _jit(_select_scored)
     _select = _jit(_select)
     _scan_scores = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_scan_scores)
