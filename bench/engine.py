@@ -145,7 +145,8 @@ def memory_bandwidth(megabytes=256, repeats=5):
 
 def encode_bytes(coder, observations):
     """Bytes the single-reading encode must read from memory: the uint8 scan of every
-    prototype, and the float64 rows of the candidates ranked exactly (their mean count)."""
+    prototype, and the float64 rows of the prototypes ranked exactly (their mean count:
+    the band of scores within two bounds, and a bin, of the threshold)."""
     blocks, _, centring = coder._quantisation()
     counts = []
     for observation in observations[:50]:
@@ -154,7 +155,8 @@ def encode_bytes(coder, observations):
         bound = float(coder._bounds(observation, quantised=True))
         pivot = np.partition(approx, coder.n_active - 1)[coder.n_active - 1]
         bin_width = (approx.max() - approx.min()) / 4096
-        counts.append(int((approx <= pivot + 2 * bin_width + 2 * bound).sum()))
+        band = (approx <= pivot + 2 * bin_width + 2 * bound) & (approx >= pivot - bin_width - 2 * bound)
+        counts.append(int(band.sum()))
     candidates = float(np.mean(counts))
     return blocks.nbytes + candidates * coder.n_dims * 8, candidates
 
@@ -276,7 +278,7 @@ def main(argv=None):
          measured[f"full step: encode + TIDBD lambda=0 [{main} float32]"]),
     ]
     print(f"\nroofline: streaming copy of 256 MB: {bandwidth / 1e9:.1f} GB/s (read + write); "
-          f"{candidates:.0f} candidates ranked exactly per reading, {support_rows:.0f} support rows per step")
+          f"{candidates:.0f} prototypes ranked exactly per reading, {support_rows:.0f} support rows per step")
     print(f"{'stage':46s} {'MB/step':>8s} {'limit us':>9s} {'measured us':>12s} {'measured/limit':>15s} "
           f"{'vs naive':>9s}")
     for name, moved, fast_rate in stages:
