@@ -2,8 +2,8 @@
 
 One GVF per cumulant, all updated at once by TD(lambda) with a fixed step size per GVF
 or by TD(lambda) with AutoStep TIDBD(lambda), which learns one step size per feature
-per GVF (Algorithm 1 of Günther et al., 2020, with the two errata listed in the
-project's ``shared/paper/README.md``).
+per GVF (Algorithm 1 of Günther et al., 2020, with its two errata: see
+``docs/algorithm.md``, "Algorithm 1 as implemented, with the errata").
 
 Layout and sparsity
 -------------------
@@ -27,6 +27,17 @@ depend on the GVF only through its gamma: one trace vector is kept per distinct 
 A trace leaves the support when it decays to zero (floating-point underflow, exact) or,
 with ``trace_tolerance > 0``, when it falls below the tolerance (truncated traces:
 faster, no longer exactly the algorithm).
+
+Cost of lambda > 0. The compiled backend keeps the sorted list of rows with a non-zero
+trace and touches only those and S_{t+1}: a step is ``O((n_traced + n_active) *
+n_gvfs)``, with no pass over all features; a row in neither S_t nor S_{t+1} (change 0)
+skips the normaliser and meta step and only has its weights and update traces moved.
+A trace is at most ``1 / (1 - gamma lambda)``, so it falls below a tolerance ``e``
+within ``K = ceil(log(e (1 - gamma lambda)) / log(gamma lambda))`` steps of the
+feature's last activity, and ``n_traced <= n_active * K`` (at gamma lambda = 0.81 and
+``e = 1e-8``: K = 96). With exact traces (tolerance 0) a trace lasts until it
+underflows, about 3,500 steps at gamma lambda = 0.81, so every feature active in that
+window stays in the support: bounded by ``min(n_features, n_active * 3,500)`` only.
 """
 
 from __future__ import annotations
@@ -71,7 +82,15 @@ class Horde:
     tau
         TIDBD's decay parameter of the AutoStep normaliser.
     dtype
-        ``numpy.float64`` (the reference) or ``numpy.float32`` (half the memory).
+        ``numpy.float64`` (the reference) or ``numpy.float32``: half the memory and half
+        the memory traffic per step. The arithmetic is float64 either way; float32 state
+        is rounded once per store. Tolerance of the float32 profile: predictions within
+        1e-4 of float64's, relative to ``max(1, |prediction|)``, and step sizes within
+        1e-3 relative, over 10,000 steps (tested; measured 2e-5 and 2.7e-6). The
+        predictions' deviation is a random walk of roundings and grows with the stream:
+        over 100,000 steps ``bench/float32_drift.py`` measures at most 1.04e-4 and
+        1.2e-5 (random states) and 4.0e-5 and 1.1e-4 (a Kanerva-coded moving/resting
+        arm), the same on both backends; allow 2e-4 and 1e-3 there.
     trace_tolerance
         With lambda > 0, traces below this value are cut to zero; 0 keeps the exact
         algorithm.
@@ -177,6 +196,10 @@ class Horde:
             else None
         )
         self.steps = 0
+        # Scratch of the compiled step, and the number of rows with a non-zero trace
+        # (derived from ``traces``; None: to be counted).
+        self._scratch = None
+        self._n_traced = None
 
     # ------------------------------------------------------------------ public API
     def update(self, active, next_active, cumulants) -> np.ndarray:
@@ -198,26 +221,24 @@ class Horde:
         next_active = self._validated_indices("next_active", next_active)
         cumulants = self._validated_cumulants(cumulants)
 
+        if self.learner == "tidbd" and self.backend == "numba":
+            td_errors = self._numba_step(active, next_active, cumulants)
+            self.steps += 1
+            return td_errors
         support, is_active, is_next = self._advance_traces(active, next_active)
-        gamma = self.gamma.astype(self.dtype)
-        values = self.weights[active].sum(axis=0)
-        next_values = self.weights[next_active].sum(axis=0)
-        td_errors = cumulants + gamma * next_values - values
+        # Arithmetic in float64 whatever the state's dtype (float32 state is rounded once
+        # per store), as in the compiled kernels.
+        gamma = self.gamma
+        values = self.weights[active].sum(axis=0, dtype=np.float64)
+        next_values = self.weights[next_active].sum(axis=0, dtype=np.float64)
+        td_errors = cumulants.astype(np.float64, copy=False) + gamma * next_values - values
         if self.learner == "td":
             weights = self.weights[support]
             weights += (self.step_size * td_errors) * self._support_traces(support, is_active)
             self.weights[support] = weights
-        elif self.backend == "numba":
-            overshoot = kernels.tidbd_step(
-                support, is_active, is_next,
-                self.traces if self.traces is not None else np.empty((0, 0), dtype=self.dtype),
-                self.trace_index, self.weights, self.relative_step_sizes, self.update_traces,
-                self.normalisers, np.exp(self.log_step_size_scale), self.gamma, td_errors,
-                self.theta, self.tau, np.empty((support.size, self.n_gvfs)),
-            )
-            self._rescale(overshoot)
         else:
             self._rescale(self._tidbd_step(support, is_active, is_next, td_errors, gamma))
+        td_errors = td_errors.astype(self.dtype, copy=False)
         self.visited[active] = True
         self.steps += 1
         return td_errors
@@ -309,6 +330,46 @@ class Horde:
         return sum(value.nbytes for value in self.state_dict().values() if isinstance(value, np.ndarray))
 
     # ----------------------------------------------------------------- the learning
+    def _numba_step(self, active, next_active, cumulants):
+        """The TIDBD step as the compiled kernels of ``engine.kernels`` (same mathematics)."""
+        scratch = self._scratch
+        if scratch is None or scratch[0].size < self.n_features + active.size + next_active.size:
+            size = 2 * self.n_features + 2
+            # support, kind, td errors, one trace row, and the traced rows (two buffers)
+            scratch = (np.empty(size, np.int64), np.empty(size, np.int8), np.empty(self.n_gvfs),
+                       np.empty(self.n_gvfs), np.empty(self.n_features, np.int64),
+                       np.empty(self.n_features, np.int64))
+            self._scratch = scratch
+            self._n_traced = None
+        support, kind, td_errors, trace_row = scratch[:4]
+        scale = np.exp(self.log_step_size_scale)
+        if self.traces is None:
+            overshoot = kernels.tidbd_lambda0(
+                active, next_active, cumulants, self.weights, self.relative_step_sizes,
+                self.update_traces, self.normalisers, self.visited, scale, self.gamma,
+                self.theta, self.tau, support, kind, td_errors,
+            )
+        else:
+            traced, spare = scratch[4], scratch[5]
+            if self._n_traced is None:  # a new or restored Horde: the rows with a trace
+                rows = np.flatnonzero(self.traces.any(axis=1))
+                traced[: rows.size] = rows
+                self._n_traced = rows.size
+            decay = (self.trace_gammas * self.lam).astype(self.dtype)
+            n_traced = kernels.advance_traces(
+                traced, self._n_traced, active, self.traces, decay, self.trace_tolerance, spare
+            )
+            self._scratch = scratch[:4] + (spare, traced)
+            self._n_traced = n_traced
+            overshoot = kernels.tidbd_traced(
+                spare, n_traced, active, next_active, cumulants, self.traces, self.trace_index,
+                self.weights, self.relative_step_sizes, self.update_traces, self.normalisers,
+                self.visited, scale, self.gamma, self.theta, self.tau, support, kind, td_errors,
+                trace_row,
+            )
+        self._rescale(overshoot)
+        return td_errors.astype(self.dtype)
+
     def _advance_traces(self, active, next_active):
         """Decay and bump the traces; return the support and its rows' x(S_t), x(S_t+1)."""
         if self.traces is None:
@@ -336,15 +397,15 @@ class Horde:
 
         Returns the overshoot ``M`` of every GVF, for ``_rescale``.
         """
-        dtype = self.dtype
-        traces = self._support_traces(support, is_active)
-        weights = self.weights[support]
+        dtype = np.dtype(np.float64)  # the arithmetic's; the state's is self.dtype
+        traces = np.asarray(self._support_traces(support, is_active), dtype=dtype)
+        weights = np.asarray(self.weights[support], dtype=dtype)
         # gamma x_i(S_{t+1}) - x_i(S_t) for every support row and GVF.
         feature_change = is_next.astype(dtype)[:, None] * gamma - is_active.astype(dtype)[:, None]
-        relative_step_sizes = self.relative_step_sizes[support]
-        update_traces = self.update_traces[support]
-        normalisers = self.normalisers[support]
-        scale = np.exp(self.log_step_size_scale).astype(dtype)
+        relative_step_sizes = np.asarray(self.relative_step_sizes[support], dtype=dtype)
+        update_traces = np.asarray(self.update_traces[support], dtype=dtype)
+        normalisers = np.asarray(self.normalisers[support], dtype=dtype)
+        scale = np.exp(self.log_step_size_scale)
 
         step_sizes = relative_step_sizes * scale
         meta_gradient = td_errors * feature_change * update_traces
@@ -398,6 +459,9 @@ class Horde:
         return values
 
     def _validated_indices(self, name: str, indices) -> np.ndarray:
+        if (kernels.AVAILABLE and type(indices) is np.ndarray and indices.dtype == np.int64
+                and indices.ndim == 1 and kernels.strictly_increasing_below(indices, self.n_features)):
+            return indices  # the coder's output: already sorted, unique and in range
         indices = np.asarray(indices)
         if indices.ndim != 1 or not np.issubdtype(indices.dtype, np.integer):
             raise ValueError(

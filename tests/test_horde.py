@@ -273,3 +273,96 @@ print(repr(horde.predict(np.array([0, 2])).tolist()))
     for _ in range(50):
         reference.update(np.array([0, 2]), np.array([2, 4]), [1.0, 0.5])
     assert eval(result.stdout) == reference.predict(np.array([0, 2])).tolist()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_float32_profile_stays_within_its_stated_tolerance_over_a_long_stream(backend):
+    # The tolerance of the float32 profile (Horde docstring): predictions within 1e-4 of
+    # float64, relative to max(1, |prediction|), step sizes within 1e-3 relative.
+    rng = np.random.default_rng(17)
+    n_gvfs, n_features, n_active, n_steps = 6, 300, 12, 10_000
+    states, cumulants = feature_stream(rng, n_features, n_active, n_steps + 1, rest_every=200, rest_length=120)
+    cumulants = [np.resize(c, n_gvfs) * 3.0 for c in cumulants]
+    exact = Horde(n_gvfs, n_features, gamma=0.9, alpha=1 / n_active, backend=backend)
+    compact = Horde(n_gvfs, n_features, gamma=0.9, alpha=1 / n_active, backend=backend, dtype=np.float32)
+    worst_prediction = worst_step_size = 0.0
+    for t in range(n_steps):
+        exact.update(states[t], states[t + 1], cumulants[t])
+        compact.update(states[t], states[t + 1], cumulants[t])
+        if t % 50 == 49:
+            reference = exact.predict(states[t + 1])
+            difference = np.abs(compact.predict(states[t + 1]) - reference)
+            worst_prediction = max(worst_prediction, float((difference / np.maximum(1.0, np.abs(reference))).max()))
+            alphas = exact.step_sizes()
+            worst_step_size = max(worst_step_size, float((np.abs(compact.step_sizes() - alphas) / alphas).max()))
+    assert compact.nbytes < 0.6 * exact.nbytes
+    assert worst_prediction < 1e-4 and worst_step_size < 1e-3, (worst_prediction, worst_step_size)
+
+
+def test_truncated_traces_bound_the_support_and_both_backends_agree():
+    rng = np.random.default_rng(23)
+    n_features, n_active, tolerance, decay = 400, 6, 1e-3, 0.9 * 0.9
+    states, cumulants = feature_stream(rng, n_features, n_active, 601, rest_every=30, rest_length=10)
+    hordes = [Horde(3, n_features, lam=0.9, gamma=0.9, alpha=0.1, trace_tolerance=tolerance, backend=b)
+              for b in BACKENDS]
+    window = math.ceil(math.log(tolerance * (1 - decay)) / math.log(decay))
+    for t in range(600):
+        errors = [h.update(states[t], states[t + 1], cumulants[t]) for h in hordes]
+        np.testing.assert_allclose(errors[0], errors[1], rtol=1e-9, atol=1e-12)
+        traced = np.flatnonzero(hordes[0].traces.any(axis=1))
+        assert traced.size <= n_active * window
+        if hordes[1].backend == "numba":
+            assert hordes[1]._n_traced == traced.size
+    np.testing.assert_array_equal(hordes[0].traces, hordes[1].traces)
+    np.testing.assert_allclose(hordes[0].weights, hordes[1].weights, rtol=1e-9, atol=1e-12)
+
+
+def test_the_fused_lambda0_pass_gives_the_bits_of_the_two_pass_step():
+    # With M proven to be 1 the lambda = 0 kernel updates the weights in the same pass as
+    # the step sizes; the traced kernel (traces = x(S_t)) always takes two passes.
+    from engine import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(31)
+    n_features, n_gvfs = 500, 7
+    gamma = rng.uniform(0, 1, n_gvfs)
+    state = [rng.normal(0, 0.1, (n_features, n_gvfs)), rng.uniform(0.5, 2, (n_features, n_gvfs)),
+             rng.normal(0, 0.1, (n_features, n_gvfs)), rng.uniform(0, 0.1, (n_features, n_gvfs))]
+    fused = [a.copy() for a in state]
+    two_pass = [a.copy() for a in state]
+    for step in range(30):
+        active = np.sort(rng.choice(n_features, 20, replace=False))
+        next_active = np.sort(np.concatenate([active[:15], rng.choice(np.setdiff1d(np.arange(n_features), active), 5,
+                                                                        replace=False)]))
+        cumulants = rng.normal(size=n_gvfs)
+        scale = np.full(n_gvfs, 1e-3 if step % 2 else 0.2)  # M = 1 proven, then not
+        td_a, td_b = np.empty(n_gvfs), np.empty(n_gvfs)
+        m_a = kernels.tidbd_lambda0(active, next_active, cumulants, *fused, np.zeros(n_features, bool), scale, gamma,
+                                    0.02, 100.0, np.empty(60, np.int64), np.empty(60, np.int8), td_a)
+        traces = np.zeros((n_features, n_gvfs))
+        traces[active] = 1.0
+        m_b = kernels.tidbd_traced(active, active.size, active, next_active, cumulants, traces, np.arange(n_gvfs),
+                                   *two_pass, np.zeros(n_features, bool), scale, gamma, 0.02, 100.0,
+                                   np.empty(60, np.int64), np.empty(60, np.int8), td_b, np.empty(n_gvfs))
+        assert m_a.tobytes() == m_b.tobytes() and td_a.tobytes() == td_b.tobytes()
+        for a, b in zip(fused, two_pass):
+            assert a.tobytes() == b.tobytes()
+        if step % 2 == 0:
+            assert m_a.max() > 1.0  # the unfused branch was taken too
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("theta", [0.005, 0.1, 0.25, 0.6, -0.1])
+def test_every_meta_step_exponential_equals_loop_transcription(theta, backend):
+    # The compiled meta step's exp(-theta m / xi) is a degree-8 polynomial up to
+    # |theta| = 0.05, degree 12 up to 0.25, math.exp above: all to rounding.
+    rng = np.random.default_rng(29)
+    horde = Horde(3, 24, gamma=0.9, alpha=0.25, theta=theta, tau=100.0, backend=backend)
+    loop = LoopHorde(3, 24, "tidbd", 0.9, 0.0, 0.25, theta=theta, tau=100.0)
+    states, cumulants = feature_stream(rng, 24, 4, 301)
+    for t in range(300):
+        np.testing.assert_allclose(horde.update(states[t], states[t + 1], cumulants[t]),
+                                   loop.update(list(states[t]), list(states[t + 1]), cumulants[t]),
+                                   rtol=1e-9, atol=1e-12)
+    assert_same_state(horde, loop)
