@@ -5,11 +5,14 @@ their log axes, and a shared axis was ignored with ``yaxis2.matches ignored``).
 
 The browser is /usr/bin/chromium (`apt-get install chromium`); it is never downloaded, and its
 absence fails the test rather than skipping it. The report is ``--tiny``'s (seconds to make);
-its figures are built by the same code as ``--quick``'s and ``--full``'s.
+its figures are built by the same code as ``--quick``'s and ``--full``'s. To check another
+report, e.g. ``--quick``'s: ``HORDEWATCH_REPORT_HTML=DIR/report.html python3 -m pytest
+tests/test_report_browser.py`` (the smoke-test label is then not expected).
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -43,8 +46,14 @@ _COUNT_MARKS = """
 """
 
 
+#: A report to check instead of a fresh ``--tiny`` one.
+GIVEN_REPORT = os.environ.get("HORDEWATCH_REPORT_HTML")
+
+
 @pytest.fixture(scope="module")
 def report(tmp_path_factory) -> Path:
+    if GIVEN_REPORT:
+        return Path(GIVEN_REPORT).resolve()
     out = tmp_path_factory.mktemp("report")
     assert main(["--tiny", "--out", str(out)]) == 0
     return out / "report.html"
@@ -105,5 +114,8 @@ def test_plotly_warns_about_nothing(rendered):
 
 def test_the_page_says_it_is_a_smoke_test_and_which_normalisation(rendered):
     _, _, text = rendered
-    assert "SMOKE TEST" in text and "claims tested hold" not in text
+    if GIVEN_REPORT:
+        assert "SMOKE TEST" not in text and "claims tested hold" in text
+    else:
+        assert "SMOKE TEST" in text and "claims tested hold" not in text
     assert "healthy-range" in text and "per-stream" in text
