@@ -231,7 +231,7 @@ def test_a_past_time_range_shows_that_windows_readings_and_alerts(server, fleet,
 
 def test_two_sensors_overlaid_on_one_chart(server, fleet, page):
     a, times = fleet["a"], fleet["times"]
-    start, end = float(times[2000]), float(times[2400])
+    start, end = float(times[2900]), float(times[3300])  # after the baseline, the wrist alerts inside
     page.goto(device_url(server, a["id"], f"?sensor=elbow_position&from={start}&to={end}"))
     wait_drawn(page)
     page.select_option("#overlay-add", "elbow_load")

@@ -9,14 +9,26 @@ const DeviceCharts = (() => {
 
   function emptySeries() { return { seq: [], t: [], reading: {}, prediction: {} }; }
 
-  /** The device's sample period, measured: the median step of device time between readings. */
+  /** The device's sample period, measured: the median of device time per reading between
+   *  successive rows (a downsampled series' rows are k readings apart: divided by k). */
   function samplePeriod(series) {
-    const t = series.t;
+    const t = series.t, seq = series.seq;
     const steps = [];
     for (let i = Math.max(1, t.length - 400); i < t.length; i += 1) {
-      if (series.seq[i] === series.seq[i - 1] + 1) steps.push(t[i] - t[i - 1]);
+      const readings = seq[i] - seq[i - 1];
+      if (readings > 0) steps.push((t[i] - t[i - 1]) / readings);
     }
     if (!steps.length) return null;
+    steps.sort((a, b) => a - b);
+    return steps[Math.floor(steps.length / 2)];
+  }
+
+  /** The stride of a downsampled series: the median seq step between rows (1: every reading). */
+  function stride(series) {
+    const seq = series.seq;
+    if (seq.length < 3) return 1;
+    const steps = [];
+    for (let i = 1; i < seq.length; i += 1) steps.push(seq[i] - seq[i - 1]);
     steps.sort((a, b) => a - b);
     return steps[Math.floor(steps.length / 2)];
   }
@@ -161,6 +173,6 @@ const DeviceCharts = (() => {
     }
   }
 
-  return { COLOURS, emptySeries, samplePeriod, duration, realisedReturn, lagOf, appendPage, inWindow,
+  return { COLOURS, emptySeries, samplePeriod, stride, duration, realisedReturn, lagOf, appendPage, inWindow,
            alertAnnotations, tileDirection, directionColour, binRange, drawTile };
 })();

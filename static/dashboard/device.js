@@ -31,7 +31,7 @@
   const state = {
     device: null, fleet: null, sensor: null, overlay: [],
     range: { live: true, seconds: DEFAULT_SECONDS },  // or { live: false, start, end }
-    series: emptySeries(), historyLoaded: false, downsampled: false, truncated: false, generation: 0,
+    series: emptySeries(), historyLoaded: false, downsampled: false, stride: 1, truncated: false, generation: 0,
     snapshot: null, snapshotId: null, baseline: undefined,
     divergence: null, divergenceStep: null,
     alerts: new Map(), alertsAvailable: true, focusAlert: null, focusT: null,
@@ -172,7 +172,7 @@
       const period = samplePeriod();
       const lagSeconds = Number.isFinite(realised.lag) && period ? realised.lag * period : null;
       const count = `${s.t.length.toLocaleString()} readings` +
-        (state.downsampled ? " (downsampled by the server for this range)" : "") +
+        (state.downsampled ? ` (1 in ${state.stride} of the range's, downsampled by the server)` : "") +
         (state.truncated ? " (the first ones of the range only: narrow it to see the rest)" : "") + ". ";
       document.getElementById("signal-note").textContent = s.t.length
         ? count + `The prediction is the GVF's discounted sum v of future normalised ` +
@@ -360,7 +360,7 @@
                                      : f.baseline.state) : "–"],
         ["open alerts", state.alertsAvailable ? String(open.length) : "–"],
         ["sensors", String(d.sensors.length)], ["γ", String(gamma())], ["learner kind", d.engine_profile.learner],
-        ["sample period", period && !state.downsampled ? `${duration(period)} (measured)` : "–"],
+        ["sample period", period ? `${duration(period)} (measured)` : "–"],
       ];
       document.getElementById("facts").replaceChildren(...facts.map(([k, v]) => el("span", {}, `${k}: `, el("b", {}, v ?? "–"))));
     },
@@ -414,20 +414,21 @@
     state.historyLoaded = false;
     const fresh = emptySeries();
     const [start, end] = windowBounds();
-    let afterSeq = null, downsampled = false, truncated = false;
+    let afterSeq = null, truncated = false;
     for (let page = 0; page < 20; page += 1) {
       const result = await HW.api(`/api/devices/${deviceId}/predictions` + HW.query({
         sensor: chartSensors(), start, end: state.range.live ? null : end, after_seq: afterSeq, limit: 10000,
         max_points: DRAW_POINTS }));
       if (generation !== state.generation) return false;  // a newer range or sensor is loading
       appendPage(fresh, result);
-      if (result.downsampled || (result.every && result.every > 1)) downsampled = true;
       if (result.next_after_seq == null) break;
       afterSeq = result.next_after_seq;
       if (page === 19) truncated = true;
     }
     state.series = fresh;
-    state.downsampled = downsampled;
+    // The server keeps every k-th row of a long range (?max_points=): the seq steps tell k.
+    state.stride = DeviceCharts.stride(fresh);
+    state.downsampled = state.stride > 1;
     state.truncated = truncated;
     if (state.range.live) trimSeries();
     state.historyLoaded = true;
