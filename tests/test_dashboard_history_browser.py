@@ -29,7 +29,7 @@ from app.alerts.service import Condition, observe_conditions
 from app.ingest.client import Frame
 from conftest import ADMIN_TOKEN, stream_frames
 from engine.mpl import MPLSession
-from test_dashboard_browser import SCREENSHOTS, browser, page_problems, sign_in  # noqa: F401 (browser: a fixture)
+from test_dashboard_browser import SCREENSHOTS, browser, fits_phone_width, page_problems, sign_in  # noqa: F401 (browser: a fixture)
 
 UI_TIMEOUT_MS = 60_000
 STEPS_A, STEPS_B = 4000, 1500
@@ -255,6 +255,7 @@ def test_two_sensors_overlaid_on_one_chart(server, fleet, page):
     page.wait_for_selector("#chart-divergence .main-svg")
     page.wait_for_selector("#multiples .multiple")
     shot(page, "history")
+    assert fits_phone_width(page)
     # Removing one takes it off the chart.
     page.click("#overlay-chips .chip[data-sensor=elbow_load] button")
     page.wait_for_function("document.querySelector('#chart-signal').dataset.sensors === 'elbow_position,shoulder_flexion_position'")
@@ -275,6 +276,7 @@ def test_one_sensor_compared_across_devices(server, fleet, page):
     names = page.evaluate("document.querySelector('#chart-compare').data.map((t) => t.name)")
     assert names == [a["name"], b["name"]]
     shot(page, "compare")
+    assert fits_phone_width(page)
     # The six-sensor device has no elbow_position: it is not offered.
     assert page.locator(f"#compare-devices [data-device-id='{fleet['six']['id']}']").count() == 0
     page.uncheck(f"#compare-devices [data-device-id='{b['id']}'] input")
@@ -427,6 +429,7 @@ def test_operator_silences_an_alert_and_acknowledges_it_by_name(server, fleet, o
         assert row.locator("[data-testid=created-by]").inner_text() == operator["name"]
         row.get_by_role("link", name=f"rising #{rising['id']}").wait_for()
         shot(page, "silences")
+        assert fits_phone_width(page)
         with server.http() as http:
             silence = next(s for s in http.get("/api/silences", params={"state": "active"}).json()
                            if s["comment"] == "wrist maintenance")
