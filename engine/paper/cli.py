@@ -53,7 +53,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 _SIZE_HELP = {
-    "tiny": "seconds: 2 tiny coders, coarse 2.65 s steps, 2 trials (the test suite's)",
+    "tiny": "a smoke test, its verdicts not counted: seconds, 2 tiny coders, coarse 2.65 s steps, 2 trials (the test "
+            "suite's)",
     "quick": "default: n in {2500,5000,10000,20000} x eta in {0.008,0.032}, 11 TD step sizes, 5 trials (3 with "
              "faults, and 3 of each variant: the other normalisation, the stuck elbow relative to the range), 6 initial "
              "step sizes in experiment 4; 6.5 min on 2 idle cores before the variants were added, 55 min measured on a "
