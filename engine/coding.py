@@ -31,7 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
-from engine import kernels
+from engine import coding_kernels as kernels
 
 __all__ = ["SelectiveKanervaCoder", "encode_pending", "exact_keys"]
 
@@ -56,7 +56,7 @@ def exact_keys(prototypes, half_squared_norms, observation, rows=None) -> np.nda
     The reference of the coder: the nearest prototypes are the ``n_active`` smallest keys,
     ties to the lower index. Each key is the same bits however many are computed and in
     whichever batch (eight running sums over ``j mod 8``, combined pairwise, then the
-    remaining dimensions), and the compiled selection (``engine.kernels``) computes the
+    remaining dimensions), and the compiled selection (``engine.coding_kernels``) computes the
     same bits.
 
     Examples

@@ -84,7 +84,7 @@ def test_the_float32_stage_is_checked_and_redone_where_it_cannot_be_proven():
 # --------------------------------------------------------------------------------------
 # Exactness of the fast paths against the float64 reference, near-ties, batch sizes.
 
-from engine import kernels  # noqa: E402
+from engine import coding_kernels as kernels  # noqa: E402
 from engine.coding import encode_pending, exact_keys  # noqa: E402
 
 

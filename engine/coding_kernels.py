@@ -1,0 +1,382 @@
+"""Compiled search of the selective Kanerva coder (``engine.coding``): scan and proven selection.
+
+The uint8 scan of the prototypes (the one kernel compiled with floating-point contraction:
+its error bound holds for any order and fusing), and the proven selection from approximate
+scores (histogram threshold, candidates, exact float64 keys in a fixed order, the proof,
+and the wider second round). ``engine.coding`` documents the exactness scheme and has the
+numpy transcription used where numba is not installed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from engine.kernels import AVAILABLE, numba
+
+__all__ = ["SCAN_LANES", "encode_one", "scan_u8", "select_rows"]
+
+
+#: Prototypes per block of the quantised layout (``engine.coding``).
+SCAN_LANES = 32
+#: Bins of the histogram that places the selection's threshold.
+_BINS = 4096
+
+
+def _scan_u8(blocks, x32, out):
+    """``out[i] = sum_j q_ij x32_j`` in float32, for the blocked uint8 prototypes.
+
+    ``blocks`` is ``n_blocks x n_dims x SCAN_LANES``: block b holds prototypes
+    ``b * SCAN_LANES ...``, dimension-major, so the loop over the lanes is contiguous
+    and vectorised. Compiled with floating-point contraction (FMA): the caller's error
+    bound holds for any order and any fusing of the sum.
+    """
+    n_blocks, n_dims, lanes = blocks.shape
+    acc = np.empty(lanes, np.float32)
+    whole = n_dims - n_dims % 8
+    for b in range(n_blocks):
+        for lane in range(lanes):
+            acc[lane] = 0.0
+        # Eight dimensions per update of the accumulators: the sum's order differs from
+        # left to right, which the bound allows, and the accumulators' store-to-load
+        # chain is paid once per eight dimensions, not once per dimension.
+        for j in range(0, whole, 8):
+            x0, x1, x2, x3 = x32[j], x32[j + 1], x32[j + 2], x32[j + 3]
+            x4, x5, x6, x7 = x32[j + 4], x32[j + 5], x32[j + 6], x32[j + 7]
+            c0, c1, c2, c3 = blocks[b, j], blocks[b, j + 1], blocks[b, j + 2], blocks[b, j + 3]
+            c4, c5, c6, c7 = blocks[b, j + 4], blocks[b, j + 5], blocks[b, j + 6], blocks[b, j + 7]
+            for lane in range(lanes):
+                acc[lane] += (
+                    (np.float32(c0[lane]) * x0 + np.float32(c1[lane]) * x1)
+                    + (np.float32(c2[lane]) * x2 + np.float32(c3[lane]) * x3)
+                ) + (
+                    (np.float32(c4[lane]) * x4 + np.float32(c5[lane]) * x5)
+                    + (np.float32(c6[lane]) * x6 + np.float32(c7[lane]) * x7)
+                )
+        for j in range(whole, n_dims):
+            xj = x32[j]
+            column = blocks[b, j]
+            for lane in range(lanes):
+                acc[lane] += np.float32(column[lane]) * xj
+        base = b * lanes
+        for lane in range(lanes):
+            out[base + lane] = acc[lane]
+
+
+def _exact_key(prototypes, half_squared_norms, index, x):
+    """The float64 ranking key ``0.5 |p|^2 - p.x`` of one prototype, in a fixed order.
+
+    Eight running sums over ``j mod 8``, combined pairwise, then the remaining
+    dimensions in order: the same bits for a prototype whatever else is computed
+    (``engine.coding.exact_keys`` is the numpy transcription, bit for bit).
+    """
+    row = prototypes[index]
+    n_dims = row.shape[0]
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    for block in range(n_dims // 8):
+        j = 8 * block
+        s0 += row[j] * x[j]
+        s1 += row[j + 1] * x[j + 1]
+        s2 += row[j + 2] * x[j + 2]
+        s3 += row[j + 3] * x[j + 3]
+        s4 += row[j + 4] * x[j + 4]
+        s5 += row[j + 5] * x[j + 5]
+        s6 += row[j + 6] * x[j + 6]
+        s7 += row[j + 7] * x[j + 7]
+    dot = ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+    for j in range(8 * (n_dims // 8), n_dims):
+        dot += row[j] * x[j]
+    return half_squared_norms[index] - dot
+
+
+def _exact_key4(prototypes, half_squared_norms, candidates, c, x, keys):
+    """``_exact_key`` of candidates c .. c+3 in one loop, bit for bit the same per key:
+    four rows' loads in flight at once (the rows are scattered: memory latency bound)."""
+    r0 = prototypes[candidates[c]]
+    r1 = prototypes[candidates[c + 1]]
+    r2 = prototypes[candidates[c + 2]]
+    r3 = prototypes[candidates[c + 3]]
+    n_dims = r0.shape[0]
+    a = np.zeros(8)
+    b = np.zeros(8)
+    e = np.zeros(8)
+    f = np.zeros(8)
+    for block in range(n_dims // 8):
+        j = 8 * block
+        for lane in range(8):
+            a[lane] += r0[j + lane] * x[j + lane]
+            b[lane] += r1[j + lane] * x[j + lane]
+            e[lane] += r2[j + lane] * x[j + lane]
+            f[lane] += r3[j + lane] * x[j + lane]
+    for k in range(4):
+        s = a if k == 0 else b if k == 1 else e if k == 2 else f
+        row = r0 if k == 0 else r1 if k == 1 else r2 if k == 2 else r3
+        dot = ((s[0] + s[1]) + (s[2] + s[3])) + ((s[4] + s[5]) + (s[6] + s[7]))
+        for j in range(8 * (n_dims // 8), n_dims):
+            dot += row[j] * x[j]
+        keys[c + k] = half_squared_norms[candidates[c + k]] - dot
+
+
+def _exact_keys_of(prototypes, half_squared_norms, candidates, m, x, keys):
+    """``keys[c] = _exact_key(candidates[c])``, four rows at a time."""
+    for c in range(0, m - 3, 4):
+        _exact_key4(prototypes, half_squared_norms, candidates, c, x, keys)
+    for c in range(m - m % 4, m):
+        keys[c] = _exact_key(prototypes, half_squared_norms, candidates[c], x)
+
+
+def _choose(keys, indices, m, n_active, out):
+    """The ``n_active`` smallest of ``keys[:m]`` by (key, index), in index order.
+
+    ``indices[:m]`` is increasing. Returns the largest chosen key.
+    """
+    worst = np.partition(keys[:m].copy(), n_active - 1)[n_active - 1]
+    below = 0
+    for c in range(m):
+        if keys[c] < worst:
+            below += 1
+    ties = n_active - below
+    n = 0
+    for c in range(m):
+        key = keys[c]
+        if key < worst or (key == worst and ties > 0):
+            if key == worst:
+                ties -= 1
+            out[n] = indices[c]
+            n += 1
+    return worst
+
+
+def _approximate_scores(acc, scale, half_squared_norms, centring, shift, approx):
+    """``approx_i = h_i - acc_i * scale - shift * centring_i``; returns their min and max.
+
+    Eight running minima and maxima (one per lane), so the loop is vectorised without
+    reordering any sum.
+    """
+    n = half_squared_norms.shape[0]
+    lows = np.full(8, np.inf)
+    highs = np.full(8, -np.inf)
+    for start in range(0, n - 7, 8):
+        for lane in range(8):
+            i = start + lane
+            a = half_squared_norms[i] - acc[i] * scale - shift * centring[i]
+            approx[i] = a
+            lows[lane] = min(lows[lane], a)
+            highs[lane] = max(highs[lane], a)
+    for i in range(n - n % 8, n):
+        a = half_squared_norms[i] - acc[i] * scale - shift * centring[i]
+        approx[i] = a
+        lows[0] = min(lows[0], a)
+        highs[0] = max(highs[0], a)
+    return lows.min(), highs.max()
+
+
+def _select(acc, scale, half_squared_norms, centring, shift, prototypes, x, bound, n_active, approx,
+            candidates, keys, counts, out):
+    """Exact nearest prototypes from approximate scores: ``out`` gets their sorted indices.
+
+    The approximate score of prototype i is ``a_i = h_i - acc_i * scale - shift *
+    centring_i``; the caller proves ``|a_i - k_i| <= bound`` for the exact float64 key
+    ``k_i``. With the threshold
+    ``tau`` placed by a histogram just above the ``n_active``-th smallest ``a_i`` plus
+    ``2 bound``, the candidates are the prototypes with ``a_i <= tau``, ranked by their
+    exact keys. Every other prototype has ``k_i > tau - bound``; if the worst chosen key
+    is at most ``tau - bound``, no prototype left out ranks before it and the choice is
+    the exact one (proven). Otherwise tau is raised to ``worst + 2 bound`` and the row
+    is ranked again (at most twice), then over every prototype. Returns the number of
+    rounds (1 when the first choice was proven; 0: every prototype was ranked).
+    """
+    low, high = _approximate_scores(acc, scale, half_squared_norms, centring, shift, approx)
+    return _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active,
+                          candidates, keys, counts, out)
+
+
+def _select_sure(approx, tau, sure, half_squared_norms, prototypes, x, bound, n_active, candidates,
+                 keys, out):
+    """The proven choice with exact keys only where the scores cannot decide.
+
+    Candidates: ``a_i <= tau``. Of these, those with ``a_i < sure`` are taken without an
+    exact key, the others (the band around the threshold) are ranked by their keys, and
+    ``need = n_active - n_sure`` of them chosen. Proof, checked: every prototype left out
+    has ``k_i >= a_i - bound > tau - bound >= worst``, and every one taken unranked has
+    ``k_i <= a_i + bound < worst``; so the chosen are exactly the ``n_active`` smallest
+    keys, ties to the lower index. Returns False (nothing proven) otherwise.
+    """
+    n_prototypes = approx.shape[0]
+    m = 0
+    n_band = 0
+    sure_max = -np.inf
+    for i in range(n_prototypes):
+        a = approx[i]
+        if a <= tau:
+            candidates[m] = i
+            m += 1
+            if a < sure:
+                sure_max = max(sure_max, a)
+            else:
+                n_band += 1
+    need = n_active - (m - n_band)
+    if need <= 0 or need > n_band:
+        return False
+    band = np.empty(n_band, np.int64)
+    j = 0
+    for c in range(m):
+        if approx[candidates[c]] >= sure:
+            band[j] = candidates[c]
+            j += 1
+    _exact_keys_of(prototypes, half_squared_norms, band, n_band, x, keys)
+    worst = np.partition(keys[:n_band].copy(), need - 1)[need - 1]
+    if not (worst <= tau - bound and sure_max + bound < worst):
+        return False
+    below = 0
+    for j in range(n_band):
+        if keys[j] < worst:
+            below += 1
+    ties = need - below
+    n = 0
+    j = 0
+    for c in range(m):
+        index = candidates[c]
+        if approx[index] < sure:
+            out[n] = index
+            n += 1
+            continue
+        key = keys[j]
+        j += 1
+        if key < worst or (key == worst and ties > 0):
+            if key == worst:
+                ties -= 1
+            out[n] = index
+            n += 1
+    return True
+
+
+def _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active, candidates,
+                   keys, counts, out):
+    """``_select`` once the approximate scores (and their min and max) are computed."""
+    n_prototypes = half_squared_norms.shape[0]
+    for b in range(_BINS):
+        counts[b] = 0
+    inverse_width = _BINS / (high - low) if high > low else 0.0
+    for i in range(n_prototypes):
+        b = int((approx[i] - low) * inverse_width)
+        counts[min(b, _BINS - 1)] += 1
+    total = 0
+    top = 0
+    for b in range(_BINS):
+        total += counts[b]
+        if total >= n_active:
+            top = b
+            break
+    # Every a_i in bins <= top is at most this (one bin of slack for the rounding).
+    threshold = low + (top + 2) / inverse_width if inverse_width > 0.0 else high
+    tau = threshold + 2.0 * bound
+    if inverse_width > 0.0 and top > 0:
+        # At most the n_active-th smallest score (one bin of slack): a prototype scoring
+        # 2 bounds below it is chosen whatever its exact key, and needs none.
+        sure = low + (top - 1) / inverse_width - 2.0 * bound
+        if _select_sure(approx, tau, sure, half_squared_norms, prototypes, x, bound, n_active,
+                        candidates, keys, out):
+            return 1
+    for rounds in range(1, 4):
+        m = 0
+        for i in range(n_prototypes):
+            if approx[i] <= tau:
+                candidates[m] = i
+                m += 1
+        if m < n_active:  # cannot happen with a valid bound; widen
+            tau = high + 2.0 * bound
+            continue
+        _exact_keys_of(prototypes, half_squared_norms, candidates, m, x, keys)
+        worst = _choose(keys, candidates, m, n_active, out)
+        if worst <= tau - bound:
+            return rounds
+        tau = worst + 2.0 * bound
+    for i in range(n_prototypes):
+        candidates[i] = i
+        keys[i] = _exact_key(prototypes, half_squared_norms, i, x)
+    _choose(keys, candidates, n_prototypes, n_active, out)
+    return 0
+
+
+def _scan_scores(blocks, x32, scale, half_squared_norms, centring, shift, approx):
+    """``_scan_u8`` with the scores of ``_approximate_scores`` computed as each block ends
+    (no pass over the products); returns the scores' min and max."""
+    n_blocks, n_dims, lanes = blocks.shape
+    n = half_squared_norms.shape[0]
+    acc = np.empty(lanes, np.float32)
+    lows = np.full(lanes, np.inf)
+    highs = np.full(lanes, -np.inf)
+    whole = n_dims - n_dims % 8
+    for b in range(n_blocks):
+        for lane in range(lanes):
+            acc[lane] = 0.0
+        for j in range(0, whole, 8):
+            x0, x1, x2, x3 = x32[j], x32[j + 1], x32[j + 2], x32[j + 3]
+            x4, x5, x6, x7 = x32[j + 4], x32[j + 5], x32[j + 6], x32[j + 7]
+            c0, c1, c2, c3 = blocks[b, j], blocks[b, j + 1], blocks[b, j + 2], blocks[b, j + 3]
+            c4, c5, c6, c7 = blocks[b, j + 4], blocks[b, j + 5], blocks[b, j + 6], blocks[b, j + 7]
+            for lane in range(lanes):
+                acc[lane] += (
+                    (np.float32(c0[lane]) * x0 + np.float32(c1[lane]) * x1)
+                    + (np.float32(c2[lane]) * x2 + np.float32(c3[lane]) * x3)
+                ) + (
+                    (np.float32(c4[lane]) * x4 + np.float32(c5[lane]) * x5)
+                    + (np.float32(c6[lane]) * x6 + np.float32(c7[lane]) * x7)
+                )
+        for j in range(whole, n_dims):
+            xj = x32[j]
+            column = blocks[b, j]
+            for lane in range(lanes):
+                acc[lane] += np.float32(column[lane]) * xj
+        base = b * lanes
+        if base + lanes <= n:
+            for lane in range(lanes):
+                i = base + lane
+                a = half_squared_norms[i] - acc[lane] * scale - shift * centring[i]
+                approx[i] = a
+                lows[lane] = min(lows[lane], a)
+                highs[lane] = max(highs[lane], a)
+        else:
+            for lane in range(n - base):
+                i = base + lane
+                a = half_squared_norms[i] - acc[lane] * scale - shift * centring[i]
+                approx[i] = a
+                lows[lane] = min(lows[lane], a)
+                highs[lane] = max(highs[lane], a)
+    return lows.min(), highs.max()
+
+
+def _encode_one(blocks, x32, scale, half_squared_norms, centring, shift, prototypes, x, bound,
+                n_active, acc, approx, candidates, keys, counts, out):
+    """The quantised scan of one observation, then the proven exact selection."""
+    low, high = _scan_scores(blocks, x32, scale, half_squared_norms, centring, shift, approx)
+    return _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active,
+                          candidates, keys, counts, out)
+
+
+def _select_rows(acc, scale, half_squared_norms, centring, prototypes, observations, bounds, n_active,
+                 approx, candidates, keys, counts, out, rounds):
+    """``_select`` for every row of a matrix of approximate products (the batched path)."""
+    for r in range(acc.shape[0]):
+        rounds[r] = _select(acc[r], scale, half_squared_norms, centring, 0.0, prototypes,
+                            observations[r], bounds[r], n_active, approx, candidates, keys, counts,
+                            out[r])
+
+
+if AVAILABLE:
+    _jit = numba.njit(cache=True, nogil=True)
+    scan_u8 = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_scan_u8)
+    _scan_u8 = scan_u8
+    _exact_key = _jit(_exact_key)
+    _exact_key4 = _jit(_exact_key4)
+    _exact_keys_of = _jit(_exact_keys_of)
+    _approximate_scores = _jit(_approximate_scores)
+    _choose = _jit(_choose)
+    _select_sure = _jit(_select_sure)
+    _select_scored = _jit(_select_scored)
+    _select = _jit(_select)
+    _scan_scores = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_scan_scores)
+    encode_one = _jit(_encode_one)
+    select_rows = _jit(_select_rows)
+else:  # pragma: no cover - exercised where numba is not installed
+    scan_u8 = encode_one = select_rows = None
