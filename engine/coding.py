@@ -5,6 +5,10 @@ The representation of the paper (Günther et al., 2020, after Travnik and Pilars
 coded by the ``n_active`` prototypes closest to it in Euclidean distance, so exactly
 ``n_active`` binary features are on at every step.
 
+One file of about 450 lines: the coder, its quantised layout and the numpy transcription
+of the compiled selection (``engine.coding_kernels``) share one exactness proof, which is
+written once, below, and must be read with both.
+
 Exactness
 ---------
 The reference is float64: prototype i's key is ``0.5 |p_i|^2 - p_i . x`` (the squared

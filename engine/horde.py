@@ -5,6 +5,10 @@ or by TD(lambda) with AutoStep TIDBD(lambda), which learns one step size per fea
 per GVF (Algorithm 1 of Günther et al., 2020, with its two errata: see
 ``docs/algorithm.md``, "Algorithm 1 as implemented, with the errata").
 
+One file of about 500 lines: the learner's state, its numpy transcription of the step and
+the validation of what enters it are one algorithm's invariants, read together (the
+compiled step is ``engine.kernels``).
+
 Layout and sparsity
 -------------------
 Per-feature state is stored feature-major, ``n_features x n_gvfs``, so that the rows

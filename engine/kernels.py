@@ -1,5 +1,8 @@
 """Compiled TIDBD step: Algorithm 1 of ``engine.horde`` in three short passes.
 
+One file of about 480 lines: the passes share the row kernels below and numba compiles
+them together; split, the proof that the merged pass gives the same bits would span files.
+
 numba is optional. When it is importable, ``AVAILABLE`` is True and the functions here
 are compiled; without it the Horde uses its numpy path (the same mathematics; the two
 agree to rounding, about 1e-15 relative) and nothing here is called.
