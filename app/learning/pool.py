@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.alerts.service import AlertTransition
 from app.config import Settings
 from app.learning.learner import DeviceLearner
+from engine.coding import SelectiveKanervaCoder
 from engine.horde import Horde
 from engine.profile import EngineProfile
 
@@ -24,11 +25,17 @@ class DeviceLike(Protocol):
 
 
 def warm_up_engine() -> None:
-    """Run one tiny Horde step, so that the engine's compiled kernels (numba, when present)
-    are loaded at server start, not while the first device's readings wait for their ack."""
+    """Run one tiny Horde step and one tiny encoding, so that the engine's compiled kernels
+    (numba, when present) are loaded at server start, not while the first device's readings
+    wait: a first compilation holds the interpreter for seconds."""
     horde = Horde(n_gvfs=2, n_features=4, learner="tidbd")
     horde.update(np.array([0, 1]), np.array([1, 2]), [0.5, 0.5])
     horde.step_sizes()
+    # 4,000 prototypes: past the size where every key is computed exactly, so that the
+    # quantised scan and the proven selection (the paths every real device takes) compile.
+    coder = SelectiveKanervaCoder(n_dims=3, n_prototypes=4000, n_active=8, seed=0)
+    coder.encode(np.full(3, 0.5))
+    coder.encode_batch(np.full((2, 3), 0.25))
 
 
 class LearnerPool:
