@@ -549,7 +549,7 @@
   // ---------------------------------------------------------------- range picking and zoom
   async function setRange(range) {
     state.range = range;
-    if (range.live) state.focusT = null;
+    if (range.live) { state.focusT = null; state.focusAlert = null; }  // back to live: the followed alert is let go
     await reloadView();
   }
 
