@@ -7,11 +7,9 @@ notifications reach a real HTTP receiver here."""
 from __future__ import annotations
 
 import json
-import threading
 import time
 import uuid
 from datetime import timedelta
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 import pytest
@@ -20,6 +18,7 @@ from app.alerts.service import Condition, observe_conditions
 from app.config import Settings
 from app.database import make_engine, make_session_factory, utc_now
 from app.ingest.client import frames_from_stream
+from webhook_receiver import HookReceiver
 from conftest import stream_frames
 
 VIEWER_TOKEN = "test-viewer-token-" + uuid.uuid4().hex
@@ -27,35 +26,11 @@ SENSORS = [{"name": name, "unit": "", "low": 0.0, "high": 1.0, "group": ""} for 
 BASE = utc_now().replace(microsecond=0) - timedelta(hours=2)
 
 
-class HookReceiver:
-    """Records every POST body it gets; answers 200."""
-
-    def __init__(self):
-        self.bodies: list[dict] = []
-        receiver = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def log_message(self, *args):
-                pass
-
-            def do_POST(self):
-                receiver.bodies.append(json.loads(self.rfile.read(int(self.headers["Content-Length"]))))
-                self.send_response(200)
-                self.send_header("Content-Length", "0")
-                self.end_headers()
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.server.daemon_threads = True
-        threading.Thread(target=self.server.serve_forever, daemon=True).start()
-        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
-
-
 @pytest.fixture(scope="module")
 def hook():
     receiver = HookReceiver()
     yield receiver
-    receiver.server.shutdown()
-    receiver.server.server_close()
+    receiver.close()
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,9 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
-import threading
 import time
 import uuid
 from datetime import datetime, timedelta, timezone
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import httpx
 import pytest
@@ -20,50 +18,18 @@ from sqlalchemy import create_engine, text
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
+from webhook_receiver import HookReceiver
 from conftest import ADMIN_TOKEN, stream_frames
 
 VIEWER_TOKEN = "test-viewer-token-" + uuid.uuid4().hex
 WARMUP, SPAN = 100, 400  # steps: a baseline early in a short stream (histograms every 50 steps)
 
 
-class HookReceiver:
-    """Records every POST body it gets; answers 200."""
-
-    def __init__(self):
-        self.bodies: list[dict] = []
-        self.lock = threading.Lock()
-        receiver = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def log_message(self, *args):
-                pass
-
-            def do_POST(self):
-                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-                with receiver.lock:
-                    receiver.bodies.append(body)
-                self.send_response(200)
-                self.send_header("Content-Length", "0")
-                self.end_headers()
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.server.daemon_threads = True
-        threading.Thread(target=self.server.serve_forever, daemon=True).start()
-        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
-
-    def for_device(self, name: str) -> list[tuple[str, dict]]:
-        """(status, alert) of every notified alert of this device, in order."""
-        with self.lock:
-            return [(alert["status"], alert) for body in self.bodies for alert in body["alerts"]
-                    if alert["labels"]["device"] == name]
-
-
 @pytest.fixture(scope="module")
 def hook():
     receiver = HookReceiver()
     yield receiver
-    receiver.server.shutdown()
-    receiver.server.server_close()
+    receiver.close()
 
 
 @pytest.fixture(scope="module")
