@@ -49,12 +49,12 @@ def _uvicorn_config(settings: Settings, access_log: bool = True):
 def _migrate(settings: Settings) -> None:
     from app.migrations import upgrade
 
+    if not settings.database_url:  # the default SQLite file lives in the data folder: make it
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
     upgrade(settings.resolved_database_url)
 
 
 def cmd_serve(args: argparse.Namespace) -> None:
-    import uvicorn
-
     overrides = {key: value for key, value in (("host", args.host), ("port", args.port)) if value is not None}
     settings = Settings(**overrides) if overrides else get_settings()
     _ensure_admin_token(settings)

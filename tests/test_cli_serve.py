@@ -1,0 +1,37 @@
+"""`hordewatch serve` as a user starts it for the first time."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import httpx
+
+from conftest import REPO, free_port
+
+
+def test_serve_with_an_admin_token_creates_its_data_folder(tmp_path):
+    data_dir = tmp_path / "not" / "there" / "yet"
+    port = free_port()
+    env = {key: value for key, value in os.environ.items() if not key.startswith("HORDEWATCH_")}
+    env.update({"HORDEWATCH_ADMIN_TOKEN": "a-token", "HORDEWATCH_DATA_DIR": str(data_dir),
+                "HORDEWATCH_LOG_LEVEL": "warning", "PYTHONPATH": str(REPO)})
+    server = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], cwd=tmp_path,
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and server.poll() is None:
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        assert server.poll() is None, server.stdout.read()[-3000:]
+        assert (data_dir / "hordewatch.db").is_file()
+        assert not (data_dir / "admin-token").exists()  # the token was given: none generated
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(60)
