@@ -35,3 +35,40 @@ def test_serve_with_an_admin_token_creates_its_data_folder(tmp_path):
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
+
+
+def test_a_resend_cut_short_keeps_every_unacknowledged_message(tmp_path, mpl_session):
+    """The device-side client keeps a message until it is acknowledged, also through a resend
+    that the connection drops (before, the resend emptied the list first)."""
+    import asyncio
+
+    from app.ingest.client import IngestClient
+    from conftest import ServerProcess
+
+    server = ServerProcess(f"sqlite:///{tmp_path / 'hordewatch.db'}", tmp_path / "data")
+    server.start()
+    try:
+        device, token = server.create_device(sensor_spec="mpl-v3")
+        frames = mpl_session.frames(0, 40)
+
+        async def scenario():
+            client = IngestClient(server.ws_url(device["id"]), token)
+            await client.connect()
+            server.kill()  # nothing more is acknowledged
+            for start in range(0, len(frames), 10):
+                try:
+                    await client.send(frames[start:start + 10])
+                except Exception:
+                    pass  # the socket is gone; the message is kept all the same
+            await asyncio.sleep(0.5)
+            kept = {frame.seq for frame in client.unacked_frames()}
+            try:
+                await client.resend_unacked()
+            except Exception:
+                pass  # the connection is closed: the resend stops at its first message
+            return kept, {frame.seq for frame in client.unacked_frames()}
+
+        kept_before, kept_after = asyncio.run(scenario())
+        assert kept_before and kept_after == kept_before
+    finally:
+        server.stop()

@@ -79,8 +79,9 @@ class IngestClient:
         return [frame for sent in self._pending.values() for frame in sent.frames]
 
     async def resend_unacked(self) -> None:
-        pending, self._pending = list(self._pending.values()), {}
-        for sent in pending:
+        # Each message stays kept until it is acknowledged, so a drop during the resend loses
+        # nothing: the next resend sends it again.
+        for sent in sorted(self._pending.values(), key=lambda kept: kept.frames[-1].seq):
             await self.send(sent.frames)
 
     async def wait_acked(self, seq: int, timeout: float) -> None:
