@@ -271,28 +271,36 @@ const HW = (() => {
               alert.acknowledge_comment ? el("span", { class: "comment" }, ` “${alert.acknowledge_comment}”`) : null);
   }
 
-  /** Acknowledge with an optional comment: a small inline form in the row's last cell. */
+  /** Acknowledge with an optional comment: a small inline form in the row's last cell.
+   *  The live feed re-renders alert rows as their statistics change; an open form (and what was
+   *  typed in it) is kept by alert id across those re-renders, so it never vanishes mid-typing. */
+  const openAckForms = new Map();  // alert id -> the comment typed so far
   function acknowledgeForm(alert, onAcknowledge) {
     const box = el("span", { class: "ack-box" });
     const start = el("button", { type: "button", class: "ack", dataset: { alertId: alert.id } }, "Acknowledge");
-    start.addEventListener("click", () => {
+    const open = () => {
       const comment = el("input", { type: "text", class: "ack-comment", maxlength: 500, placeholder: "comment (optional)",
                                     "aria-label": "acknowledge comment" });
+      comment.value = openAckForms.get(alert.id) || "";
+      openAckForms.set(alert.id, comment.value);
+      comment.addEventListener("input", () => openAckForms.set(alert.id, comment.value));
       const confirm = el("button", { type: "button", class: "ack ack-confirm" }, "Acknowledge");
       const cancel = el("button", { type: "button", class: "link-button muted" }, "cancel");
       const submit = async () => {
         confirm.disabled = true;
-        try { await onAcknowledge(alert, comment.value.trim()); } catch (error) {
+        try { await onAcknowledge(alert, comment.value.trim()); openAckForms.delete(alert.id); } catch (error) {
           confirm.disabled = false; alertMessage(String(error.detail || error));
         }
       };
       confirm.addEventListener("click", submit);
       comment.addEventListener("keydown", (event) => { if (event.key === "Enter") { event.preventDefault(); submit(); } });
-      cancel.addEventListener("click", () => box.replaceChildren(start));
+      cancel.addEventListener("click", () => { openAckForms.delete(alert.id); box.replaceChildren(start); });
       box.replaceChildren(comment, confirm, cancel);
-      comment.focus();
-    });
+      return comment;
+    };
+    start.addEventListener("click", () => open().focus());
     box.append(start);
+    if (openAckForms.has(alert.id)) open();  // re-rendered while its form was open
     return box;
   }
 
