@@ -121,8 +121,8 @@ def test_fast_paths_equal_the_float64_reference_exactly(n_dims, n_prototypes, n_
 
 
 def test_exact_keys_are_the_compiled_keys_bit_for_bit():
-    if not kernels.AVAILABLE:
-        pytest.skip("numba not installed")
+    # numba is a dependency (pyproject.toml): these tests of the compiled path never skip.
+    assert kernels.AVAILABLE, "numba is not installed, but it is a dependency of hordewatch"
     coder = SelectiveKanervaCoder(108, 3000, 96, seed=1)
     x = np.random.default_rng(0).random(108)
     keys = exact_keys(coder.prototypes, coder._half_squared_norms, x)
@@ -191,8 +191,8 @@ def test_batch_size_and_grouping_do_not_change_the_features():
 
 
 def test_the_quantised_scan_is_checked_and_ranked_again_where_its_choice_is_not_proven():
-    if not kernels.AVAILABLE:
-        pytest.skip("numba not installed")
+    # numba is a dependency (pyproject.toml): these tests of the compiled path never skip.
+    assert kernels.AVAILABLE, "numba is not installed, but it is a dependency of hordewatch"
     # Make the proof's first threshold fail: a bound far too small for the uint8 scan.
     coder = SelectiveKanervaCoder(20, 4000, 30, seed=5)
     original = coder._bounds

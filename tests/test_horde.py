@@ -322,8 +322,8 @@ def test_the_fused_lambda0_pass_gives_the_bits_of_the_two_pass_step():
     # the step sizes; the traced kernel (traces = x(S_t)) always takes two passes.
     from engine import kernels
 
-    if not kernels.AVAILABLE:
-        pytest.skip("numba not installed")
+    # numba is a dependency (pyproject.toml): these tests of the compiled path never skip.
+    assert kernels.AVAILABLE, "numba is not installed, but it is a dependency of hordewatch"
     rng = np.random.default_rng(31)
     n_features, n_gvfs = 500, 7
     gamma = rng.uniform(0, 1, n_gvfs)
