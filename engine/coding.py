@@ -49,6 +49,10 @@ _U32 = 2.0**-24
 _U64 = 2.0**-53
 
 
+#: What :class:`SelectiveKanervaCoder` does with an observation outside [0, 1].
+OUT_OF_RANGE_POLICIES = ("raise", "clip", "accept")
+
+
 def _gamma(n: int, unit: float) -> float:
     """Higham's gamma_n = n u / (1 - n u): the relative error bound of an n-term sum."""
     return n * unit / (1.0 - n * unit)
@@ -98,8 +102,8 @@ class SelectiveKanervaCoder:
     Parameters
     ----------
     n_dims
-        Length of an observation; observations are expected in ``[0, 1]^n_dims``
-        (values outside are accepted, but no prototype lies there).
+        Length of an observation; observations lie in ``[0, 1]^n_dims``, where the
+        prototypes are (see ``out_of_range``).
     n_prototypes
         Number of prototypes, drawn uniformly from ``[0, 1]^n_dims`` with
         ``numpy.random.default_rng(seed)``.
@@ -115,6 +119,11 @@ class SelectiveKanervaCoder:
         Map each input linearly from ``[0, 1]`` into ``[m, 1 - m]`` before coding,
         so that the prototypes surround the data (the authors' code uses 0.05).
         0 (the default) codes the observation as given.
+    out_of_range
+        What an observation value outside ``[0, 1]`` does: ``"raise"`` (the default) a
+        ValueError naming it, since it usually means readings that were not normalised;
+        ``"clip"`` it into ``[0, 1]``; ``"accept"`` code it as given (the nearest
+        prototypes are then all on the cube's face).
 
     Attributes
     ----------
@@ -157,7 +166,10 @@ class SelectiveKanervaCoder:
         seed: int = 0,
         bias: bool = False,
         input_margin: float = 0.0,
+        out_of_range: str = "raise",
     ) -> None:
+        if out_of_range not in OUT_OF_RANGE_POLICIES:
+            raise ValueError(f"out_of_range must be one of {OUT_OF_RANGE_POLICIES}, got {out_of_range!r}")
         if n_dims < 1:
             raise ValueError(f"n_dims must be at least 1, got {n_dims}")
         if not 1 <= n_active <= n_prototypes:
@@ -172,6 +184,7 @@ class SelectiveKanervaCoder:
         self.seed = int(seed)
         self.bias = bool(bias)
         self.input_margin = float(input_margin)
+        self.out_of_range = out_of_range
         self.prototypes = np.random.default_rng(self.seed).random((self.n_prototypes, self.n_dims))
         self.n_features = self.n_prototypes + int(self.bias)
         self._derive()
@@ -228,10 +241,19 @@ class SelectiveKanervaCoder:
             "seed": self.seed,
             "bias": self.bias,
             "input_margin": self.input_margin,
+            "out_of_range": self.out_of_range,
         }
 
     @classmethod
     def from_state_dict(cls, state: dict) -> "SelectiveKanervaCoder":
+        """The coder a :meth:`state_dict` describes; ValueError names missing or unknown entries."""
+        required = {"n_dims", "n_prototypes", "n_active", "seed"}
+        known = required | {"bias", "input_margin", "out_of_range"}
+        missing, unknown = sorted(required - set(state)), sorted(set(state) - known)
+        if missing or unknown:
+            problems = ([f"missing {', '.join(map(repr, missing))}"] if missing else []) + \
+                       ([f"unknown {', '.join(map(repr, unknown))}"] if unknown else [])
+            raise ValueError(f"incomplete or wrong coder state: {'; '.join(problems)}")
         return cls(**state)
 
     def __repr__(self) -> str:
@@ -306,6 +328,16 @@ class SelectiveKanervaCoder:
                 f"observation value at index {tuple(int(p) for p in position)} is not finite: "
                 f"{values[tuple(position)]!r}"
             )
+        outside = (values < 0.0) | (values > 1.0)
+        if outside.any():
+            if self.out_of_range == "raise":
+                position = tuple(int(p) for p in np.argwhere(outside)[0])
+                raise ValueError(
+                    f"observation value at index {position} is {float(values[position])!r}, outside [0, 1]: "
+                    "normalise readings into [0, 1] first (engine.datasets.MinMaxNormaliser), or build "
+                    "the coder with out_of_range='clip' or 'accept'")
+            if self.out_of_range == "clip":
+                values = np.clip(values, 0.0, 1.0)
         if self.input_margin:
             values = self.input_margin + (1.0 - 2.0 * self.input_margin) * values
         return values

@@ -79,8 +79,12 @@ class Horde:
     lam
         Trace-decay rate lambda, shared by all GVFs.
     alpha
-        TIDBD's initial step size (the paper: ``1 / n_active``) or TD's fixed step
-        size; one float or one per GVF. Defaults to ``1 / n_features``.
+        TIDBD's initial step size or TD's fixed step size; one float or one per GVF.
+        Defaults to the paper's ``1 / n_active``, which needs ``n_active``.
+    n_active
+        Number of active features in every state (the coder's ``n_active``): gives the
+        default ``alpha``. One of ``alpha`` and ``n_active`` is required; with both,
+        ``alpha`` is used as given.
     theta
         TIDBD's meta step size.
     tau
@@ -119,6 +123,13 @@ class Horde:
     >>> restored = Horde.from_state_dict(horde.state_dict())
     >>> bool(np.array_equal(restored.step_sizes(), horde.step_sizes()))
     True
+    >>> restored
+    Horde(n_gvfs=2, n_features=8, learner='tidbd', gamma=0.5, lam=0.0, theta=0.01, tau=10000.0, dtype='float64', steps=300)
+
+    Without ``alpha``, the initial step size is the paper's ``1 / n_active``:
+
+    >>> round(float(Horde(n_gvfs=1, n_features=100, n_active=4).step_sizes()[0, 0]), 12)
+    0.25
 
     References
     ----------
@@ -145,6 +156,7 @@ class Horde:
         gamma=0.9,
         lam: float = 0.0,
         alpha=None,
+        n_active: int | None = None,
         theta: float = 0.01,
         tau: float = 1e4,
         dtype=np.float64,
@@ -176,7 +188,13 @@ class Horde:
         self.gamma = self._per_gvf("gamma", gamma)
         if np.any((self.gamma < 0) | (self.gamma > 1)):
             raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
-        initial_alpha = self._per_gvf("alpha", 1.0 / self.n_features if alpha is None else alpha)
+        if alpha is None:
+            if n_active is None:
+                raise ValueError("pass alpha, or n_active for the paper's default alpha = 1 / n_active")
+            if not 1 <= int(n_active) <= self.n_features:
+                raise ValueError(f"n_active must lie in [1, n_features={self.n_features}], got {n_active}")
+            alpha = 1.0 / int(n_active)
+        initial_alpha = self._per_gvf("alpha", alpha)
         if np.any(initial_alpha <= 0):
             raise ValueError(f"alpha must be positive, got {alpha}")
 
@@ -290,17 +308,29 @@ class Horde:
             state["step_size"] = self.step_size.copy()
         return state
 
+    def __repr__(self) -> str:
+        gamma = self.gamma
+        gamma_text = repr(float(gamma[0])) if np.all(gamma == gamma[0]) else f"<{self.n_gvfs} values>"
+        return (f"{type(self).__name__}(n_gvfs={self.n_gvfs}, n_features={self.n_features}, "
+                f"learner={self.learner!r}, gamma={gamma_text}, lam={self.lam!r}, theta={self.theta!r}, "
+                f"tau={self.tau!r}, dtype={self.dtype.name!r}, steps={self.steps})")
+
     @classmethod
     def from_state_dict(cls, state: dict[str, Any], backend: str | None = None) -> "Horde":
         """A Horde that continues exactly where the saved one stopped.
 
         ``backend`` defaults to the one the state was saved under (or "auto" where
-        that one is not installed here).
+        that one is not installed here). A state missing an entry raises ValueError
+        naming every missing one.
         """
+        missing = sorted(set(_required_entries(state.get("learner"), state.get("lam"))) - set(state))
+        if missing:
+            raise ValueError(f"incomplete Horde state: missing {', '.join(map(repr, missing))}")
         if backend is None:
             backend = str(state.get("backend", "auto"))
             backend = backend if backend != "numba" or kernels.AVAILABLE else "auto"
         horde = cls(
+            alpha=1.0,  # replaced by the saved step sizes below
             n_gvfs=int(state["n_gvfs"]),
             n_features=int(state["n_features"]),
             learner=str(state["learner"]),
@@ -464,21 +494,28 @@ class Horde:
 
     def _validated_indices(self, name: str, indices) -> np.ndarray:
         if (kernels.AVAILABLE and type(indices) is np.ndarray and indices.dtype == np.int64
-                and indices.ndim == 1 and kernels.strictly_increasing_below(indices, self.n_features)):
+                and indices.ndim == 1 and indices.size and kernels.strictly_increasing_below(indices, self.n_features)):
             return indices  # the coder's output: already sorted, unique and in range
         indices = np.asarray(indices)
+        # Every state activates at least one feature (the coder's n_active >= 1): an empty
+        # list is a caller's bug, which would otherwise learn nothing in silence.
+        if indices.ndim == 1 and indices.size == 0:
+            raise ValueError(f"{name} holds no feature index: a state activates at least one feature")
         if indices.ndim != 1 or not np.issubdtype(indices.dtype, np.integer):
             raise ValueError(
                 f"{name} must be a 1-D array of feature indices, got dtype {indices.dtype} "
                 f"and shape {indices.shape}"
             )
-        if indices.size and (indices.min() < 0 or indices.max() >= self.n_features):
+        if indices.min() < 0 or indices.max() >= self.n_features:
             raise ValueError(f"{name} holds an index outside [0, {self.n_features})")
         gaps = np.diff(indices)
-        if np.any(gaps <= 0):  # the coder's output is sorted; anything else is sorted here
-            indices = np.sort(indices)
-            if np.any(np.diff(indices) == 0):
-                raise ValueError(f"{name} holds a repeated feature index")
+        if np.any(gaps == 0):
+            position = int(np.flatnonzero(gaps == 0)[0])
+            raise ValueError(f"{name} holds the feature index {int(indices[position])} twice")
+        if np.any(gaps < 0):
+            position = int(np.flatnonzero(gaps < 0)[0])
+            raise ValueError(f"{name} must be sorted ascending (as the coder gives them): "
+                             f"{int(indices[position])} comes before {int(indices[position + 1])}")
         return indices.astype(np.int64, copy=False)
 
     def _validated_cumulants(self, cumulants) -> np.ndarray:
@@ -490,6 +527,19 @@ class Horde:
         if not np.all(np.isfinite(cumulants)):
             raise ValueError(f"cumulant {int(np.argmin(np.isfinite(cumulants)))} is not finite")
         return cumulants
+
+
+def _required_entries(learner, lam) -> list[str]:
+    """The entries a saved state of this learner must hold (see :meth:`Horde.state_dict`)."""
+    entries = ["learner", "n_gvfs", "n_features", "lam", "theta", "tau", "trace_tolerance", "dtype",
+               "steps", "gamma", "weights", "visited"]
+    if learner == "tidbd":
+        entries += ["relative_step_sizes", "log_step_size_scale", "update_traces", "normalisers"]
+    elif learner == "td":
+        entries.append("step_size")
+    if lam is not None and float(lam) > 0:
+        entries.append("traces")
+    return entries
 
 
 def _membership(sorted_support: np.ndarray, members: np.ndarray) -> np.ndarray:

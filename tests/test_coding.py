@@ -111,7 +111,7 @@ def observations_of_every_kind(n_dims, rng):
 
 @pytest.mark.parametrize("n_dims, n_prototypes, n_active", [(108, 6000, 192), (5, 4000, 7), (30, 9000, 900)])
 def test_fast_paths_equal_the_float64_reference_exactly(n_dims, n_prototypes, n_active):
-    coder = SelectiveKanervaCoder(n_dims, n_prototypes, n_active, seed=3)
+    coder = SelectiveKanervaCoder(n_dims, n_prototypes, n_active, seed=3, out_of_range="accept")  # the observations leave the cube
     observations = observations_of_every_kind(n_dims, np.random.default_rng(n_dims))
     batch = coder.encode_batch(observations)
     for observation, from_batch in zip(observations, batch):
@@ -171,7 +171,7 @@ def test_ties_and_near_ties_at_the_boundary_are_decided_as_the_reference(kind):
 
 
 def test_batch_size_and_grouping_do_not_change_the_features():
-    coder = SelectiveKanervaCoder(108, 6000, 192, seed=0)
+    coder = SelectiveKanervaCoder(108, 6000, 192, seed=0, out_of_range="accept")
     rng = np.random.default_rng(1)
     observations = observations_of_every_kind(108, rng)[:70]
     one_at_a_time = np.array([coder.encode(o) for o in observations])
@@ -184,7 +184,7 @@ def test_batch_size_and_grouping_do_not_change_the_features():
     pending = coder.encode_pending(groups)
     assert [len(p) for p in pending] == [1, 39, 0, 30]
     np.testing.assert_array_equal(np.vstack(pending), one_at_a_time)
-    twins = [SelectiveKanervaCoder(108, 6000, 192, seed=0) for _ in range(4)]
+    twins = [SelectiveKanervaCoder(108, 6000, 192, seed=0, out_of_range="accept") for _ in range(4)]
     np.testing.assert_array_equal(np.vstack(encode_pending(twins, groups)), one_at_a_time)
     with pytest.raises(ValueError, match="settings"):
         encode_pending([coder, SelectiveKanervaCoder(108, 6000, 192, seed=1)], groups[:2])
@@ -221,3 +221,30 @@ print([coder.encode(o).tolist() for o in x] + coder.encode_batch(x).tolist())
     x = np.random.default_rng(4).random((6, 108))
     expected = [reference_nearest(coder, o).tolist() for o in x]
     assert eval(result.stdout) == expected + expected
+
+
+@pytest.mark.parametrize("policy", ["raise", "clip", "accept"])
+def test_values_outside_the_unit_cube_follow_the_coders_policy(policy):
+    coder = SelectiveKanervaCoder(3, 400, 5, seed=2, out_of_range=policy)
+    observation = np.array([0.2, 1.3, 0.5])
+    if policy == "raise":
+        with pytest.raises(ValueError, match=r"index \(1,\) is 1.3, outside \[0, 1\]"):
+            coder.encode(observation)
+        with pytest.raises(ValueError, match=r"index \(1, 0\) is -0.25, outside"):
+            coder.encode_batch([[0.2, 0.3, 0.5], [-0.25, 0.5, 0.5]])
+        assert coder.encode([0.0, 1.0, 0.5]).size == 5  # the cube's faces are inside
+    elif policy == "clip":
+        np.testing.assert_array_equal(coder.encode(observation), coder.encode([0.2, 1.0, 0.5]))
+    else:
+        np.testing.assert_array_equal(coder.encode(observation), reference_nearest(coder, observation))
+    assert SelectiveKanervaCoder.from_state_dict(coder.state_dict()).out_of_range == policy
+    with pytest.raises(ValueError, match="out_of_range must be one of"):
+        SelectiveKanervaCoder(3, 400, 5, out_of_range="ignore")
+
+
+def test_a_wrong_coder_state_names_what_is_missing_or_unknown():
+    state = SelectiveKanervaCoder(3, 400, 5, seed=2).state_dict()
+    del state["seed"]
+    state["n_prototype"] = 10
+    with pytest.raises(ValueError, match="missing 'seed'; unknown 'n_prototype'"):
+        SelectiveKanervaCoder.from_state_dict(state)

@@ -222,7 +222,10 @@ def test_float32_tracks_float64():
         ([0, 1], [1, 2], [1.0, float("nan")], "cumulant 1 is not finite"),
         ([0, 10], [1, 2], [1.0, 2.0], "outside [0, 10)"),
         ([0, -1], [1, 2], [1.0, 2.0], "outside [0, 10)"),
-        ([0, 0], [1, 2], [1.0, 2.0], "repeated"),
+        ([0, 0], [1, 2], [1.0, 2.0], "feature index 0 twice"),
+        ([3, 1], [1, 2], [1.0, 2.0], "gives them.: 3 comes before 1"),
+        ([], [1, 2], [1.0, 2.0], "active holds no feature index"),
+        ([0, 1], np.array([], dtype=np.int64), [1.0, 2.0], "next_active holds no feature index"),
         ([0.5, 1.0], [1, 2], [1.0, 2.0], "feature indices"),
     ],
 )
@@ -249,6 +252,38 @@ def test_constructor_rejects_bad_settings():
         Horde(2, 10, gamma=1.5)
     with pytest.raises(ValueError, match="alpha"):
         Horde(2, 10, alpha=0.0)
+    with pytest.raises(ValueError, match="pass alpha, or n_active"):
+        Horde(2, 10)
+    with pytest.raises(ValueError, match="n_active must lie in"):
+        Horde(2, 10, n_active=11)
+
+
+def test_the_default_alpha_is_the_papers_one_over_n_active():
+    horde = Horde(3, 30_000, n_active=960)
+    # TIDBD keeps log(alpha) as a per-GVF scale: exp(log(1/960)) is 1/960 to within rounding
+    np.testing.assert_allclose(horde.step_sizes(), np.full((3, 30_000), 1 / 960), rtol=1e-15)
+    np.testing.assert_array_equal(Horde(3, 100, learner="td", n_active=4).step_sizes(), np.full((3, 100), 0.25))
+    # alpha given wins over the default
+    np.testing.assert_allclose(Horde(1, 100, alpha=0.01, n_active=4).step_sizes(), 0.01, rtol=1e-15)
+
+
+@pytest.mark.parametrize("learner, lam", [("tidbd", 0.0), ("tidbd", 0.9), ("td", 0.0)])
+def test_an_incomplete_state_names_every_missing_entry(learner, lam):
+    horde = Horde(2, 10, learner=learner, lam=lam, alpha=0.1)
+    horde.update([0, 1], [1, 2], [1.0, 2.0])
+    state = horde.state_dict()
+    dropped = ["weights", "traces" if lam else "visited"]
+    for key in dropped:
+        del state[key]
+    with pytest.raises(ValueError, match="incomplete Horde state: missing " + ", ".join(f"'{k}'" for k in sorted(dropped))):
+        Horde.from_state_dict(state)
+
+
+def test_repr_says_the_settings_and_steps():
+    horde = Horde(3, 50, gamma=[0.9, 0.9, 0.5], alpha=0.1, lam=0.5)
+    horde.update([0, 1], [1, 2], [1.0, 2.0, 3.0])
+    assert repr(horde) == ("Horde(n_gvfs=3, n_features=50, learner='tidbd', gamma=<3 values>, lam=0.5, "
+                           "theta=0.01, tau=10000.0, dtype='float64', steps=1)")
 
 
 def test_the_engine_works_without_numba():

@@ -28,7 +28,7 @@ def warm_up_engine() -> None:
     """Run one tiny Horde step and one tiny encoding, so that the engine's compiled kernels
     (numba, when present) are loaded at server start, not while the first device's readings
     wait: a first compilation holds the interpreter for seconds."""
-    horde = Horde(n_gvfs=2, n_features=4, learner="tidbd")
+    horde = Horde(n_gvfs=2, n_features=4, learner="tidbd", n_active=2)
     horde.update(np.array([0, 1]), np.array([1, 2]), [0.5, 0.5])
     horde.step_sizes()
     # 4,000 prototypes: past the size where every key is computed exactly, so that the
