@@ -6,7 +6,8 @@
   code, learn, step-size snapshots), and the settings it is built from.
 - ``MPLSession``: a seeded simulation of the paper's Modular Prosthetic Limb session.
 - ``Stuck``, ``Broken``, ``Flatline``, ``Drift``: fault injection as stream transforms.
-- ``read_csv``, ``write_csv``, ``MinMaxNormaliser``: recorded data in and out.
+- ``read_csv``, ``write_csv``, ``CsvDialect``, ``MinMaxNormaliser``: recorded data in and out;
+  ``MissingValueHold`` (missing values) and ``split_at_gaps`` (time gaps).
 - ``discounted_returns``, ``paper_rmse``, ``normalised_rmse``, ``per_period``: evaluation.
 
 The paper's reproduction (``hordewatch reproduce``: experiments, report, command line) is
@@ -15,7 +16,8 @@ process pool, and this package imports nothing but numpy (numba optional) and th
 """
 
 from engine.coding import SelectiveKanervaCoder
-from engine.datasets import CsvFormatError, MinMaxNormaliser, Period, SensorStream, read_csv, write_csv
+from engine.datasets import (CsvDialect, CsvFormatError, MinMaxNormaliser, MissingValueHold, Period, SensorStream,
+                             find_gaps, read_csv, split_at_gaps, write_csv)
 from engine.evaluation import discounted_returns, normalised_rmse, paper_rmse, per_period
 from engine.faults import Broken, Drift, FaultChain, Flatline, Stuck, apply_faults
 from engine.horde import Horde
@@ -25,6 +27,7 @@ from engine.profile import EngineProfile
 
 __all__ = [
     "Broken",
+    "CsvDialect",
     "CsvFormatError",
     "Drift",
     "EngineProfile",
@@ -35,6 +38,7 @@ __all__ = [
     "MPLSession",
     "MPL_SENSORS",
     "MinMaxNormaliser",
+    "MissingValueHold",
     "Period",
     "SENSOR_GROUPS",
     "SENSOR_NAMES",
@@ -44,9 +48,11 @@ __all__ = [
     "Stuck",
     "apply_faults",
     "discounted_returns",
+    "find_gaps",
     "normalised_rmse",
     "paper_rmse",
     "per_period",
     "read_csv",
+    "split_at_gaps",
     "write_csv",
 ]

@@ -32,6 +32,21 @@ def test_csv_without_time_column_uses_the_step(tmp_path):
     assert back.times.tolist() == [0.0, 0.5, 1.0, 1.5, 2.0]
 
 
+def test_csv_without_time_column_or_step_is_an_error(tmp_path):
+    path = tmp_path / "s.csv"
+    write_csv(path, np.ones((3, 2)), sensor_names=["a", "b"])
+    with pytest.raises(CsvFormatError, match="no time column 't' found.*pass --time-column NAME or --step SECONDS"):
+        read_csv(path)
+
+
+def test_missing_values_are_nan_and_counted(tmp_path):
+    path = tmp_path / "s.csv"
+    path.write_text("t,a,b\n0,1,nan\n1,,NaN\n2,null,3\n3,NA,4\n")
+    back = read_csv(path)
+    assert np.isnan(back.values).tolist() == [[False, True], [True, True], [True, False], [True, False]]
+    assert back.missing_counts().tolist() == [3, 2] and back.missing_by_sensor() == {"a": 3, "b": 2}
+
+
 def test_custom_time_column(tmp_path):
     path = tmp_path / "s.csv"
     path.write_text("a,time\n1,10\n2,11\n")
@@ -46,7 +61,9 @@ def test_custom_time_column(tmp_path):
         ("t,a,b\n0,1,2\n1,2,3\n2,4\n", "line 4", "column 'b' (index 2)"),
         ("t,a,b\n0,1,2,9\n", "line 2", "(index 3)"),
         ("t,a,a\n0,1,2\n", "line 1", "column 'a' (index 2)"),
-        ("t,a,b\n0,1,2\n1,2,nan\n", "line 3", "column 'b' (index 2)"),
+        ("t,a,b\n0,1,2\n1,2,-inf\n", "line 3", "column 'b' (index 2)"),
+        ("t,a,b\n0,1,2\n0,2,3\n", "line 3", "time column 't' (index 0)"),
+        ("t,a,b\n0,1,2\n,2,3\n", "line 3", "time column 't' (index 0)"),
         ("t,a,b\n0,inf,2\n", "line 2", "column 'a' (index 1)"),
         ("", "line 1", "empty file"),
     ],
