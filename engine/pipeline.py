@@ -19,6 +19,17 @@ Invariants, which make a restarted learner bit-identical to one that never stopp
    (:meth:`HordePipeline.state_dict`); :meth:`HordePipeline.digest` hashes exactly that.
 3. A snapshot is taken after the step whose count is a multiple of ``snapshot_every``,
    never on the first reading (no step is taken there).
+4. Rows changed since the last saved state (what an incremental checkpoint writes): a row
+   of the Horde's per-feature state (an entry whose first dimension is ``n_features``)
+   differs from the saved one only if it is in :meth:`HordePipeline.changed_rows`, which
+   is the union of S_t and S_{t+1} of every step learned since :meth:`HordePipeline.mark_saved`
+   (or since :meth:`HordePipeline.load_learning_state`), plus, with lambda > 0, every row
+   whose eligibility trace was non-zero at that mark (a traced row's weights move while it
+   is inactive; a row whose trace becomes non-zero after the mark was active in some S_t).
+   It is None (every row may have changed) before the first mark, and after a step in which
+   TIDBD folded a GVF's step-size scale into its relative step sizes (which rewrites that
+   GVF's column in every row). The tracking is bookkeeping, not learning state: it is in
+   neither :meth:`HordePipeline.state_dict` nor the digest.
 """
 
 from __future__ import annotations
@@ -139,6 +150,9 @@ class HordePipeline:
             raise ValueError(f"the Horde has {horde.n_features} features, the coder {self.coder.n_features}")
         self.horde = horde
         self.last_active: np.ndarray | None = None
+        # Invariant 4: rows that may differ from the last saved state; None: no saved state to
+        # differ from (or every row may differ).
+        self._rows_changed: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -174,7 +188,14 @@ class HordePipeline:
     def _learn_features(self, t: float, active: np.ndarray, cumulants) -> LearnedReading:
         td_errors = None
         if self.last_active is not None:
+            scale_before = getattr(self.horde, "log_step_size_scale", None)
+            scale_before = None if scale_before is None or self._rows_changed is None else scale_before.copy()
             td_errors = self.horde.update(self.last_active, active, cumulants)
+            if self._rows_changed is not None:
+                self._rows_changed[self.last_active] = True
+                self._rows_changed[active] = True
+                if scale_before is not None and _scale_folded(scale_before, self.horde.log_step_size_scale):
+                    self._rows_changed = None
         self.last_active = active
         snapshot = None
         if td_errors is not None and self.horde.steps % self.snapshot_every == 0:
@@ -217,6 +238,31 @@ class HordePipeline:
                              f"{self.coder.n_features}")
         self.horde = horde
         self.last_active = None if last_active is None else np.asarray(last_active)
+        self.mark_saved()
+
+    # ------------------------------------------------------- incremental saving (invariant 4)
+    def changed_rows(self) -> np.ndarray | None:
+        """Sorted indices of the feature rows that may differ from the last saved state.
+
+        None while there is no saved state to compare with (a new pipeline, before its first
+        :meth:`mark_saved`) or after a step that changed every row (a step-size scale fold):
+        the next checkpoint must then hold the whole state. Not cleared here: the caller
+        clears it with :meth:`mark_saved` once the checkpoint is stored, so that a failed
+        write loses no row.
+        """
+        return None if self._rows_changed is None else np.flatnonzero(self._rows_changed)
+
+    def mark_saved(self) -> None:
+        """The current learning state is saved: count changed rows from here.
+
+        With lambda > 0 the rows whose trace is non-zero now are counted as changed at
+        once: their weights move at the next steps although they may never be active.
+        """
+        changed = np.zeros(self.horde.n_features, dtype=bool)
+        traces = self.horde.traces
+        if traces is not None:
+            changed |= traces.any(axis=1)
+        self._rows_changed = changed
 
     def digest(self) -> str:
         return state_digest(self.horde.state_dict(), self.last_active)
@@ -225,3 +271,14 @@ class HordePipeline:
         p = self.profile
         return (f"HordePipeline({self.n_sensors} sensors, {p.prototypes} prototypes / {p.n_active} active, "
                 f"{p.learner}, gamma={p.gamma}, steps={self.steps})")
+
+
+def _scale_folded(before: np.ndarray, after: np.ndarray) -> bool:
+    """Whether a TIDBD step may have folded a GVF's log step-size scale into every row.
+
+    Without a fold the scale only falls (it loses ``log M`` with overshoot ``M >= 1``); a
+    fold sets it to exactly 0. So a scale that rose, or that is 0 and was 0 (a fold from 0,
+    or ``M = 1`` after an earlier fold: taken as a fold, which costs a full checkpoint and
+    never a missed row), means every row may have changed.
+    """
+    return bool(np.any((after > before) | ((after == 0.0) & (before == 0.0))))
