@@ -31,7 +31,8 @@ def create_checkpoint(device_id: int, session: SessionDep, learners: LearnersDep
 
 @router.get("/api/devices/{device_id}/checkpoints", tags=["ingest"], dependencies=[ReaderDep])
 def list_checkpoints(device_id: int, session: SessionDep) -> list[CheckpointRead]:
-    """The device's kept checkpoints, newest first (metadata, not the state)."""
+    """The device's kept checkpoints, newest first (metadata, not the state): each one's kind (full,
+    or a delta of the rows changed since its base_id), size in bytes, seq and digest."""
     return service.list_checkpoints(session, get_device(session, device_id))
 
 

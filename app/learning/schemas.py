@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Literal
 
 from pydantic import BaseModel, Field
 
@@ -19,6 +20,10 @@ class CheckpointRead(BaseModel):
     id: int
     seq: int = Field(description="The checkpoint holds the model after learning this seq.")
     steps: int
-    state_sha256: str
-    size_bytes: int
+    state_sha256: str = Field(description="sha256 of the whole state the checkpoint restores to (a delta's "
+                              "too: its chain's result).")
+    size_bytes: int = Field(description="Bytes stored: the whole state (full) or the changed rows (delta).")
+    kind: Literal["full", "delta"] = Field("full", description="full: the whole state; delta: the feature rows "
+                                           "changed since the checkpoint base_id, applied to it at restore.")
+    base_id: int | None = Field(None, description="A delta's base checkpoint (full or delta); null for full.")
     created_at: datetime | None = None
