@@ -115,7 +115,13 @@ class Settings(EngineSettings):
     # --- cadences ----------------------------------------------------------------------
     checkpoint_every_steps: int = Field(1000, ge=1)
     checkpoint_every_seconds: float = Field(300.0, gt=0)
-    checkpoints_kept: int = Field(2, ge=1, description="Newest checkpoints kept per device.")
+    checkpoints_kept: int = Field(2, ge=1, description="Newest restorable checkpoints kept per device (with "
+                                  "every checkpoint their delta chains need).")
+    # bench/checkpoints.py: see the README's "Checkpoints" paragraph for the measured trade-off.
+    checkpoint_full_every: int = Field(
+        10, ge=1, description="Every K-th checkpoint holds the whole state, the others only the feature rows "
+        "changed since the previous checkpoint (a restore reads the full one and up to K - 1 deltas); "
+        "1: every checkpoint whole.")
     histogram_every_steps: int = Field(100, ge=1, description="Step-size histogram cadence K.")
     # 0.05 log10 per bin: healthy step sizes sit within about one decade around the initial
     # 1/n_active, and a 0.2-wide bin (the first default) put nearly all of them in one bin.

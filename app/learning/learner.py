@@ -7,9 +7,14 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
    reading that was not committed, and never one twice.
 3. Everything learning derives (predictions, step-size snapshots, checkpoints) is written
    by the learner after it has learned the chunk; a checkpoint records the seq it covers.
-4. On start the learner loads the newest checkpoint, deletes the predictions and snapshots
-   after the checkpoint's seq (a killed run may have written some of them), and replays the
-   log from there: learning is deterministic, so it writes them again, identically.
+4. On start the learner loads the newest checkpoint that restores with its digest (a full
+   one, or a delta chain: its full checkpoint and deltas; see :mod:`app.learning.checkpoints`),
+   deletes the predictions and snapshots after the checkpoint's seq (a killed run may have
+   written some of them), and replays the log from there: learning is deterministic, so it
+   writes them again, identically.
+5. A checkpoint is a delta on the learner's previous one only when that one is the device's
+   newest and what this learner stored or restored; the pipeline's changed rows are cleared
+   only once the checkpoint is committed, so a failed write never loses a row.
 
 Each learner drives one :class:`engine.monitoring.HordeMonitor` (the engine's
 :class:`~engine.pipeline.HordePipeline` and :class:`~engine.monitoring.BaselinePolicy`),
@@ -37,7 +42,7 @@ from app.config import Settings
 from app.database import utc_now
 from app.ingest.models import VALUES_DTYPE, Reading
 from app.learning import checkpoints
-from app.learning.checkpoints import CheckpointInfo
+from app.learning.checkpoints import ChainPosition, CheckpointInfo
 from app.monitoring import service as monitoring
 from app.monitoring.detection import monitor_for
 from app.monitoring.histograms import HistogramBins
@@ -91,6 +96,8 @@ class DeviceLearner:
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
         self._last_checkpoint_steps = 0
         self._last_checkpoint_time = time.monotonic()
+        # The checkpoint the next delta applies to; None: the next checkpoint is full.
+        self._checkpoint_base: ChainPosition | None = None
         self._last_prune_time = time.monotonic()
         # For /metrics: learning work since this process started (replay included).
         self.steps_learned_total = 0
@@ -206,13 +213,17 @@ class DeviceLearner:
     def _restore(self) -> None:
         monitor = self._new_monitor()
         learned_seq = None
+        base = None
         with self.session_factory() as session:
-            newest = checkpoints.newest_checkpoint(session, self.device_id)
-            if newest is not None:
-                learned_seq = checkpoints.restore_state(monitor.pipeline, newest.state, newest.state_sha256)
-                if newest.detector_state is not None:
-                    monitor.policy.load_state_dict(newest.detector_state)
-                covered = newest.seq
+            restored = checkpoints.restore_newest(session, monitor.pipeline, self.device_id)
+            if restored is not None:
+                learned_seq = restored.learned_seq
+                if restored.detector_state is not None:
+                    monitor.policy.load_state_dict(restored.detector_state)
+                covered = restored.seq
+                # Deltas continue the chain restored from only if it is the newest: after a
+                # fallback past a broken one the next checkpoint starts a clean chain.
+                base = restored.position if restored.newest else None
             else:
                 covered = -1
             # Derived rows after the checkpoint may exist (a kill between their commit and
@@ -224,6 +235,7 @@ class DeviceLearner:
             monitor.versions_issued = monitoring.newest_baseline_version(session, self.device_id)
             session.commit()
         self._last_checkpoint_steps = monitor.pipeline.steps
+        self._checkpoint_base = base
         with self.model_lock:
             self.monitor = monitor
             self.learned_seq = learned_seq
@@ -351,13 +363,32 @@ class DeviceLearner:
                 future.set_exception(error)
 
     def _write_checkpoint(self) -> CheckpointInfo:
+        # Only this thread changes the model, so nothing is learned between the encoding and
+        # mark_saved below: the rows counted from there are those changed after this checkpoint.
+        pipeline, base = self.monitor.pipeline, self._checkpoint_base
         with self.model_lock:
-            blob, digest = checkpoints.encode_state(self.monitor.pipeline, self.learned_seq)
+            kind, rows = checkpoints.choose_kind(pipeline, base, self.settings.checkpoint_full_every)
+            if kind == checkpoints.DELTA:
+                encoded = checkpoints.encode_delta(pipeline, self.learned_seq, rows)
+            else:
+                encoded = checkpoints.encode_full(pipeline, self.learned_seq)
             detector_state = self.monitor.policy.state_dict()
             seq = -1 if self.learned_seq is None else self.learned_seq
-            steps = self.monitor.pipeline.steps
-        info = checkpoints.save_checkpoint(self.session_factory, self.device_id, seq, steps, blob, digest,
-                                           detector_state, self.settings.checkpoints_kept)
+            steps = pipeline.steps
+        kept = self.settings.checkpoints_kept
+        try:
+            info = checkpoints.save_checkpoint(self.session_factory, self.device_id, seq, steps, encoded,
+                                               base.checkpoint_id if kind == checkpoints.DELTA else None,
+                                               detector_state, kept)
+        except checkpoints.BrokenChain as error:
+            log.warning("learner of device %s writes a full checkpoint instead: %s", self.device_id, error)
+            with self.model_lock:
+                encoded = checkpoints.encode_full(pipeline, self.learned_seq)
+            info = checkpoints.save_checkpoint(self.session_factory, self.device_id, seq, steps, encoded, None,
+                                               detector_state, kept)
+        pipeline.mark_saved()
+        self._checkpoint_base = ChainPosition(
+            info.id, 0 if info.kind == checkpoints.FULL else base.deltas_since_full + 1)
         self._last_checkpoint_steps = steps
         self._last_checkpoint_time = time.monotonic()
         return info
