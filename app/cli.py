@@ -19,6 +19,7 @@ for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 from pydantic import ValidationError
 
 from app.config import Settings, describe_settings_error, get_settings
+from engine.datasets import add_dialect_arguments
 
 
 def _ensure_admin_token(settings: Settings) -> None:
@@ -245,31 +246,133 @@ Switch it off with --fault none.
     await serving
 
 
-def cmd_calibrate(args: argparse.Namespace) -> None:
+#: The settings ``hordewatch calibrate`` learns with (besides the engine profile's, ``engine_*``).
+CALIBRATE_SETTINGS = ("histogram_every_steps", "baseline_warmup_steps", "baseline_span_steps",
+                      "detection_window_snapshots", "detection_attribution_ratio", "detection_critical_factor")
+
+
+def settings_sources(settings: Settings, names) -> list[str]:
+    """``name=value (source)`` for each setting: env (HORDEWATCH_*), file (.env) or default.
+
+    ``calibrate`` learns with the server's settings as the environment gives them, so it says
+    which it used and where each came from."""
+    from dotenv import dotenv_values
+
+    env_file = Path(".env")
+    in_file = {key.upper() for key in dotenv_values(env_file)} if env_file.is_file() else set()
+    environment = {key.upper() for key in os.environ}
+    described = []
+    for name in names:
+        variable = f"HORDEWATCH_{name.upper()}"
+        source = "env" if variable in environment else "file .env" if variable in in_file else "default"
+        described.append(f"{name}={getattr(settings, name)} ({source})")
+    return described
+
+
+def ranges_from_data(streams, names) -> tuple[list[dict], list[str]]:
+    """Each sensor's range from the recordings' minima and maxima (missing values left out),
+    in the device registration's form (SensorSchema); a constant sensor's empty range is
+    widened (the registration wants high > low) and said so."""
     import numpy as np
 
+    for stream in streams[1:]:
+        if stream.sensor_names != tuple(names):
+            raise SystemExit(f"hordewatch calibrate: the recordings' columns differ ({list(names)[:5]}... and "
+                             f"{list(stream.sensor_names)[:5]}...): ranges from data need the same sensors in each")
+    values = np.concatenate([stream.values for stream in streams])
+    present = ~np.isnan(values)
+    notes, sensors = [], []
+    for index, name in enumerate(names):
+        column = values[present[:, index], index]
+        if column.size == 0:
+            raise SystemExit(f"hordewatch calibrate: sensor {name!r} has no value in the recordings: no range; "
+                             "leave it out with --ignore")
+        low, high = float(column.min()), float(column.max())
+        if high <= low:
+            half = abs(low) * 0.01 if low != 0 else 0.5
+            notes.append(f"sensor {name!r} is constant ({low!r}) in the recordings: its range is widened to "
+                         f"[{low - half!r}, {low + half!r}]; better declare its real range")
+            low, high = low - half, low + half
+        sensors.append({"name": name, "unit": "", "low": low, "high": high, "group": ""})
+    return sensors, notes
+
+
+def describe_recording(path: str, stream, max_gap_s: float | None) -> str:
+    """One line on what was read: readings, sample period, gaps and missing values."""
+    from engine.datasets import find_gaps, sample_period
+
+    try:
+        period = sample_period(stream.times)
+        gaps = find_gaps(stream.times, max_gap_s)
+    except ValueError:
+        period, gaps = float("nan"), []
+    missing = stream.missing_by_sensor()
+    return (f"{path}: {stream.n_steps} readings of {stream.n_sensors} sensors, sample period {period:.4g} s, "
+            f"{len(gaps)} gap(s)" + (": " + ", ".join(f"{gap.seconds:.0f} s before reading {gap.index}"
+                                                     for gap in gaps[:5]) if gaps else "")
+            + f"; {sum(missing.values())} missing value(s)"
+            + (f" ({', '.join(f'{name} {count}' for name, count in list(missing.items())[:5])}"
+               f"{', ...' if len(missing) > 5 else ''})" if missing else ""))
+
+
+def cmd_calibrate(args: argparse.Namespace) -> None:
     from app.devices.specs import BUILTIN_SENSOR_SPECS
     from app.monitoring.calibration import CalibrationError, calibrate, settings_lines
-    from engine.datasets import CsvFormatError, read_csv
+    from engine.datasets import CsvFormatError, MissingValueHold, dialect_from_args, fill_missing, read_csv
+    from engine.profile import PROFILE_FIELDS
+
+    from app.config import engine_setting_name
 
     settings = get_settings()
+    target_source = "default" if args.false_alarms_per_8h is None else "flag"
+    target = 1.0 if args.false_alarms_per_8h is None else args.false_alarms_per_8h
+    say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
     try:
-        streams = [read_csv(path) for path in args.data]
+        dialect = dialect_from_args(args)
+        streams = [read_csv(path, dialect) for path in args.data]
+        for path, stream in zip(args.data, streams):
+            say(describe_recording(path, stream, args.max_gap))
         if args.ranges_from_data:
-            values = np.concatenate([stream.values for stream in streams])
-            sensors = [{"name": name, "unit": "", "low": float(low), "high": float(high), "group": ""}
-                       for name, low, high in zip(streams[0].sensor_names, values.min(axis=0), values.max(axis=0))]
+            sensors, notes = ranges_from_data(streams, streams[0].sensor_names)
+            for note in notes:
+                say(f"note: {note}")
         else:
             sensors = BUILTIN_SENSOR_SPECS[args.sensor_spec]()
-        print(f"learning {sum(stream.n_steps for stream in streams)} readings of {len(streams)} recording(s) "
-              f"as the service would ({settings.engine_prototypes} prototypes) ...", file=sys.stderr, flush=True)
-        tail = calibrate(streams, sensors, settings, args.false_alarms_per_8h / 8)
-    except (OSError, CsvFormatError, CalibrationError) as error:
+        # Missing values: each sensor's last reported value (before its first, the middle of
+        # its range), a reading with none skipped (engine.datasets.MissingValueHold).
+        filled = []
+        for path, stream in zip(args.data, streams):
+            if stream.missing_counts().any():
+                names = [sensor["name"] for sensor in sensors]
+                if list(stream.sensor_names) != names:  # calibrate() says how they differ
+                    filled.append(stream)
+                    continue
+                stream, hold = fill_missing(stream, MissingValueHold([s["low"] for s in sensors],
+                                                                     [s["high"] for s in sensors], names))
+                say(f"{path}: missing values held at each sensor's last reported value; "
+                    f"{hold.skipped_readings} reading(s) with every sensor missing skipped")
+            filled.append(stream)
+        streams = filled
+        engine_names = [engine_setting_name(spec.name) for spec in PROFILE_FIELDS]
+        say("settings used: " + ", ".join(settings_sources(settings, [*engine_names, *CALIBRATE_SETTINGS]))
+            + f"; false_alarms_per_8h={target:g} ({target_source})")
+        say(f"learning {sum(stream.n_steps for stream in streams)} readings of {len(streams)} recording(s) "
+            f"as the service would ({settings.engine_prototypes} prototypes) ...")
+        tail = calibrate(streams, sensors, settings, target / 8)
+    except (OSError, ValueError, CsvFormatError, CalibrationError) as error:
         raise SystemExit(f"hordewatch calibrate: {error}")
     print(f"# {tail.hours:.2f} h of healthy streaming after the baselines; healthy maximum "
-          f"{tail.healthy_maximum:.3f}; target {args.false_alarms_per_8h:g} false alarm(s) per 8 h.\n"
+          f"{tail.healthy_maximum:.3f}; target {target:g} false alarm(s) per 8 h.\n"
           "# Put these in the server's environment (or .env):")
     print("\n".join(settings_lines(tail)))
+    if args.ranges_from_data:
+        print("# The sensor ranges this calibration used (from the recordings' minima and maxima); register the "
+              "device with exactly these" + (f" (saved in {args.save_ranges})" if args.save_ranges else
+                                             " (--save-ranges FILE writes them as the registration's JSON)") + ":")
+        for sensor in sensors:
+            print(f"#   {sensor['name']}: low {sensor['low']!r}, high {sensor['high']!r}")
+    if args.save_ranges:
+        Path(args.save_ranges).write_text(json.dumps({"sensors": sensors}, indent=2) + "\n")
     if args.out:
         Path(args.out).write_text(json.dumps(tail.state_dict(), indent=2) + "\n")
 
@@ -310,13 +413,22 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate = commands.add_parser(
         "calibrate", help="calibrate the detector's threshold on healthy recordings (CSV) of a robot")
     calibrate.add_argument("--data", nargs="+", required=True, metavar="CSV",
-                           help="healthy recordings: a header of sensor names (and an optional t column)")
+                           help="healthy recordings: a header of sensor names and a time column (see the "
+                                "dialect flags below)")
     spec = calibrate.add_mutually_exclusive_group()
     spec.add_argument("--sensor-spec", default="mpl-v3", help="the sensors' ranges: a built-in spec (mpl-v3)")
     spec.add_argument("--ranges-from-data", action="store_true",
-                      help="take each sensor's range from the recordings' minima and maxima instead")
-    calibrate.add_argument("--false-alarms-per-8h", type=float, default=1.0, help="the target (default 1)")
+                      help="take each sensor's range from the recordings' minima and maxima instead (printed; "
+                           "--save-ranges writes them)")
+    calibrate.add_argument("--save-ranges", metavar="FILE",
+                           help="write the sensor ranges used as JSON, {\"sensors\": [...]}: the device "
+                                "registration's sensors (POST /api/devices)")
+    calibrate.add_argument("--false-alarms-per-8h", type=float, default=None,
+                           help="the target (default 1)")
+    calibrate.add_argument("--max-gap", type=float, default=None, metavar="SECONDS",
+                           help="a longer time step is a gap, reported (default 10 x the sample period)")
     calibrate.add_argument("--out", help="also write the calibration as JSON here")
+    add_dialect_arguments(calibrate)
     return parser
 
 

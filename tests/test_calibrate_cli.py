@@ -72,3 +72,31 @@ def test_a_recording_too_short_for_a_baseline_is_refused(tmp_path):
     write_csv(path, MPLSession(duration_s=60.0, seed=3).generate())
     done = calibrate("--data", str(path))
     assert done.returncode != 0 and "ends before its baseline" in done.stderr
+
+
+def test_a_recording_without_times_needs_the_step_and_then_calibrates_as_with_them(recordings, tmp_path):
+    from engine.datasets import read_csv
+
+    stream = read_csv(recordings[0])
+    bare = tmp_path / "no-times.csv"
+    write_csv(bare, stream.values, sensor_names=stream.sensor_names)  # no t column
+    refused = calibrate("--data", str(bare))
+    assert refused.returncode != 0
+    assert "no time column 't' found" in refused.stderr and "--step SECONDS" in refused.stderr
+    with_step = calibrate("--data", str(bare), "--step", "0.265", "--out", str(tmp_path / "step.json"))
+    with_times = calibrate("--data", recordings[0])
+    assert with_step.returncode == 0 and with_times.returncode == 0, with_step.stderr + with_times.stderr
+    assert settings_from(with_step.stdout) == settings_from(with_times.stdout)
+    # The step is the recording's, never the MPL's by default: at 1 s per reading the same
+    # readings are 1 / 0.265 = 3.8x the hours.
+    slow = calibrate("--data", str(bare), "--step", "1.0", "--out", str(tmp_path / "slow.json"))
+    assert slow.returncode == 0, slow.stderr
+    hours = [json.loads((tmp_path / name).read_text())["hours"] for name in ("step.json", "slow.json")]
+    assert hours[1] == pytest.approx(hours[0] / 0.265, rel=1e-9)
+
+
+def test_calibrate_says_which_settings_it_learned_with(recordings):
+    done = calibrate("--data", recordings[0], "--false-alarms-per-8h", "2")
+    assert done.returncode == 0, done.stderr
+    assert "engine_prototypes=400 (env)" in done.stderr and "histogram_every_steps=25 (env)" in done.stderr
+    assert "engine_gamma=0.9 (default)" in done.stderr and "false_alarms_per_8h=2 (flag)" in done.stderr
