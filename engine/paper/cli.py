@@ -1,7 +1,9 @@
 """``hordewatch reproduce``: the command line of the paper's reproduction (:mod:`engine.paper.experiments`).
 
 ``python -m engine.paper`` is the same command. The flags choose the size (``--tiny``,
-``--quick``, ``--full``), the data (``--data FILE.csv``, default the simulated session), the
+``--quick``, ``--full``), the data (``--data FILE.csv``, default the simulated session, read
+with the CSV dialect flags of :func:`engine.datasets.add_dialect_arguments`: ``--separator``,
+``--decimal``, ``--time-column``, ``--time-format``, ``--ignore``, ``--step``), the
 output folder (``--out DIR``, whose ``runs/`` is the resume cache), the processes
 (``--workers``), the error that picks the best settings (``--select``) and the coder's
 normalisation of the faulty streams (``--normalisation``, :mod:`engine.paper.streams`); the report
@@ -13,13 +15,18 @@ Examples
 ('tiny', 'quick')
 >>> parse_args(["--out", "x"]).normalisation, parse_args(["--out", "x", "--normalisation", "per-stream"]).normalisation
 ('healthy-range', 'per-stream')
+>>> dialect_from_args(parse_args(["--out", "x", "--separator", ";", "--decimal", ","])).flags()
+"--separator ';' --decimal ','"
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import sys
 from pathlib import Path
+
+from engine.datasets import CsvDialect, CsvFormatError, add_dialect_arguments, dialect_from_args, read_csv, write_csv
 
 from engine.paper import experiments
 from engine.paper.experiments import CONFIGS, run_all, source
@@ -36,7 +43,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in ("tiny", "quick", "full"):
         size.add_argument(f"--{name}", dest="size", action="store_const", const=name,
                           help=_SIZE_HELP[name])
-    parser.add_argument("--data", metavar="FILE.csv", help="a recorded session (one column per sensor, optional t)")
+    parser.add_argument("--data", metavar="FILE.csv",
+                        help="a recorded session: one column per sensor and a time column (see the dialect flags)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (runs/ inside it is the resume cache)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default 2; 1 for --tiny)")
     parser.add_argument("--select", choices=("normalised", "paper"), default="normalised",
@@ -48,8 +56,38 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "system does; per-stream: each stream over its own values, faulty ones included, under "
                              "which the paper's stuck and broken elbows are the same coder input); the faulty "
                              "experiments are also run under the other one, for the report")
+    add_dialect_arguments(parser)
     parser.set_defaults(size="quick")
     return parser.parse_args(argv)
+
+
+def prepared_data(path: str, dialect: CsvDialect, out_dir: Path, log=print) -> str:
+    """The CSV the runs read: ``path`` itself in the default dialect, else a copy in it.
+
+    The runs rebuild their stream from a path (:mod:`engine.paper.streams`), in the default
+    dialect; a file in another one is read once here and written in the default dialect to
+    ``out_dir/data/<name>-<digest>.csv`` (missing values kept as ``nan``; the digest of the
+    content keeps the resume cache apart for another dialect). Says what was read.
+    """
+    stream = read_csv(path, dialect)
+    gaps = stream.gaps() if stream.n_steps > 1 else []
+    log(f"{path}: {stream.n_steps} readings of {stream.n_sensors} sensors, sample period "
+        f"{stream.sample_period_s:.4g} s, {len(gaps)} gap(s) over 10 sample periods (learned across: the paper's "
+        f"runs have no episodes), {int(stream.missing_counts().sum())} missing value(s) (held at the sensor's last "
+        "value, readings with none skipped: engine.datasets.MissingValueHold)")
+    if dialect == CsvDialect():
+        return path
+    if "t" in stream.sensor_names:
+        raise CsvFormatError(f"a sensor of {path!r} is named 't', the converted copy's time column: rename it")
+    folder = out_dir / "data"
+    folder.mkdir(parents=True, exist_ok=True)
+    scratch = folder / f".{Path(path).stem}.partial.csv"
+    write_csv(scratch, stream)
+    digest = hashlib.sha256(scratch.read_bytes()).hexdigest()[:12]
+    target = folder / f"{Path(path).stem}-{digest}.csv"
+    scratch.replace(target)
+    log(f"{path}: read with {dialect.flags()}; the runs read its copy {target}")
+    return str(target)
 
 
 _SIZE_HELP = {
@@ -70,6 +108,12 @@ def main(argv=None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     config = CONFIGS[args.size]
+    if args.data:
+        try:
+            args.data = prepared_data(args.data, dialect_from_args(args), out_dir,
+                                      log=lambda line: print(line, file=sys.stderr, flush=True))
+        except (OSError, ValueError) as error:
+            raise SystemExit(f"hordewatch reproduce: {error}")
     results = run_all(config, out_dir, args.data, args.workers, criterion=args.select, normalisation=args.normalisation)
     stream = load_stream(source(config, args.data, 0))
     findings = write_report(results, stream, out_dir)

@@ -2,7 +2,10 @@
 
 A run's stream is described by a plain dict (its *source*), so that a worker process can
 rebuild it and a run's cache key can hash it: ``{"kind": "mpl", "duration_s", "step_s",
-"seed", "fault"}`` or ``{"kind": "csv", "path", "seed", "fault"}``, with ``fault`` one of
+"seed", "fault"}`` or ``{"kind": "csv", "path", "seed", "fault"}`` (a CSV in the default
+dialect, :class:`engine.datasets.CsvDialect`: ``hordewatch reproduce`` converts another one;
+missing values are held at the sensor's last value and readings with none dropped,
+:func:`engine.datasets.fill_missing`), with ``fault`` one of
 None, ``"stuck"`` (the paper's ``N(1, 0.5)``), ``"broken"`` (``N(0, 10)``) and
 ``"stuck-relative"`` (a nearly constant reading: the middle of each sensor's healthy range,
 noise 0.5 % of it; :meth:`engine.faults.Stuck.relative_to_range`) on the four elbow sensors
@@ -55,7 +58,7 @@ import numpy as np
 
 from collections import namedtuple
 
-from engine.datasets import MinMaxNormaliser, Period, SensorStream, read_csv
+from engine.datasets import MinMaxNormaliser, Period, SensorStream, fill_missing, read_csv
 from engine.faults import Broken, Stuck
 from engine.mpl import SENSOR_GROUPS, SENSOR_NAMES, STEP_SECONDS, MPLSession, session_periods
 
@@ -80,6 +83,8 @@ def load_stream(source: dict) -> SensorStream:
     """The healthy or faulty stream of one run, from its source description."""
     if source["kind"] == "csv":
         stream = read_csv(source["path"])
+        if stream.missing_counts().any():  # min, max and learning need every value
+            stream, _ = fill_missing(stream)
         if not stream.periods:
             stream.periods = _default_periods(stream)
     else:
