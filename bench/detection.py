@@ -49,6 +49,12 @@ Usage::
 
     python bench/detection.py --quick            # a few minutes on one core
     python bench/detection.py --jobs 2 --out /tmp/detection
+    python bench/detection.py --data eval-1.csv eval-2.csv --calibration-data cal-1.csv \\
+        [--separator ';' --decimal ',' --time-column Timestamp --time-format iso --ignore label]
+
+``--data``: recorded sessions of the MPL's 108 sensors instead of simulated ones (read with
+the CSV dialect flags of ``engine.datasets.add_dialect_arguments``; see
+``bench.detection_streams.recorded_sessions``).
 
 Writes ``DIR/results.json``, ``DIR/results.md`` and ``DIR/records.pkl``; prints the markdown table.
 """
@@ -77,7 +83,8 @@ from bench.detection_methods import (  # noqa: E402
     AdwinMethod, StepSizeMethod, VarianceMethod, calibrate_adwin, calibrate_step_size, calibrate_variance)
 from bench.detection_scoring import alert_runs, evaluate, live_runs, markdown, run_method  # noqa: E402
 from bench.detection_streams import (  # noqa: E402
-    OTHER_GROUPS, QUICK, SHIPPED_CALIBRATION, BenchConfig, draw_faults, run_session)
+    OTHER_GROUPS, QUICK, SHIPPED_CALIBRATION, BenchConfig, draw_faults, load_recording, recorded_sessions, run_session)
+from engine.datasets import add_dialect_arguments, dialect_from_args  # noqa: E402
 from engine.mpl import SENSOR_GROUPS  # noqa: E402
 from engine.profile import EngineProfile  # noqa: E402
 
@@ -88,12 +95,23 @@ def _run_task(task):
     return run_session(*task)
 
 
-def learn_sessions(config: BenchConfig, jobs: int = 1, log=print) -> list[dict]:
-    """Learn every calibration and evaluation session (calibration ones first)."""
-    tasks = [(config, seed, config.calibration_hours, []) for seed in config.calibration_seeds]
+def learn_sessions(config: BenchConfig, jobs: int = 1, log=print, recordings: dict[int, dict] | None = None
+                   ) -> list[dict]:
+    """Learn every calibration and evaluation session (calibration ones first); ``recordings``:
+    the recorded session of each seed (``--data``) instead of the simulated one."""
+    recordings = recordings or {}
+
+    def length(seed: int, hours: float) -> tuple[float, int]:
+        if seed in recordings:
+            n_steps = load_recording(recordings[seed]).n_steps
+            return n_steps * config.step_s / 3600, n_steps
+        return hours, int(math.floor(hours * 3600 / config.step_s + 1e-9))
+
+    tasks = [(config, seed, length(seed, config.calibration_hours)[0], [], recordings.get(seed))
+             for seed in config.calibration_seeds]
     for seed in config.eval_seeds:
-        n_healthy = int(math.floor(config.healthy_hours * 3600 / config.step_s + 1e-9))
-        tasks.append((config, seed, config.healthy_hours, draw_faults(config, seed, n_healthy)))
+        hours, n_healthy = length(seed, config.healthy_hours)
+        tasks.append((config, seed, hours, draw_faults(config, seed, n_healthy), recordings.get(seed)))
     # Longest first, so that the pool's last task is a short one.
     order = sorted(range(len(tasks)), key=lambda t: -(tasks[t][2] + sum(f.duration for f in tasks[t][3])
                                                        * config.step_s / 3600))
@@ -111,11 +129,11 @@ def learn_sessions(config: BenchConfig, jobs: int = 1, log=print) -> list[dict]:
 
 
 def run_benchmark(config: BenchConfig, jobs: int = 1, log=print, sessions: list[dict] | None = None,
-                  live_config: BenchConfig | None = None) -> dict:
+                  live_config: BenchConfig | None = None, recordings: dict[int, dict] | None = None) -> dict:
     """Learn (or take ``sessions`` from :func:`learn_sessions`, learned under ``live_config``),
     calibrate, evaluate, sweep."""
     started = time.perf_counter()
-    results = learn_sessions(config, jobs, log) if sessions is None else sessions
+    results = learn_sessions(config, jobs, log, recordings) if sessions is None else sessions
     learned = time.perf_counter()
     calibration = results[:len(config.calibration_seeds)]
     sessions = results[len(config.calibration_seeds):]
@@ -195,6 +213,12 @@ def main(argv=None) -> int:
     parser.add_argument("--from-records", action="store_true",
                         help="re-evaluate the sessions learned by an earlier run (DIR/records.pkl): "
                              "change --window, --attribution-ratio, --pending, --resolve without re-learning")
+    parser.add_argument("--data", nargs="+", metavar="CSV",
+                        help="recorded evaluation sessions (the MPL's sensors) instead of simulated ones; "
+                             "needs --calibration-data")
+    parser.add_argument("--calibration-data", nargs="+", metavar="CSV",
+                        help="recorded healthy calibration sessions (with --data)")
+    add_dialect_arguments(parser)
     args = parser.parse_args(argv)
     config = BenchConfig(**QUICK) if args.quick else BenchConfig()
     overrides = {"eval_seeds": args.seeds and tuple(args.seeds),
@@ -202,6 +226,14 @@ def main(argv=None) -> int:
                  "faults_per_category": args.faults_per_category, "pending_s": args.pending,
                  "resolve_s": args.resolve, "window": args.window, "attribution_ratio": args.attribution_ratio}
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    recordings = None
+    if bool(args.data) != bool(args.calibration_data):
+        parser.error("--data and --calibration-data go together (evaluation and calibration recordings)")
+    if args.data:  # also with --from-records: the configuration they were learned under
+        try:
+            config, recordings = recorded_sessions(config, args.data, args.calibration_data, dialect_from_args(args))
+        except (OSError, ValueError) as error:
+            parser.error(str(error))
     if set(config.eval_seeds) & set(config.calibration_seeds):
         parser.error("evaluation and calibration seeds must differ")
     sessions, live_config = None, None
@@ -217,7 +249,7 @@ def main(argv=None) -> int:
         print(f"learning {len(config.calibration_seeds)} calibration + {len(config.eval_seeds)} evaluation sessions "
               f"with {args.jobs} job(s)", flush=True)
     results = run_benchmark(config, jobs=args.jobs, log=lambda message: print(message, flush=True),
-                            sessions=sessions, live_config=live_config)
+                            sessions=sessions, live_config=live_config, recordings=recordings)
     sessions = results.pop("sessions")
     text = markdown(results)
     print(text)

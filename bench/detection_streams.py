@@ -6,6 +6,12 @@ instances (:class:`FaultSpec`, :func:`draw_faults`), the raw-reading baselines' 
 a HordeMonitor and its AlertBook, branchable at any reading) and :func:`run_session`, which
 learns a healthy session and each fault run branched from it and returns what they recorded.
 The protocol is described in ``bench/detection.py``, the benchmark's entry point.
+
+A session is simulated (:class:`engine.mpl.MPLSession`) or, with ``python bench/detection.py
+--data``, a recording (:func:`load_recording`: a CSV read with a dialect,
+:class:`engine.datasets.CsvDialect`, of the MPL's 108 sensors, since the faults and the
+scoring are the MPL's sensor groups; missing values held at the sensor's last value and
+readings with none skipped, :func:`engine.datasets.fill_missing`).
 """
 
 from __future__ import annotations
@@ -13,12 +19,13 @@ from __future__ import annotations
 import copy
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 from app.config import Settings
 from app.monitoring.detection import monitor_for
+from engine.datasets import CsvDialect, MissingValueHold, SensorStream, fill_missing, read_csv
 from engine.alerting import AlertBook, Transition
 from engine.detection import TailCalibration
 from engine.faults import Broken, Stuck
@@ -320,12 +327,70 @@ def firing_keys(transitions: list[Transition]) -> list[tuple[str, int]]:
     return sorted((t.kind, SENSOR_INDEX[name]) for t in transitions if t.new_state == "firing" for name in t.sensors)
 
 
-def run_session(config: BenchConfig, seed: int, hours: float, faults: list[FaultSpec]) -> dict:
-    """Learn one healthy session and, branched from it, each fault run; return the records."""
+def load_recording(recording: dict) -> SensorStream:
+    """A recorded session, ``{"path", "dialect": CsvDialect.to_dict()}``, ready to learn.
+
+    It must have the MPL's sensors, in order (the faults and the scoring are the MPL's sensor
+    groups); missing values are held at the sensor's last value (before its first: the
+    middle of its declared range) and readings with none are dropped.
+    """
+    stream = read_csv(recording["path"], CsvDialect.from_dict(recording["dialect"]))
+    if list(stream.sensor_names) != list(SENSOR_NAMES):
+        extra = [name for name in stream.sensor_names if name not in SENSOR_INDEX]
+        missing = [name for name in SENSOR_NAMES if name not in stream.sensor_names]
+        raise ValueError(f"{recording['path']}: the detection benchmark's faults and scoring are the MPL's 108 "
+                         f"sensors, in order; this recording differs (missing: {missing[:5]}, not the MPL's: "
+                         f"{extra[:5]}); leave other columns out with --ignore")
+    stream, _ = fill_missing(stream, MissingValueHold(LOW, HIGH, SENSOR_NAMES))
+    return stream
+
+
+def recorded_sessions(config: BenchConfig, eval_paths: list[str], calibration_paths: list[str],
+                      dialect: CsvDialect) -> tuple[BenchConfig, dict[int, dict]]:
+    """The configuration and recordings of a benchmark on recorded sessions (``--data``).
+
+    Calibration recordings get seeds 101, 102, ... and evaluation ones 1, 2, ... (the seeds
+    only key the fault draws and the report); the step is the recordings' sample period
+    (they must agree within 2 %). Each recording must hold the baseline, the detector's
+    window and a fault run (``fault_minutes``), or ``ValueError`` says which is short.
+    """
+    streams = {path: load_recording({"path": path, "dialect": dialect.to_dict()})
+               for path in [*calibration_paths, *eval_paths]}
+    periods = {path: stream.sample_period_s for path, stream in streams.items()}
+    step_s = float(np.median(list(periods.values())))
+    odd = [f"{path} ({period:.4g} s)" for path, period in periods.items() if abs(period / step_s - 1) > 0.02]
+    if odd:
+        raise ValueError(f"the recordings' sample periods differ (median {step_s:.4g} s): {', '.join(odd)}")
+    config = replace(config, step_s=step_s, calibration_seeds=tuple(range(101, 101 + len(calibration_paths))),
+                     eval_seeds=tuple(range(1, 1 + len(eval_paths))))
+    needed = (config.baseline_steps + config.window * config.snapshot_every
+              + int(round(config.fault_minutes * 60 / step_s)))
+    short = [f"{path} ({stream.n_steps})" for path, stream in streams.items() if stream.n_steps <= needed]
+    if short:
+        raise ValueError(f"recordings shorter than the baseline, the window and a fault run ({needed} readings at "
+                         f"{step_s:.4g} s): {', '.join(short)}")
+    recordings = {seed: {"path": path, "dialect": dialect.to_dict()}
+                  for seeds, paths in ((config.calibration_seeds, calibration_paths), (config.eval_seeds, eval_paths))
+                  for seed, path in zip(seeds, paths)}
+    return config, recordings
+
+
+def run_session(config: BenchConfig, seed: int, hours: float, faults: list[FaultSpec],
+                recording: dict | None = None) -> dict:
+    """Learn one healthy session and, branched from it, each fault run; return the records.
+
+    ``recording``: a recorded session (:func:`load_recording`) instead of the simulated one
+    of ``seed``; it is all learned (``hours`` is its length), a fault run ends with it.
+    """
     started = time.perf_counter()
-    n_healthy = int(math.floor(hours * 3600 / config.step_s + 1e-9))
-    n_total = max([n_healthy] + [fault.onset + fault.duration for fault in faults])
-    stream = MPLSession(duration_s=(n_total + 0.5) * config.step_s, seed=seed).generate()
+    if recording is None:
+        n_healthy = int(math.floor(hours * 3600 / config.step_s + 1e-9))
+        n_total = max([n_healthy] + [fault.onset + fault.duration for fault in faults])
+        stream = MPLSession(duration_s=(n_total + 0.5) * config.step_s, seed=seed).generate()
+    else:
+        stream = load_recording(recording)
+        n_healthy = stream.n_steps
+        hours = n_healthy * config.step_s / 3600
     times, values = stream.times, stream.values
     device = MonitoredStream.for_benchmark(config)
     branches, steps, position = [], 0, 0
@@ -333,11 +398,11 @@ def run_session(config: BenchConfig, seed: int, hours: float, faults: list[Fault
         device.learn(times[position:fault.onset], values[position:fault.onset])
         position = fault.onset
         branch = device.clone()
-        stop = fault.onset + fault.duration
+        stop = min(fault.onset + fault.duration, len(values))
         injected = fault.build()
         branch.learn(times[fault.onset:stop], np.array([injected(step, values[step])
                                                         for step in range(fault.onset, stop)]))
-        steps += fault.duration
+        steps += stop - fault.onset
         branches.append({"fault": asdict(fault), **branch.records()})
     device.learn(times[position:n_healthy], values[position:n_healthy])
     steps += n_healthy
