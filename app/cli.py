@@ -348,7 +348,8 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
                     filled.append(stream)
                     continue
                 stream, hold = fill_missing(stream, MissingValueHold([s["low"] for s in sensors],
-                                                                     [s["high"] for s in sensors], names))
+                                                                     [s["high"] for s in sensors], names),
+                                            args.max_gap)
                 say(f"{path}: missing values held at each sensor's last reported value; "
                     f"{hold.skipped_readings} reading(s) with every sensor missing skipped")
             filled.append(stream)
@@ -426,7 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--false-alarms-per-8h", type=float, default=None,
                            help="the target (default 1)")
     calibrate.add_argument("--max-gap", type=float, default=None, metavar="SECONDS",
-                           help="a longer time step is a gap, reported (default 10 x the sample period)")
+                           help="a longer time step is a gap: reported, and no missing value is held across it "
+                                "(default 10 x the sample period)")
     calibrate.add_argument("--out", help="also write the calibration as JSON here")
     add_dialect_arguments(calibrate)
     return parser

@@ -738,9 +738,11 @@ class MissingValueHold:
     missing carries no information: it is to be skipped (not learned, not a transition),
     and is counted in ``skipped_readings``; its values are counted as missing too.
     Holding a value is not a fault: the learner sees a sensor that did not move, for the
-    few readings it is missing; across a time gap (:func:`split_at_gaps`) nothing is held,
-    since the next reading is a fresh start. The state (held values, counts) is saveable
-    (:meth:`state_dict`), so a restarted learner holds the same values.
+    few readings it is missing. Nothing is held across a time gap (:func:`find_gaps`): the
+    caller calls :meth:`start_segment` at the first reading after one, and a value missing
+    there is the middle of its range again, as before a first report. The state (held
+    values, counts) is saveable (:meth:`state_dict`), so a restarted learner holds the same
+    values.
 
     Parameters
     ----------
@@ -777,6 +779,9 @@ class MissingValueHold:
     >>> again = MissingValueHold.from_state_dict(hold.state_dict())
     >>> again.fill([np.nan, np.nan])[0].tolist(), again.skipped_readings
     ([4.0, 0.5], 2)
+    >>> again.start_segment()                              # after a time gap
+    >>> again.fill([np.nan, 1.5])[0].tolist()
+    [5.0, 1.5]
     """
 
     def __init__(self, low: Sequence[float], high: Sequence[float], sensor_names: Sequence[str] | None = None):
@@ -838,6 +843,11 @@ class MissingValueHold:
         self.skipped_readings += int(missing.all(axis=1).sum())
         return filled.reshape(values.shape), missing.reshape(values.shape)
 
+    def start_segment(self) -> None:
+        """The next reading follows a time gap: hold nothing from before it (each sensor's
+        held value is the middle of its range until it reports again; counts are kept)."""
+        self.held = (self.low + self.high) / 2
+
     @staticmethod
     def skip(missing_mask: np.ndarray) -> np.ndarray | bool:
         """Which readings to skip: those with every sensor missing (a bool per reading)."""
@@ -866,11 +876,13 @@ class MissingValueHold:
         return hold
 
 
-def fill_missing(stream: SensorStream, hold: MissingValueHold | None = None) -> tuple[SensorStream, MissingValueHold]:
+def fill_missing(stream: SensorStream, hold: MissingValueHold | None = None,
+                 max_gap_s: float | None = None) -> tuple[SensorStream, MissingValueHold]:
     """A whole recording through :class:`MissingValueHold`: ``(filled stream, hold)``.
 
     The readings with every sensor missing are dropped (their times with them; periods
-    re-indexed); the hold's counts say how many values and readings there were.
+    re-indexed); the hold's counts say how many values and readings there were. At each
+    gap (:func:`segment_slices` with ``max_gap_s``) the hold starts a new segment.
     ``hold``: default :meth:`MissingValueHold.for_stream` (the recording's own ranges).
 
     Examples
@@ -881,7 +893,11 @@ def fill_missing(stream: SensorStream, hold: MissingValueHold | None = None) -> 
     ([[1.0, 4.0], [1.0, 4.0]], [0.0, 2.0], {'a': 2, 'b': 2}, 1)
     """
     hold = MissingValueHold.for_stream(stream) if hold is None else hold
-    filled, missing = hold.fill(stream.values)
+    filled, missing = np.empty_like(stream.values), np.empty(stream.values.shape, dtype=bool)
+    for index, part in enumerate(segment_slices(stream.times, max_gap_s) if stream.n_steps > 1 else [slice(0, 1)]):
+        if index:
+            hold.start_segment()
+        filled[part], missing[part] = hold.fill(stream.values[part])
     keep = ~hold.skip(missing)
     return stream.with_values(filled).select(keep), hold
 

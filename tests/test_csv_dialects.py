@@ -230,6 +230,13 @@ def test_missing_value_hold_per_reading_equals_per_batch_and_state_round_trips()
     assert one.skipped_readings == batch.skipped_readings >= 1
 
 
+def test_nothing_is_held_across_a_gap():
+    stream = SensorStream([[1.0, 8.0], [np.nan, 6.0], [np.nan, 7.0], [2.0, np.nan]], [0.0, 1.0, 2.0, 900.0], ("a", "b"))
+    filled, hold = fill_missing(stream, MissingValueHold([0.0, 0.0], [10.0, 10.0]))
+    assert filled.values.tolist() == [[1.0, 8.0], [1.0, 6.0], [1.0, 7.0], [2.0, 5.0]]  # b: its middle after the gap
+    assert hold.missing_counts.tolist() == [2, 1]
+
+
 def test_missing_value_hold_refuses_a_sensor_without_any_value():
     stream = SensorStream([[1.0, np.nan], [2.0, np.nan]], [0.0, 1.0], ("a", "b"))
     with pytest.raises(ValueError, match="'b' have no value"):
