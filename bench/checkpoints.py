@@ -132,9 +132,15 @@ def report(result: dict) -> None:
     print(f"  delta checkpoint {result['delta_bytes'] / mb:.2f} MB on average ({result['delta_rows_mean']:.0f} rows "
           f"changed per checkpoint on average, at most {result['delta_rows_max']} of {result['prototypes']:,}), "
           f"written in {result['delta_write'] * 1e3:.0f} ms")
-    print(f"  bytes written per device per hour: full-only {full_only / mb:.1f} MB, incremental (K = {k}) "
+    print(f"  bytes written per device in this run, per hour: full-only {full_only / mb:.1f} MB, incremental (K = {k}) "
           f"{incremental / mb:.1f} MB, ratio {full_only / incremental:.1f}x")
-    print("  by checkpoint_full_every K: " + ", ".join(
+    per_hour = result["checkpoints"] / result["hours"]
+    steady = {key: per_hour * (result["full_bytes"] + (key - 1) * result["delta_bytes"]) / key
+              for key in result["written_per_hour"]}
+    print(f"  steady state (a full every K checkpoints, the mean sizes measured above): full-only "
+          f"{steady[1] / mb:.1f} MB/h, K = {k} {steady[k] / mb:.1f} MB/h, ratio {steady[1] / steady[k]:.1f}x; "
+          + ", ".join(f"K={key}: {value / mb:.1f}" for key, value in steady.items()))
+    print("  in this run, by checkpoint_full_every K: " + ", ".join(
         f"K={key}: {value / mb:.1f} MB/h ({result['fulls'][key]} full)"
         for key, value in result["written_per_hour"].items()))
     print(f"  restore: one full {result['full_restore'] * 1e3:.0f} ms; the longest chain seen at K = {k} "
