@@ -41,6 +41,12 @@ __all__ = ["SelectiveKanervaCoder", "encode_pending", "exact_keys"]
 
 # Up to this many prototypes every key is computed exactly: no approximate stage.
 _EXACT_UP_TO = 2048
+#: One observation reuses the last scan's scores while their keys can have moved by at most
+#: this fraction of the scan's bound: the band of prototypes ranked by exact keys then widens
+#: by at most half (about 220 more rows at the paper's size, some 50 us, against a 200-350 us
+#: scan). A robot at rest stays well inside it (sensor noise of 1e-4 of the range on 108
+#: sensors: about 0.28 of the bound); a moving one gets a new scan at every reading.
+_RESCAN_AT = 0.5
 # Observations per matrix product in the batched stage (bounds its temporary array).
 _ROWS_PER_CHUNK = 64
 # Levels of the uint8 quantisation of the prototypes (q = round(255 p), p in [0, 1)).
@@ -198,6 +204,11 @@ class SelectiveKanervaCoder:
         self._quantised = None  # blocked uint8 prototypes and their error norm, on first use
         self._prototypes32_cache = None
         self._zeros = np.zeros(self.n_prototypes)
+        self._max_prototype_norm = float(np.sqrt(2.0 * self._max_half_squared_norm)) * (1.0 + 1e-12)
+        # The last quantised scan (observation, scores, their min and max, bound), reused while
+        # the observation stays close to it (``_nearest_one``); a cache, never state.
+        self._last_scan = None
+        self.scans_reused = 0
 
     @property
     def _prototypes32(self) -> np.ndarray:
@@ -391,14 +402,40 @@ class SelectiveKanervaCoder:
             return self._nearest_reference(observation)
         if not kernels.AVAILABLE:
             return self._nearest_many(observation[None, :])[0]
-        blocks, _, centring = self._quantisation()
         out = np.empty(self.n_active, dtype=np.int64)
-        kernels.encode_one(
-            blocks, observation.astype(np.float32), 1.0 / _LEVELS, self._half_squared_norms,
-            centring, float(observation.mean()), self.prototypes, observation,
-            float(self._bounds(observation, quantised=True)), self.n_active, *self._buffers(), out,
-        )
+        acc, approx, candidates, keys, counts = self._buffers()
+        last_scan = self._last_scan  # read once: another thread may replace it meanwhile
+        if last_scan is not None:
+            scanned_at, scores, low, high, bound = last_scan
+            drift = self._drift_bound(observation, scanned_at)
+            if drift <= _RESCAN_AT * bound:
+                kernels.select_scored(scores, low, high, self._half_squared_norms, self.prototypes, observation,
+                                      bound + drift, self.n_active, candidates, keys, counts, out)
+                self.scans_reused += 1
+                return out
+        blocks, _, centring = self._quantisation()
+        bound = float(self._bounds(observation, quantised=True))
+        low, high = kernels.scan_scores(blocks, observation.astype(np.float32), 1.0 / _LEVELS,
+                                        self._half_squared_norms, centring, float(observation.mean()), approx)
+        # ``approx`` is this call's own array, never written again: safe to share read-only.
+        self._last_scan = (observation.copy(), approx, low, high, bound)
+        kernels.select_scored(approx, low, high, self._half_squared_norms, self.prototypes, observation, bound,
+                              self.n_active, candidates, keys, counts, out)
         return out
+
+    def _drift_bound(self, observation: np.ndarray, scanned_at: np.ndarray) -> float:
+        """A bound on how far every exact key moved from ``scanned_at`` to ``observation``.
+
+        ``k_i(x') - k_i(x) = -p_i . (x' - x)``, at most ``max_i |p_i|_2 |x' - x|_2``
+        (Cauchy-Schwarz), plus the rounding of both float64 keys; widened by 1e-6 relative.
+        So the scores of the last scan, with their bound plus this drift, bound the keys of
+        ``observation`` as the scan's own bound does its own: the proven selection applies
+        unchanged, and the features are exactly the reference's.
+        """
+        step = float(np.sqrt(np.square(observation - scanned_at).sum())) * (1.0 + 4 * self.n_dims * _U64)
+        rounding = 4.0 * _gamma(self.n_dims + 4, _U64) * (
+            self._max_half_squared_norm + float(np.abs(observation).sum()) + 1.0)
+        return (self._max_prototype_norm * step + rounding) * (1.0 + 1e-6)
 
     def _nearest_many(self, observations: np.ndarray) -> np.ndarray:
         """Exact nearest prototypes of many observations: float32 products, proven choices."""

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.kernels import AVAILABLE, numba
+from engine.kernels import AVAILABLE, _prefetch_row, numba
 
-__all__ = ["SCAN_LANES", "encode_one", "scan_u8", "select_rows"]
+__all__ = ["SCAN_LANES", "scan_scores", "scan_u8", "select_rows", "select_scored"]
 
 
 #: Prototypes per block of the quantised layout (``engine.coding``).
@@ -117,8 +117,15 @@ def _exact_key4(prototypes, half_squared_norms, candidates, c, x, keys):
 
 
 def _exact_keys_of(prototypes, half_squared_norms, candidates, m, x, keys):
-    """``keys[c] = _exact_key(candidates[c])``, four rows at a time."""
+    """``keys[c] = _exact_key(candidates[c])``, four rows at a time.
+
+    The next four rows are prefetched while four are summed: the candidates are scattered
+    through the float64 prototypes (26 MB at the paper's size), so each row is a cache miss
+    whose latency the arithmetic of the current four can hide. A prefetch changes no value.
+    """
     for c in range(0, m - 3, 4):
+        for ahead in range(c + 4, min(c + 8, m)):
+            _prefetch_row(prototypes, candidates[ahead])
         _exact_key4(prototypes, half_squared_norms, candidates, c, x, keys)
     for c in range(m - m % 4, m):
         keys[c] = _exact_key(prototypes, half_squared_norms, candidates[c], x)
@@ -346,14 +353,6 @@ def _scan_scores(blocks, x32, scale, half_squared_norms, centring, shift, approx
     return lows.min(), highs.max()
 
 
-def _encode_one(blocks, x32, scale, half_squared_norms, centring, shift, prototypes, x, bound,
-                n_active, acc, approx, candidates, keys, counts, out):
-    """The quantised scan of one observation, then the proven exact selection."""
-    low, high = _scan_scores(blocks, x32, scale, half_squared_norms, centring, shift, approx)
-    return _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active,
-                          candidates, keys, counts, out)
-
-
 def _select_rows(acc, scale, half_squared_norms, centring, prototypes, observations, bounds, n_active,
                  approx, candidates, keys, counts, out, rounds):
     """``_select`` for every row of a matrix of approximate products (the batched path)."""
@@ -376,7 +375,7 @@ if AVAILABLE:
     _select_scored = _jit(_select_scored)
     _select = _jit(_select)
     _scan_scores = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_scan_scores)
-    encode_one = _jit(_encode_one)
     select_rows = _jit(_select_rows)
+    scan_scores, select_scored = _scan_scores, _select_scored
 else:  # pragma: no cover - exercised where numba is not installed
-    scan_u8 = encode_one = select_rows = None
+    scan_u8 = select_rows = scan_scores = select_scored = None

@@ -248,3 +248,34 @@ def test_a_wrong_coder_state_names_what_is_missing_or_unknown():
     state["n_prototype"] = 10
     with pytest.raises(ValueError, match="missing 'seed'; unknown 'n_prototype'"):
         SelectiveKanervaCoder.from_state_dict(state)
+
+
+def test_a_resting_observation_reuses_the_last_scan_and_gets_the_exact_features():
+    coder = SelectiveKanervaCoder(108, 6000, 192, seed=4)
+    rng = np.random.default_rng(8)
+    resting = np.clip(rng.random(108), 0, 1)
+    readings = [np.clip(resting + rng.normal(0, 1e-4, 108), 0, 1) for _ in range(20)]
+    moved = np.clip(resting + rng.normal(0, 0.05, 108), 0, 1)
+    for reading in readings + [moved] + readings[:3]:
+        np.testing.assert_array_equal(coder.encode(reading), reference_nearest(coder, reading))
+    # at rest the scan is made once and reused; the move forces a new one, and the readings
+    # after it are far from the move's scan again (a second new scan, then reuse)
+    assert coder.scans_reused == len(readings) - 1 + 2
+
+
+def test_the_reused_scan_stays_exact_at_near_ties():
+    # Copies of a prototype, one or two ulps apart, straddling the choice's boundary: the
+    # reused scores' widened bound must still send them to exact ranking.
+    coder = SelectiveKanervaCoder(20, 4000, 30, seed=5)
+    observation = np.random.default_rng(3).random(20)
+    first = reference_nearest(coder, observation)
+    keys = exact_keys(coder.prototypes, coder._half_squared_norms, observation)
+    outside = np.argsort(keys)[30]
+    coder.prototypes[outside] = coder.prototypes[first[-1]]
+    coder.prototypes[first[0]] = np.nextafter(coder.prototypes[first[-1]], 1.0)
+    coder._derive()  # also forgets the last scan
+    assert coder._last_scan is None
+    for step in range(5):
+        reading = observation + step * 1e-6
+        np.testing.assert_array_equal(coder.encode(reading), reference_nearest(coder, reading))
+    assert coder.scans_reused == 4  # one scan, four reuses at the near-tie
