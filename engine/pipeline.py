@@ -15,8 +15,14 @@ Invariants, which make a restarted learner bit-identical to one that never stopp
    reading only sets S_0. :meth:`HordePipeline.learn_batch` codes many readings in one
    matrix product and is proven equal to one at a time (``tests/test_pipeline.py``): the
    coder's float64 ranking makes the features independent of the batch.
-2. The whole learning state is the Horde's state plus the last reading's features
-   (:meth:`HordePipeline.state_dict`); :meth:`HordePipeline.digest` hashes exactly that.
+2. The whole learning state is the Horde's state, the last reading's features and the
+   stream state (:meth:`HordePipeline.stream_state`: the missing-value hold, the last
+   learned reading's time, the gap count) (:meth:`HordePipeline.state_dict`);
+   :meth:`HordePipeline.digest` hashes the first two, and the stream state from the first
+   missing value or gap on (:func:`stream_in_use`). Until then the stream state is the last
+   learned reading's raw values and time only (the reading ``last_active`` codes); leaving
+   it out keeps every digest stored before missing values and gaps existed valid. It is
+   saved and restored with the rest all the same (checkpoints hold it whole).
 3. A snapshot is taken after the step whose count is a multiple of ``snapshot_every``,
    never on the first reading (no step is taken there).
 4. Rows changed since the last saved state (what an incremental checkpoint writes): a row
@@ -29,7 +35,24 @@ Invariants, which make a restarted learner bit-identical to one that never stopp
    It is None (every row may have changed) before the first mark, and after a step in which
    TIDBD folded a GVF's step-size scale into its relative step sizes (which rewrites that
    GVF's column in every row). The tracking is bookkeeping, not learning state: it is in
-   neither :meth:`HordePipeline.state_dict` nor the digest.
+   neither :meth:`HordePipeline.state_dict` nor the digest. A new episode (invariant 6)
+   zeroes the traces, which only touches rows already counted (traced at the mark, or
+   active since).
+5. Missing values (NaN in a raw reading) never reach the normaliser and never become 0:
+   :class:`engine.datasets.MissingValueHold`, owned by the pipeline, replaces each by its
+   sensor's last reported value (before a first report, and after a gap, the middle of the
+   declared range) and counts them per sensor. A reading with *every* value missing is
+   skipped: counted (``skipped_readings``), not learned, no transition, no time for the
+   gap test, and the previous features stay (:attr:`LearnedReading.skipped`). A reading
+   without a missing value goes through the hold unchanged, bit for bit.
+6. Time gaps: a learned reading more than ``max_gap_s`` after the previous *learned* one
+   (``t - previous_t > max_gap_s``; skipped readings do not count) starts a new episode,
+   as the first reading does: no transition and no TD step from the features before the
+   gap, eligibility traces zeroed (none carries over the gap), the hold holds nothing from
+   before it (:meth:`~engine.datasets.MissingValueHold.start_segment`), and ``gaps`` counts
+   it (:attr:`LearnedReading.after_gap`). ``max_gap_s=None`` never starts one. Five hours
+   without readings are not learned as one step of a robot that stood still. What an
+   episode keeps: the weights, step sizes and meta-learning state (TIDBD's ``h``).
 """
 
 from __future__ import annotations
@@ -41,25 +64,46 @@ from typing import Any, Sequence
 import numpy as np
 
 from engine.coding import SelectiveKanervaCoder
-from engine.datasets import MinMaxNormaliser
+from engine.datasets import MinMaxNormaliser, MissingValueHold
 from engine.horde import Horde
 from engine.profile import EngineProfile
 
-__all__ = ["HordePipeline", "LearnedReading", "StepSizeSnapshot", "state_digest", "LAST_ACTIVE_KEY"]
+__all__ = ["HordePipeline", "LearnedReading", "StepSizeSnapshot", "state_digest", "stream_in_use",
+           "LAST_ACTIVE_KEY", "STREAM_KEYS"]
 
 #: The entry of a saved pipeline state that holds the last reading's features.
 LAST_ACTIVE_KEY = "last_active"
+#: The entries of the stream state (invariants 5 and 6), as :meth:`HordePipeline.stream_state`
+#: gives them and checkpoints store them: the hold's held values, which sensors have reported,
+#: the missing values per sensor, the readings skipped, the last learned reading's time (NaN
+#: before the first) and the episodes started at a gap.
+STREAM_KEYS = ("stream_held", "stream_reported", "stream_missing_counts", "stream_skipped_readings",
+               "stream_previous_t", "stream_gaps")
 
 
-def state_digest(horde_state: dict, last_active: np.ndarray | None) -> str:
-    """sha256 of everything a pipeline needs to continue: the Horde's state and the last features.
+def stream_in_use(stream: dict | None) -> bool:
+    """Whether a stream state has ever changed learning: a value was missing, or a gap started
+    an episode. Only then is it part of the digest (invariant 2)."""
+    if not stream:
+        return False
+    return bool(np.any(np.asarray(stream["stream_missing_counts"]))
+                or int(np.asarray(stream["stream_skipped_readings"])) > 0
+                or int(np.asarray(stream["stream_gaps"])) > 0)
+
+
+def state_digest(horde_state: dict, last_active: np.ndarray | None, stream: dict | None = None) -> str:
+    """sha256 of everything a pipeline needs to continue: the Horde's state, the last features
+    and (once in use, :func:`stream_in_use`) the stream state.
 
     Every entry is taken as a numpy array (a plain number becomes a 0-d one), so a state
-    and the same state read back from a checkpoint give the same digest.
+    and the same state read back from a checkpoint give the same digest. A stream state
+    that was never in use adds nothing: the digest is the one of a pipeline without it.
     """
     digest = hashlib.sha256()
     entries = dict(horde_state)
     entries[LAST_ACTIVE_KEY] = np.array([], dtype=np.int64) if last_active is None else last_active
+    if stream_in_use(stream):
+        entries.update({key: stream[key] for key in STREAM_KEYS})
     for key in sorted(entries):
         array = np.ascontiguousarray(np.asarray(entries[key]))
         digest.update(f"{key}|{array.dtype.str}|{array.shape}|".encode())
@@ -84,12 +128,19 @@ class StepSizeSnapshot:
 @dataclass
 class LearnedReading:
     """What learning one reading gave: every GVF's prediction for the new state, each GVF's
-    TD error (None on the first reading, where no step is taken) and the snapshot, if due."""
+    TD error (None on the first reading, where no step is taken) and the snapshot, if due.
+
+    ``skipped``: every value was missing; nothing was learned and ``predictions`` are those
+    of the previous reading's state (invariant 5). ``after_gap``: the reading came more than
+    ``max_gap_s`` after the previous learned one and started a new episode (invariant 6).
+    """
 
     t: float
     predictions: np.ndarray
     td_errors: np.ndarray | None
     snapshot: StepSizeSnapshot | None
+    skipped: bool = False
+    after_gap: bool = False
 
     @property
     def took_step(self) -> bool:
@@ -115,6 +166,9 @@ class HordePipeline:
         profile's (a research run with settings a profile does not express: one step size per
         GVF, several GVFs per sensor, a meta step size beyond the service's bound). The
         profile still sets the coder.
+    max_gap_s
+        A learned reading more than this many seconds after the previous learned one starts
+        a new episode (invariant 6); None (default): never.
 
     Examples
     --------
@@ -133,11 +187,15 @@ class HordePipeline:
     """
 
     def __init__(self, low: Sequence[float], high: Sequence[float], profile: EngineProfile | None = None,
-                 sensor_names: Sequence[str] | None = None, snapshot_every: int = 100, horde: Horde | None = None):
+                 sensor_names: Sequence[str] | None = None, snapshot_every: int = 100, horde: Horde | None = None,
+                 max_gap_s: float | None = None):
         self.profile = EngineProfile() if profile is None else profile
         if int(snapshot_every) < 1:
             raise ValueError(f"snapshot_every must be >= 1, got {snapshot_every}")
         self.snapshot_every = int(snapshot_every)
+        if max_gap_s is not None and not float(max_gap_s) > 0:  # NaN fails too
+            raise ValueError(f"max_gap_s must be positive (or None: never), got {max_gap_s!r}")
+        self.max_gap_s = None if max_gap_s is None else float(max_gap_s)
         self.normaliser = MinMaxNormaliser.from_ranges(low, high, sensor_names)
         n_sensors = self.normaliser.n_sensors
         self.coder = SelectiveKanervaCoder(n_dims=n_sensors, n_prototypes=self.profile.prototypes,
@@ -150,6 +208,10 @@ class HordePipeline:
             raise ValueError(f"the Horde has {horde.n_features} features, the coder {self.coder.n_features}")
         self.horde = horde
         self.last_active: np.ndarray | None = None
+        # Invariants 5 and 6: the stream state (see stream_state).
+        self.hold = MissingValueHold(self.normaliser.low, self.normaliser.high, self.normaliser.sensor_names)
+        self.previous_t: float | None = None
+        self.gaps = 0
         # Invariant 4: rows that may differ from the last saved state; None: no saved state to
         # differ from (or every row may differ).
         self._rows_changed: np.ndarray | None = None
@@ -170,22 +232,95 @@ class HordePipeline:
     def learn(self, t: float, values, cumulants=None) -> LearnedReading:
         """Learn one raw reading taken at device time ``t``.
 
+        ``values``: one per sensor, NaN where a sensor did not report (invariant 5).
         ``cumulants``: what the GVFs predict the discounted sum of (one per GVF); default, as
-        the service learns, the normalised reading (GVF i predicts sensor i).
+        the service learns, the normalised reading (GVF i predicts sensor i), held values
+        included.
         """
-        observation = self.normalise(values)
-        return self._learn_features(float(t), self.coder.encode(observation),
-                                    observation if cumulants is None else cumulants)
+        t = float(t)
+        raw = np.asarray(values, dtype=np.float64)
+        if raw.shape != (self.n_sensors,):
+            raise ValueError(f"expected {self.n_sensors} values, got shape {raw.shape}")
+        if np.isnan(raw).all():
+            self.hold.fill(raw)  # counted; the held values do not change
+            return self._skipped(t)
+        after_gap = self._is_gap(t, self.previous_t)
+        if after_gap:
+            self.hold.start_segment()
+            self._start_episode()
+        filled, _ = self.hold.fill(raw)
+        self.previous_t = t
+        observation = self.normalise(filled)
+        return self._learn_features(t, self.coder.encode(observation),
+                                    observation if cumulants is None else cumulants, after_gap)
 
     def learn_batch(self, times, values, cumulants=None) -> list[LearnedReading]:
-        """Learn many readings in order; the same model as :meth:`learn` one at a time."""
-        observations = self.normalise(np.atleast_2d(values))
-        features = self.coder.encode_batch(observations)
-        cumulants = observations if cumulants is None else cumulants
-        return [self._learn_features(float(t), active, cumulant)
-                for t, active, cumulant in zip(times, features, cumulants)]
+        """Learn many readings in order; the same model as :meth:`learn` one at a time.
 
-    def _learn_features(self, t: float, active: np.ndarray, cumulants) -> LearnedReading:
+        One :class:`LearnedReading` per reading, skipped ones included. The gap test and the
+        hold's segments are those :meth:`learn` applies reading by reading; only the learned
+        readings are coded, in one matrix product.
+        """
+        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        raw = np.asarray(values, dtype=np.float64)
+        raw = raw.reshape(-1, self.n_sensors) if raw.ndim == 1 and raw.size == self.n_sensors else raw
+        if raw.ndim != 2 or raw.shape != (times.size, self.n_sensors):
+            raise ValueError(f"expected {times.size} readings of {self.n_sensors} values, got shape {raw.shape}")
+        skipped = np.isnan(raw).all(axis=1)
+        kept = np.flatnonzero(~skipped)
+        starts = np.zeros(kept.size, dtype=bool)
+        if self.max_gap_s is not None and kept.size:
+            kept_times = times[kept]
+            before = np.concatenate([[np.nan if self.previous_t is None else self.previous_t], kept_times[:-1]])
+            starts = kept_times - before > self.max_gap_s  # the same float test as _is_gap (NaN: none)
+        # Fill in time order, a new hold segment at each gap: rows before a gap's first
+        # reading (skipped ones too) are filled with what was held before it, as one at a time.
+        filled = np.empty_like(raw)
+        bounds = [0] + kept[starts].tolist() + [raw.shape[0]]
+        for segment, (start, stop) in enumerate(zip(bounds, bounds[1:])):
+            if segment:
+                self.hold.start_segment()
+            filled[start:stop], _ = self.hold.fill(raw[start:stop])
+        everything = kept.size == raw.shape[0]  # the common case: no copies of the inputs
+        observations = self.normalise(filled if everything else filled[kept])
+        features = self.coder.encode_batch(observations) if kept.size else None
+        if cumulants is None:
+            cumulants = observations
+        elif not everything:
+            cumulants = np.asarray(cumulants)[kept]
+        learned, k = [], 0
+        for index in range(raw.shape[0]):
+            t = float(times[index])
+            if skipped[index]:
+                learned.append(self._skipped(t))
+                continue
+            if starts[k]:
+                self._start_episode()
+            self.previous_t = t
+            learned.append(self._learn_features(t, features[k], cumulants[k], bool(starts[k])))
+            k += 1
+        return learned
+
+    def _is_gap(self, t: float, previous_t: float | None) -> bool:
+        return self.max_gap_s is not None and previous_t is not None and t - previous_t > self.max_gap_s
+
+    def _skipped(self, t: float) -> LearnedReading:
+        return LearnedReading(t, self.predict(), None, None, skipped=True)
+
+    def _start_episode(self) -> None:
+        """Invariant 6: the next reading only sets S_0 again, and no trace crosses the gap.
+        (The caller starts the hold's segment: in a batch it does so while filling.)"""
+        self.gaps += 1
+        self.last_active = None
+        traces = self.horde.traces
+        if traces is not None and traces.any():
+            traces[...] = 0  # in place: the rows were traced, so invariant 4 has them already
+            # The Horde caches how many rows are traced (its compiled step keeps their list);
+            # None makes it count them again (zero). A public Horde.clear_traces() would be
+            # the better place for this.
+            self.horde._n_traced = None
+
+    def _learn_features(self, t: float, active: np.ndarray, cumulants, after_gap: bool = False) -> LearnedReading:
         td_errors = None
         if self.last_active is not None:
             scale_before = getattr(self.horde, "log_step_size_scale", None)
@@ -200,7 +335,7 @@ class HordePipeline:
         snapshot = None
         if td_errors is not None and self.horde.steps % self.snapshot_every == 0:
             snapshot = self.snapshot(t)
-        return LearnedReading(t, self.horde.predict(active), td_errors, snapshot)
+        return LearnedReading(t, self.horde.predict(active), td_errors, snapshot, after_gap=after_gap)
 
     def snapshot(self, t: float) -> StepSizeSnapshot:
         """The step sizes now (also between cadences, e.g. for a display)."""
@@ -214,11 +349,14 @@ class HordePipeline:
 
     # ------------------------------------------------------------------ saving
     def state_dict(self) -> dict[str, Any]:
-        """The whole state: the profile, ranges, cadence, the Horde's arrays and the last features."""
+        """The whole state: the profile, ranges, cadence, gap limit, the Horde's arrays, the
+        last features and the stream state."""
         return {"profile": self.profile.to_dict(), "low": self.normaliser.low.copy(),
                 "high": self.normaliser.high.copy(), "sensor_names": self.normaliser.sensor_names,
-                "snapshot_every": self.snapshot_every, "horde": self.horde.state_dict(),
-                LAST_ACTIVE_KEY: None if self.last_active is None else self.last_active.copy()}
+                "snapshot_every": self.snapshot_every, "max_gap_s": self.max_gap_s,
+                "horde": self.horde.state_dict(),
+                LAST_ACTIVE_KEY: None if self.last_active is None else self.last_active.copy(),
+                "stream": self.stream_state()}
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> "HordePipeline":
@@ -226,19 +364,66 @@ class HordePipeline:
         if missing:
             raise KeyError(f"pipeline state lacks {sorted(missing)}")
         pipeline = cls(state["low"], state["high"], EngineProfile.from_dict(state["profile"]),
-                       state.get("sensor_names"), state.get("snapshot_every", 100))
-        pipeline.load_learning_state(state["horde"], state[LAST_ACTIVE_KEY])
+                       state.get("sensor_names"), state.get("snapshot_every", 100), max_gap_s=state.get("max_gap_s"))
+        pipeline.load_learning_state(state["horde"], state[LAST_ACTIVE_KEY], state.get("stream"))
         return pipeline
 
-    def load_learning_state(self, horde_state: dict[str, Any], last_active: np.ndarray | None) -> None:
-        """Continue from a saved Horde state and last features (the rest is this pipeline's)."""
+    def load_learning_state(self, horde_state: dict[str, Any], last_active: np.ndarray | None,
+                            stream: dict[str, Any] | None = None) -> None:
+        """Continue from a saved Horde state, last features and stream state (the rest is this
+        pipeline's). ``stream`` None (a state saved before missing values and gaps were
+        handled): a new hold, no previous time, no gaps."""
         horde = Horde.from_state_dict(horde_state)
         if horde.n_features != self.coder.n_features:
             raise ValueError(f"saved Horde has {horde.n_features} features, this pipeline's coder "
                              f"{self.coder.n_features}")
         self.horde = horde
         self.last_active = None if last_active is None else np.asarray(last_active)
+        self.load_stream_state(stream)
         self.mark_saved()
+
+    def stream_state(self) -> dict[str, np.ndarray]:
+        """The stream state (invariants 5 and 6) as arrays, keyed by :data:`STREAM_KEYS`."""
+        hold = self.hold
+        return {"stream_held": hold.held.copy(), "stream_reported": hold.reported.copy(),
+                "stream_missing_counts": hold.missing_counts.copy(),
+                "stream_skipped_readings": np.asarray(hold.skipped_readings, dtype=np.int64),
+                "stream_previous_t": np.asarray(np.nan if self.previous_t is None else self.previous_t,
+                                                dtype=np.float64),
+                "stream_gaps": np.asarray(self.gaps, dtype=np.int64)}
+
+    def load_stream_state(self, stream: dict[str, Any] | None) -> None:
+        """Set the stream state from :meth:`stream_state`'s entries (None: a new one)."""
+        hold = MissingValueHold(self.normaliser.low, self.normaliser.high, self.normaliser.sensor_names)
+        if stream is None:
+            self.hold, self.previous_t, self.gaps = hold, None, 0
+            return
+        absent = [key for key in STREAM_KEYS if key not in stream]
+        if absent:
+            raise KeyError(f"stream state lacks {absent}")
+        held = np.asarray(stream["stream_held"], dtype=np.float64)
+        reported = np.asarray(stream["stream_reported"], dtype=bool)
+        counts = np.asarray(stream["stream_missing_counts"], dtype=np.int64)
+        for name, array in (("held", held), ("reported", reported), ("missing_counts", counts)):
+            if array.shape != (self.n_sensors,):
+                raise ValueError(f"stream state's {name} has shape {array.shape}, this pipeline "
+                                 f"{self.n_sensors} sensors")
+        hold.held, hold.reported, hold.missing_counts = held.copy(), reported.copy(), counts.copy()
+        hold.skipped_readings = int(np.asarray(stream["stream_skipped_readings"]))
+        previous_t = float(np.asarray(stream["stream_previous_t"]))
+        self.hold = hold
+        self.previous_t = None if np.isnan(previous_t) else previous_t
+        self.gaps = int(np.asarray(stream["stream_gaps"]))
+
+    def missing_by_sensor(self) -> dict[str, int]:
+        """Missing values seen per sensor, every sensor (by name, or index without names)."""
+        names = self.normaliser.sensor_names or tuple(str(i) for i in range(self.n_sensors))
+        return {name: int(count) for name, count in zip(names, self.hold.missing_counts)}
+
+    @property
+    def skipped_readings(self) -> int:
+        """Readings seen with every value missing (not learned)."""
+        return self.hold.skipped_readings
 
     # ------------------------------------------------------- incremental saving (invariant 4)
     def changed_rows(self) -> np.ndarray | None:
@@ -265,7 +450,7 @@ class HordePipeline:
         self._rows_changed = changed
 
     def digest(self) -> str:
-        return state_digest(self.horde.state_dict(), self.last_active)
+        return state_digest(self.horde.state_dict(), self.last_active, self.stream_state())
 
     def __repr__(self) -> str:
         p = self.profile

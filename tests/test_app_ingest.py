@@ -182,7 +182,12 @@ def _rejections(values: list[float]):
          "too_many_frames", None),
         ("message too large", frame_json(10, values) + " " * MAX_MESSAGE_BYTES, "message_too_large", None),
         ("binary of a wrong length", encode_binary([10], [0.0], [values])[:-3], "malformed_binary", None),
-        ("binary with a NaN", encode_binary([10], [0.0], [values[:-1] + [math.nan]]), "non_finite_value", 10),
+        # NaN in a binary record (null in JSON) is a missing value, accepted (tests/test_missing_and_gaps.py)
+        ("binary with an infinity", encode_binary([10], [0.0], [values[:-1] + [math.inf]]), "non_finite_value", 10),
+        ("binary with -infinity", encode_binary([10], [0.0], [[-math.inf] + values[1:]]), "non_finite_value", 10),
+        ("binary with a NaN t", encode_binary([10], [math.nan], [values]), "non_finite_value", 10),
+        ("JSON Infinity literal", frame_json(10, values[:-1] + [math.inf]).replace("Infinity", "-Infinity"),
+         "non_finite_value", 10),
     ]
 
 

@@ -75,11 +75,12 @@ def generate(rng: random.Random, n_sensors: int, last_seq: int, stored: dict, ma
         parts = text.split(", ")
         bad = list(values)
         bad[position] = 0.123456789
-        text = json.dumps(_frame(next_seq, 1.0, bad)).replace("0.123456789", rng.choice(["1e400", "-1e400"]))
+        text = json.dumps(_frame(next_seq, 1.0, bad)).replace("0.123456789", rng.choice(
+            ["1e400", "-1e400", "NaN", "Infinity", "-Infinity"]))  # null is a missing value: accepted
         return text, "non_finite_value"
     if kind == 6:
         bad = np.array([values])
-        bad[0, rng.randrange(n_sensors)] = rng.choice([np.nan, np.inf, -np.inf])
+        bad[0, rng.randrange(n_sensors)] = rng.choice([np.inf, -np.inf])  # NaN is a missing value: accepted
         return encode_binary([next_seq], [1.0], bad), "non_finite_value"
     if kind == 7:
         frame = _frame(next_seq, 1.0, values)

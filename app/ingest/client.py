@@ -25,7 +25,8 @@ class Frame:
     values: list[float]
 
     def as_json(self) -> dict:
-        return {"seq": self.seq, "t": self.t, "values": self.values}
+        """The JSON frame: a missing value (NaN) is null (JSON has no NaN; the literal is refused)."""
+        return {"seq": self.seq, "t": self.t, "values": [None if value != value else value for value in self.values]}
 
 
 @dataclass

@@ -9,8 +9,14 @@ from sqlalchemy.orm import Mapped, mapped_column
 from app.database import Base, UtcDateTime, utc_now
 
 
-#: How ``values`` columns store a vector: little-endian float64.
+#: How ``values`` columns store a vector: little-endian float64; a missing value (a sensor that
+#: did not report) is NaN (app.ingest.protocol.MISSING).
 VALUES_DTYPE = np.dtype("<f8")
+
+
+def values_or_null(values: np.ndarray) -> list[float | None]:
+    """A stored vector as JSON can carry it: a missing value (NaN) is None (null)."""
+    return [None if value != value else value for value in values.tolist()]
 
 
 class PerReadingRow:

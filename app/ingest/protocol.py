@@ -5,6 +5,15 @@ batch ``{"frames": [frame, ...]}``, or a JSON list of frames. Binary messages ar
 records of little-endian ``int64 seq, float64 t, float64 values[n_sensors]``.
 A message is accepted or refused whole; a refusal names the problem and the frame.
 
+Missing values: a sensor that did not report is ``null`` in a JSON frame's ``values`` and
+NaN (any NaN bit pattern) in a binary record. Either becomes NaN in :attr:`Frames.values`,
+always the one quiet NaN ``0x7FF8000000000000`` (:data:`MISSING`), so that the stored bytes
+of a reading do not depend on the form it came in (a resend in the other form is the same
+reading). A frame may have every value missing (the learner counts and skips it). Other
+non-finite values stay refused (``non_finite_value``): the JSON literals ``NaN``,
+``Infinity`` and ``-Infinity``, numbers beyond float64 (``1e400``), and +-inf in a binary
+record. ``t`` is never missing: it must be a finite number.
+
 What a frame must be (besides its shape): every key at most once in an object; ``seq`` a
 non-negative 64-bit integer, increasing within a message, and no more than ``max_seq_gap``
 above the previous frame's (or the last stored seq; :mod:`app.ingest.service` checks that);
@@ -25,6 +34,8 @@ FRAME_FIELDS = ("seq", "t", "values")
 #: The largest device time accepted, in seconds (~317 years: Unix time in seconds fits, in
 #: milliseconds does not). Alert timers and time-range queries read ``t`` as seconds.
 MAX_T = 1e10
+#: What a missing value is stored as: the standard quiet NaN, whatever NaN a frame carried.
+MISSING = float(np.frombuffer(np.array([0x7FF8000000000000], dtype="<u8").tobytes(), dtype="<f8")[0])
 
 
 class ErrorCode:
@@ -128,8 +139,11 @@ def _parse_binary(message: bytes, n_sensors: int) -> Frames:
         bad = int(np.argmax(records["seq"] < 0))
         raise FrameError(ErrorCode.INVALID_FRAME, f"frame {bad}: seq must be a non-negative integer",
                          int(records["seq"][bad]))
-    return Frames(records["seq"].astype(np.int64), records["t"].astype(np.float64),
-                  records["values"].astype(np.float64))
+    values = records["values"].astype(np.float64)  # a copy: writable
+    missing = np.isnan(values)
+    if missing.any():  # any NaN payload or sign is one missing value (see the module's docstring)
+        values[missing] = MISSING
+    return Frames(records["seq"].astype(np.int64), records["t"].astype(np.float64), values)
 
 
 def _parse_json(message: str, sensor_names: list[str], max_frames: int) -> Frames:
@@ -237,12 +251,19 @@ def _check_frame(index: int, frame, sensor_names: list[str]):
                          f"frame {index} (seq {seq}) has {len(raw_values)} values; this device has "
                          f"{len(sensor_names)} sensors, one value each", seq)
     for position, value in enumerate(raw_values):
+        if value is None:
+            continue  # the sensor did not report: a missing value
         if not _is_number(value):
             raise FrameError(ErrorCode.INVALID_FRAME,
                              f"frame {index} (seq {seq}): values[{position}] ({sensor_names[position]}) "
-                             f"must be a number, got {value!r}", seq)
+                             f"must be a number or null (did not report), got {value!r}", seq)
+        if type(value) is float and math.isnan(value):  # the JSON literal NaN: not how to say missing
+            raise FrameError(ErrorCode.NON_FINITE_VALUE,
+                             f"frame {index} (seq {seq}): values[{position}] ({sensor_names[position]}) is NaN, "
+                             f"not finite; send null for a sensor that did not report", seq)
     try:
-        return seq, float(t), np.array(raw_values, dtype=np.float64)
+        return seq, float(t), np.array([MISSING if value is None else value for value in raw_values],
+                                       dtype=np.float64)
     except OverflowError:  # an integer beyond float64: as unusable as an infinity
         raise FrameError(ErrorCode.NON_FINITE_VALUE,
                          f"frame {index} (seq {seq}) holds an integer too large for a float64", seq) from None
@@ -261,11 +282,11 @@ def _check_finite(frames: Frames, sensor_names: list[str]) -> None:
         raise FrameError(ErrorCode.T_OUT_OF_RANGE,
                          f"frame {index} (seq {int(frames.seqs[index])}): t is {float(frames.times[index])!r}; t (device "
                          f"time in seconds) must be within 0 <= t <= {MAX_T:g}", int(frames.seqs[index]))
-    bad_values = ~np.isfinite(frames.values)
+    bad_values = np.isinf(frames.values)  # NaN is a missing value (null in JSON), infinities are refused
     if bad_values.any():
         index, position = (int(i) for i in np.argwhere(bad_values)[0])
         value = frames.values[index, position]
         raise FrameError(ErrorCode.NON_FINITE_VALUE,
                          f"frame {index} (seq {int(frames.seqs[index])}): values[{position}] "
-                         f"({sensor_names[position]}) is {'NaN' if math.isnan(value) else repr(value)}, not finite",
-                         int(frames.seqs[index]))
+                         f"({sensor_names[position]}) is {float(value)!r}, not finite (a sensor that did not report "
+                         f"is null in JSON, NaN in binary)", int(frames.seqs[index]))

@@ -43,6 +43,10 @@ def ingest_websocket_protocol(device_id: int) -> JSONResponse:
       a batch `{"frames": [frame, ...]}`, or a JSON list of frames; or
     - a binary message: whole records of little-endian `int64 seq, float64 t, float64 values[n_sensors]`.
 
+    A sensor that did not report is `null` in a JSON frame and NaN in a binary record (a missing value:
+    stored as NaN, learned as the sensor's last reported value; a frame with every value missing is
+    stored and counted, not learned). The JSON literals `NaN`/`Infinity` and +-inf are `non_finite_value`.
+
     `seq` must increase, by at most `max_seq_gap` from the last stored seq (from -1 when nothing is
     stored) and between frames. `t` is the device's time in seconds: finite, `0 <= t <= 1e10`, and
     non-decreasing (within a message, and not below the last stored reading's t). Each key appears

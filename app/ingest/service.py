@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.database import in_range, one_page, utc_now
 from app.devices.models import Device
-from app.ingest.models import VALUES_DTYPE, Reading
+from app.ingest.models import VALUES_DTYPE, Reading, values_or_null
 from app.ingest.protocol import ErrorCode, FrameError, Frames
 from app.ingest.schemas import ReadingsPage
 from app.ops.limits import TokenBucket
@@ -387,6 +387,6 @@ def readings_page(session: Session, device: Device, start: float | None, end: fl
     return ReadingsPage(
         device_id=device.id, sensors=[sensor["name"] for sensor in device.sensors],
         seq=[row.seq for row in rows], t=[row._mapping["t"] for row in rows],
-        values=[np.frombuffer(row.values, dtype=VALUES_DTYPE).tolist() for row in rows],
+        values=[values_or_null(np.frombuffer(row.values, dtype=VALUES_DTYPE)) for row in rows],
         next_after_seq=rows[-1].seq if more else None,
     )

@@ -1,13 +1,17 @@
 """Checkpoints: a learner's exact saved form, full or as a delta, their rows, and the pruning they allow.
 
 A **full** checkpoint's ``state`` is the ``np.savez`` of the Horde's ``state_dict`` arrays,
-plus ``last_active`` (the last reading's features, absent before the first reading) and
-``learned_seq`` (-1 before the first). A **delta** checkpoint holds only the feature rows
+plus ``last_active`` (the last reading's features, absent before the first reading),
+``learned_seq`` (-1 before the first) and the pipeline's stream state
+(:data:`engine.pipeline.STREAM_KEYS`: the missing-value hold, the last learned reading's
+time and the gap count; absent from checkpoints written before it existed, which restore
+to a new one). A **delta** checkpoint holds only the feature rows
 that changed since the checkpoint it is based on (``base_id``, full or delta), as
 :meth:`engine.pipeline.HordePipeline.changed_rows` counts them (invariant 4 of
 :mod:`engine.pipeline`): ``delta_rows`` (the row indices), ``delta_row_keys`` (the names of
 the row arrays), each row array's rows at those indices, and every other entry whole (the
-scalars, the per-GVF arrays, ``last_active``, ``learned_seq``). A row array is an entry
+scalars, the per-GVF arrays, ``last_active``, ``learned_seq``, the stream state: a few
+values per sensor). A row array is an entry
 whose first dimension is the Horde's ``n_features`` (derived from the state, not listed).
 
 Why ``np.savez`` for deltas too: it stores the float bits exactly (restores are
@@ -51,7 +55,7 @@ from app.ingest.models import Reading
 from app.learning.models import Checkpoint
 from app.learning.schemas import CheckpointRead
 from app.monitoring import service as monitoring
-from engine.pipeline import LAST_ACTIVE_KEY, HordePipeline, state_digest
+from engine.pipeline import LAST_ACTIVE_KEY, STREAM_KEYS, HordePipeline, state_digest
 
 log = logging.getLogger("hordewatch.checkpoints")
 
@@ -128,6 +132,7 @@ def _common_entries(pipeline: HordePipeline, learned_seq: int | None) -> dict[st
     if pipeline.last_active is not None:
         entries[LAST_ACTIVE_KEY] = pipeline.last_active
     entries[LEARNED_SEQ_KEY] = np.asarray(-1 if learned_seq is None else learned_seq)
+    entries.update(pipeline.stream_state())
     return entries
 
 
@@ -142,8 +147,8 @@ def encode_full(pipeline: HordePipeline, learned_seq: int | None) -> EncodedChec
     state = pipeline.horde.state_dict()
     arrays = {key: np.asarray(value) for key, value in state.items()}
     arrays.update(_common_entries(pipeline, learned_seq))
-    return EncodedCheckpoint(_savez(arrays), state_digest(state, pipeline.last_active), FULL,
-                             int(state["n_features"]))
+    digest = state_digest(state, pipeline.last_active, pipeline.stream_state())
+    return EncodedCheckpoint(_savez(arrays), digest, FULL, int(state["n_features"]))
 
 
 def encode_delta(pipeline: HordePipeline, learned_seq: int | None, rows: np.ndarray) -> EncodedCheckpoint:
@@ -164,7 +169,8 @@ def encode_delta(pipeline: HordePipeline, learned_seq: int | None, rows: np.ndar
     arrays[DELTA_ROWS_KEY] = rows
     arrays[DELTA_ROW_KEYS_KEY] = np.array(row_keys, dtype=str)
     arrays.update(_common_entries(pipeline, learned_seq))
-    return EncodedCheckpoint(_savez(arrays), state_digest(state, pipeline.last_active), DELTA, int(rows.size))
+    digest = state_digest(state, pipeline.last_active, pipeline.stream_state())
+    return EncodedCheckpoint(_savez(arrays), digest, DELTA, int(rows.size))
 
 
 def encode_state(pipeline: HordePipeline, learned_seq: int | None) -> tuple[bytes, str]:
@@ -248,7 +254,8 @@ def load_into(pipeline: HordePipeline, state: dict[str, np.ndarray], expected_di
     arrays = dict(state)
     learned_seq = int(arrays.pop(LEARNED_SEQ_KEY))
     last_active = arrays.pop(LAST_ACTIVE_KEY, None)
-    pipeline.load_learning_state(arrays, last_active)
+    stream = {key: arrays.pop(key) for key in STREAM_KEYS if key in arrays} or None
+    pipeline.load_learning_state(arrays, last_active, stream)
     found = pipeline.digest()
     if found != expected_digest:
         raise ValueError(f"checkpoint digest mismatch: stored {expected_digest}, loaded {found}")

@@ -29,7 +29,7 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -62,6 +62,10 @@ class ModelSnapshot:
     learned_seq: int | None
     steps: int
     state_sha256: str
+    missing_by_sensor: dict[str, int] = field(default_factory=dict)
+    skipped_readings: int = 0
+    gaps: int = 0
+    max_gap_s: float | None = None
 
 
 class DeviceLearner:
@@ -151,7 +155,9 @@ class DeviceLearner:
         if self.monitor is None:
             return None
         with self.model_lock:
-            return ModelSnapshot(self.learned_seq, self.monitor.pipeline.steps, self.monitor.pipeline.digest())
+            pipeline = self.monitor.pipeline
+            return ModelSnapshot(self.learned_seq, pipeline.steps, pipeline.digest(), pipeline.missing_by_sensor(),
+                                 pipeline.skipped_readings, pipeline.gaps, pipeline.max_gap_s)
 
     # ----------------------------------------------------------------- the thread
     def _run(self) -> None:
@@ -261,10 +267,12 @@ class DeviceLearner:
         steps_before = pipeline.steps
         with self.model_lock:
             for seq, t, values in rows:
-                # One reading at a time, never a batch (invariant 1 of engine.pipeline).
+                # One reading at a time, never a batch (invariant 1 of engine.pipeline). NaN
+                # is a missing value: the pipeline holds it, or skips an all-missing reading
+                # (invariant 5), which has no prediction of its own to store.
                 reading = monitor.learn(t, np.frombuffer(values, dtype=VALUES_DTYPE))
                 self.learned_seq = seq
-                if pipeline.steps % every_prediction == 0:
+                if not reading.learned.skipped and pipeline.steps % every_prediction == 0:
                     predictions.append(monitoring.prediction_row(self.device_id, seq, t,
                                                                  reading.learned.predictions))
                 observation = reading.observation

@@ -11,9 +11,18 @@ class ModelState(BaseModel):
     learned_seq: int | None = Field(description="Highest seq learned from.")
     last_stored_seq: int | None = Field(description="Highest seq in the readings log.")
     steps: int
-    state_sha256: str = Field(description="sha256 of the Horde's state and the last reading's features: "
-                              "equal digests, bit-identical models.")
+    state_sha256: str = Field(description="sha256 of the Horde's state and the last reading's features (and, "
+                              "from the first missing value or time gap on, of the missing-value hold and "
+                              "the gap state): equal digests, bit-identical models.")
     learner_state: str
+    missing_by_sensor: dict[str, int] = Field(
+        default_factory=dict, description="Per sensor, the values learned as missing (null in a JSON frame, NaN "
+        "in a binary one): each was held at the sensor's last reported value, never 0.")
+    skipped_readings: int = Field(0, description="Readings with every value missing: counted, not learned.")
+    gaps: int = Field(0, description="Readings that started a new episode: more than max_gap_seconds after the "
+                      "previous learned reading (no transition is learned across a gap).")
+    max_gap_seconds: float | None = Field(None, description="The gap limit this learner applies "
+                                          "(HORDEWATCH_MAX_GAP_SECONDS); null: none.")
 
 
 class CheckpointRead(BaseModel):

@@ -33,7 +33,9 @@ def model_state(session: Session, learners: LearnerPool, hub: IngestHub, device:
     snapshot = learner.snapshot()
     return ModelState(device_id=device.id, learned_seq=snapshot.learned_seq,
                       last_stored_seq=hub.last_stored_seq(session, device.id),
-                      steps=snapshot.steps, state_sha256=snapshot.state_sha256, learner_state=learner.state)
+                      steps=snapshot.steps, state_sha256=snapshot.state_sha256, learner_state=learner.state,
+                      missing_by_sensor=snapshot.missing_by_sensor, skipped_readings=snapshot.skipped_readings,
+                      gaps=snapshot.gaps, max_gap_seconds=snapshot.max_gap_s)
 
 
 def checkpoint_now(learners: LearnerPool, device: Device) -> CheckpointRead:

@@ -37,5 +37,6 @@ def monitor_for(sensors: list[dict], settings: Settings, profile: EngineProfile 
     names = [sensor["name"] for sensor in sensors]
     pipeline = HordePipeline([sensor["low"] for sensor in sensors], [sensor["high"] for sensor in sensors],
                              settings.engine_profile() if profile is None else profile, names,
-                             snapshot_every=settings.histogram_every_steps)
+                             snapshot_every=settings.histogram_every_steps,
+                             max_gap_s=settings.max_gap_seconds)
     return HordeMonitor(pipeline, policy_from_settings(names, settings))

@@ -8,7 +8,7 @@ from pydantic import BaseModel, Field
 class SensorSeries(BaseModel):
     name: str
     unit: str
-    reading: list[float]
+    reading: list[float | None] = Field(description="The stored reading; null where the sensor did not report.")
     prediction: list[float] = Field(description="The GVF's prediction: the discounted sum of future "
                                     "normalised readings, sum_k gamma^k c_{t+k+1}.")
     prediction_in_sensor_units: list[float] = Field(

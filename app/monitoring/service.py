@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from app.database import in_range, one_page, utc_now
 from app.devices.models import Device
-from app.ingest.models import VALUES_DTYPE, Reading
+from app.ingest.models import VALUES_DTYPE, Reading, values_or_null
 from app.monitoring.histograms import HistogramBins, step_size_histograms
 from app.monitoring.models import Baseline, Prediction, StepSizeSnapshot
 from app.monitoring.schemas import (BaselineRead, DivergencePage, DivergenceSeries, GvfDivergence, GvfHistogram,
@@ -76,7 +76,9 @@ def predictions_page(session: Session, device: Device, sensors: list[str] | None
         # A GVF predicts sum_k gamma^k c: (1 - gamma) times it is a weighted mean of future
         # normalised readings, which maps back onto the sensor's range.
         in_units = sensor["low"] + (sensor["high"] - sensor["low"]) * (1 - gamma) * predictions[:, index]
-        series.append(SensorSeries(name=sensor["name"], unit=sensor["unit"], reading=readings[:, index].tolist(),
+        # A missing reading (NaN, the sensor did not report) is null: JSON has no NaN.
+        series.append(SensorSeries(name=sensor["name"], unit=sensor["unit"],
+                                   reading=values_or_null(readings[:, index]),
                                    prediction=predictions[:, index].tolist(),
                                    prediction_in_sensor_units=in_units.tolist()))
     return PredictionsPage(device_id=device.id, gamma=gamma, seq=[row.seq for row in rows],
