@@ -79,7 +79,8 @@ class RollingRule:
     * *variance*: ``|log s - m| / h``, with ``s`` the window's standard deviation, ``m`` the
       median of ``log s`` over the healthy stretch and ``h`` the healthy ``variance_quantile``
       of ``|log s - m|`` (at least 0.1): 1 is the healthy extreme (too flat or too noisy);
-      0 until the window is full (after :meth:`reset`);
+      0 until the window is full (after :meth:`reset`); the variance has a floor, the larger
+      of (1e-3 x the healthy median window std)² and a quantised sensor's step² / 12;
     * *flat line*: the number of consecutive identical readings divided by ``flat_run``;
     * *range*: the number of readings in the window outside the healthy range (its
       ``range_quantiles``, widened by ``range_margin`` x its span each side) divided by
@@ -159,7 +160,11 @@ class RollingRule:
         std = np.sqrt(var)
         median_std = np.median(std, axis=0)
         scale = np.where(median_std > 0, median_std, np.where(span > 0, 1e-3 * span, 1e-12))
-        self.var_floor = (1e-3 * scale) ** 2
+        # A variance floor: a quantised sensor's flat window is its quantisation noise, not log 0.
+        from engine.faults import estimate_quantisation
+
+        steps = np.array([estimate_quantisation(held[:, j]) for j in range(n)])
+        self.var_floor = np.maximum((1e-3 * scale) ** 2, steps**2 / 12.0)
         log_std = 0.5 * np.log(var + self.var_floor)
         self.log_std_median = np.median(log_std, axis=0)
         deviation = np.abs(log_std - self.log_std_median)
