@@ -312,7 +312,7 @@ class HordePipeline:
         (The caller starts the hold's segment: in a batch it does so while filling.)"""
         self.gaps += 1
         self.last_active = None
-        traces = self.horde.traces
+        traces = getattr(self.horde, "traces", None)
         if traces is not None and traces.any():
             traces[...] = 0  # in place: the rows were traced, so invariant 4 has them already
             # The Horde caches how many rows are traced (its compiled step keeps their list);

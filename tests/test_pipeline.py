@@ -71,6 +71,32 @@ def test_learn_batch_equals_learn_one_reading_at_a_time(stream, profile):
     assert np.array_equal(batched.predict(), one.predict())
 
 
+@pytest.mark.parametrize("profile", [EngineProfile(), EngineProfile(prototypes=600, learner="td", lam=0.5)],
+                         ids=["default", "td-lambda"])
+def test_learn_batch_equals_learn_with_missing_values_and_gaps(stream, profile):
+    """Invariants 5 and 6 in a batch: NaN held, all-missing readings skipped, a new episode
+    after each gap, the same as one reading at a time (more cases: tests/test_missing_and_gaps.py)."""
+    times, values = stream[0].copy(), stream[1].copy()
+    rng = np.random.default_rng(8)
+    values[rng.random(values.shape) < 0.1] = np.nan
+    values[[0, 64, 65, 200]] = np.nan  # whole readings missing: the first, at a batch edge, inside one
+    times[66:] += 120.0                # a gap right after two skipped readings, at a batch's start
+    times[301:] += 30.0                # and one inside a batch
+    one, batched = (HordePipeline(LOW, HIGH, profile, SENSOR_NAMES, snapshot_every=50, max_gap_s=5.0)
+                    for _ in range(2))
+    singles = [one.learn(t, row) for t, row in zip(times, values)]
+    readings = []
+    for start, stop in ((0, 1), (1, 64), (64, 66), (66, 300), (300, len(times))):
+        readings += batched.learn_batch(times[start:stop], values[start:stop])
+    for a, b in zip(singles, readings):
+        assert_same_reading(a, b)
+        assert (a.skipped, a.after_gap) == (b.skipped, b.after_gap)
+    assert [index for index, reading in enumerate(readings) if reading.after_gap] == [66, 301]
+    assert (batched.gaps, batched.skipped_readings) == (one.gaps, one.skipped_readings) == (2, 4)
+    assert batched.steps == one.steps == len(times) - 4 - 3
+    assert batched.digest() == one.digest()
+
+
 def test_the_pipeline_is_its_parts_driven_one_reading_at_a_time(stream):
     """Not the docstring's example: the normaliser, coder and Horde wired by hand give the
     pipeline's predictions, snapshots and digest (so the digest of crash recovery is unchanged)."""
