@@ -13,8 +13,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("app", "engine")
-#: What the core engine may import besides itself and the standard library.
-CORE_ENGINE_ALLOWED = {"numpy", "numba"}
+#: What the core engine may import besides itself and the standard library. llvmlite is
+#: numba's own code generator (a dependency numba installs and cannot run without):
+#: engine/kernels.py uses its IR builder for the prefetch intrinsic, only where numba is.
+CORE_ENGINE_ALLOWED = {"numpy", "numba", "llvmlite"}
 
 
 def _modules() -> dict[str, Path]:
