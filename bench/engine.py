@@ -143,10 +143,11 @@ def memory_bandwidth(megabytes=256, repeats=5):
     return 2 * source.nbytes / best
 
 
-def encode_bytes(coder, observations):
+def encode_bytes(coder, observations, scanned_fraction=1.0):
     """Bytes the single-reading encode must read from memory: the uint8 scan of every
-    prototype, and the float64 rows of the prototypes ranked exactly (their mean count:
-    the band of scores within two bounds, and a bin, of the threshold)."""
+    prototype (for the readings that make a new scan: a reading close to the last one reuses
+    its scores, ``engine.coding``), and the float64 rows of the prototypes ranked exactly
+    (their mean count: the band of scores within two bounds, and a bin, of the threshold)."""
     blocks, _, centring = coder._quantisation()
     counts = []
     for observation in observations[:50]:
@@ -158,7 +159,7 @@ def encode_bytes(coder, observations):
         band = (approx <= pivot + 2 * bin_width + 2 * bound) & (approx >= pivot - bin_width - 2 * bound)
         counts.append(int(band.sum()))
     candidates = float(np.mean(counts))
-    return blocks.nbytes + candidates * coder.n_dims * 8, candidates
+    return blocks.nbytes * scanned_fraction + candidates * coder.n_dims * 8, candidates
 
 
 def tidbd_bytes(active, n_gvfs, itemsize):
@@ -198,7 +199,14 @@ def main(argv=None):
           f"{REPEATS}; load average {os.getloadavg()[0]:.1f}")
 
     coder.encode(observations[0])  # warm the caches and any compiled kernel
+    reused_before = coder.scans_reused
     encode_rate = rate(args.steps, lambda: [coder.encode(o) for o in observations[: args.steps]])
+    reused_fraction = (coder.scans_reused - reused_before) / (args.steps * REPEATS)
+    # The stream alternates blocks of 100 moving and 100 resting readings: each kind alone.
+    moving = [o for step, o in enumerate(observations[: args.steps]) if (step // 100) % 2 == 0]
+    resting = [o for step, o in enumerate(observations[: args.steps]) if (step // 100) % 2 == 1]
+    moving_rate = rate(len(moving), lambda: [coder.encode(o) for o in moving])
+    resting_rate = rate(len(resting), lambda: [coder.encode(o) for o in resting]) if resting else float("nan")
     active = [coder.encode(o) for o in observations]
 
     def horde_rate(learner, lam, backend, with_encode=False, dtype=np.float64):
@@ -261,10 +269,13 @@ def main(argv=None):
         base = naive[name.split(" [")[0]]
         print(f"{name:52s} {fast_rate:10.1f} {base:14.2f} {fast_rate / base:7.1f}x")
 
+    print(f"\nencode by kind of reading: {reused_fraction:.0%} of the stream's readings reused the last scan "
+          f"(resting); moving {1e6 / moving_rate:.0f} us per reading, resting {1e6 / resting_rate:.0f} us")
+
     # The roofline: bytes each stage must move per step, at this machine's bandwidth.
     bandwidth = memory_bandwidth()
     measured = {name: fast for name, fast, _ in rows}
-    encode_moved, candidates = encode_bytes(coder, observations)
+    encode_moved, candidates = encode_bytes(coder, observations, scanned_fraction=1.0 - reused_fraction)
     tidbd64, support_rows = tidbd_bytes(active, n_gvfs, 8)
     tidbd32, _ = tidbd_bytes(active, n_gvfs, 4)
     main = backends[0]
