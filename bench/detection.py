@@ -57,6 +57,13 @@ the CSV dialect flags of ``engine.datasets.add_dialect_arguments``; see
 ``bench.detection_streams.recorded_sessions``).
 
 Writes ``DIR/results.json``, ``DIR/results.md`` and ``DIR/records.pkl``; prints the markdown table.
+
+The fault suite (issue 12: the nine classes of ``engine.faults.FAULT_SUITE``, one sensor at a time,
+on the simulated MPL, the UR3 recording or any ``--data`` recording, against the Horde detector,
+RollingRule, PCA, ADWIN and KSWIN) is a subcommand, ``bench/detection_suite.py``::
+
+    python bench/detection.py suite --quick       # a few minutes: 1 MPL seed and the UR3 file
+    python bench/detection.py suite --out bench-results/detection-suite
 """
 
 from __future__ import annotations
@@ -199,6 +206,11 @@ def run_benchmark(config: BenchConfig, jobs: int = 1, log=print, sessions: list[
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["suite"]:
+        from bench.detection_suite import main as suite_main
+
+        return suite_main(argv[1:])
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer, shorter sessions (a few minutes)")
     parser.add_argument("--seeds", type=int, nargs="+", help="evaluation seeds")

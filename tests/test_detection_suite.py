@@ -1,0 +1,155 @@
+"""The fault-suite benchmark's machinery (bench/detection_suite.py) on tiny configurations, and an
+end-to-end ``--quick`` run on the UR3 recording (which must be there: the test fails, not skips)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import detection as bench
+from bench import detection_suite as suite
+from engine.datasets import SensorStream
+from engine.faults import FAULT_SUITE, SensorProfile
+
+UR3 = Path("/work/shared/data/ur3-cobotops/ur3-cobotops.csv")
+
+
+def synthetic(n=4000, sensors=4, seed=0, period=1.0) -> suite.Dataset:
+    """A stream that alternates rest and movement every 100 readings, split half-way."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * period
+    moving = (np.arange(n) // 100) % 2 == 1
+    base = np.cumsum(np.where(moving[:, None], rng.normal(0, 1.0, (n, sensors)), 0.0), axis=0) * 0.1
+    values = np.sin(base) + 0.01 * rng.normal(size=(n, sensors))
+    stream = SensorStream(values, t, tuple(f"s{j}" for j in range(sensors)))
+    return suite.recording_dataset("synthetic", stream, split=n // 2)
+
+
+TINY = suite.SuiteConfig(onsets=2, fault_s=120.0, quick=True, snapshot_s=10.0, warmup_s=300.0, span_s=300.0,
+                         window=5, pending_s=10.0, resolve_s=20.0)
+
+
+def test_the_driver_injects_exactly_one_sensor_per_run():
+    dataset = synthetic()
+    values = dataset.stream.values
+    profile = SensorProfile.estimate(values[:dataset.split])
+    runs, plan = suite.plan_faults(TINY, dataset, profile)
+    assert len(runs) == 2 * TINY.onsets * sum(len(TINY.magnitudes(c)) for c in FAULT_SUITE)
+    assert {r.fault_class for r in runs} == set(FAULT_SUITE)
+    for run in runs:
+        faulty = run.faulty_readings(values, profile)
+        healthy = values[run.onset:run.end]
+        assert faulty.shape == healthy.shape
+        changed = np.flatnonzero(np.any(~((faulty == healthy) | (np.isnan(faulty) & np.isnan(healthy))), axis=0))
+        assert set(changed.tolist()) <= {run.sensor}, run
+        if run.fault_class != "Spikes" and (run.fault_class != "Dropouts" or run.magnitude >= 0.5):
+            assert changed.tolist() == [run.sensor], run
+    # Paired design: every class and magnitude at the same onsets and sensors.
+    assert {(r.onset, r.sensor) for r in runs} == set(zip([o for o, _ in plan["onsets"]], plan["sensors"]))
+    assert {r.state for r in runs} == {"moving", "resting"}
+
+
+SEEN: list[tuple[str, float]] = []
+
+
+class Spy:
+    """A detector recording every row it is shown (by its device time)."""
+
+    name = "spy"
+
+    def calibrate(self, times, values, baseline_step, rate, period_s):
+        SEEN.extend(("calibrate", float(t)) for t in times)
+        return {"rows": len(values)}
+
+    def step(self, t, reading):
+        SEEN.append(("step", float(t)))
+        return []
+
+
+def test_calibration_never_sees_evaluation_data():
+    dataset = synthetic()
+    steps = suite.detector_steps(TINY, dataset)
+    assert steps.baseline_step <= TINY.max_baseline_fraction * dataset.split + steps.snapshot_every
+    SEEN.clear()
+    info = suite.calibrate_detector(Spy(), dataset, steps, TINY)
+    times = dataset.stream.times
+    calibration = [t for kind, t in SEEN if kind == "calibrate"]
+    assert info["rows"] == dataset.split and max(calibration) == times[dataset.split - 1]
+    profile = SensorProfile.estimate(dataset.stream.values[:dataset.split])
+    runs, _ = suite.plan_faults(TINY, dataset, profile)
+    assert min(r.onset for r in runs) > dataset.split
+    SEEN.clear()
+    suite.run_method(Spy(), dataset, runs[:3], profile, TINY)
+    assert min(t for _, t in SEEN) == times[dataset.split]
+    # The real methods: each records the row ranges it was fitted and calibrated on.
+    for method in ("horde", "rolling", "pca", "adwin"):
+        detector = suite.make_detector(method, TINY, dataset, steps)
+        info = suite.calibrate_detector(detector, dataset, steps, TINY)
+        assert info["calibrated_on_rows"] == [steps.baseline_step, dataset.split], method
+        assert info.get("fitted_on_rows", [0, steps.baseline_step])[1] <= dataset.split
+
+
+def test_the_false_alarm_upper_bound():
+    zero = suite.false_alarm_rate(0, 10.0)
+    assert zero["per_24h"] == 0.0
+    assert zero["upper_95_per_24h"] == pytest.approx(3.0 / 10.0 * 24.0, rel=2e-3)
+    assert suite.poisson_upper(0) == pytest.approx(-math.log(0.05))
+    # Exact one-sided 95 % bounds (Garwood): 1 event -> 4.744, 5 -> 10.513.
+    assert suite.poisson_upper(1) == pytest.approx(4.744, abs=2e-3)
+    assert suite.poisson_upper(5) == pytest.approx(10.513, abs=2e-3)
+    assert suite.false_alarm_rate(2, 48.0)["per_24h"] == pytest.approx(1.0)
+
+
+def test_the_90_percent_magnitude_is_interpolated():
+    assert suite.magnitude_at([1.0, 2.0, 4.0], [0.5, 0.8, 1.0]) == pytest.approx(3.0)
+    assert suite.magnitude_at([1.0, 2.0], [0.95, 1.0]) == 1.0
+    assert suite.magnitude_at([1.0, 2.0], [0.0, 0.5]) is None
+    # A grid from mild to severe may decrease (StuckAtLast's dither): interpolated along the grid.
+    assert suite.magnitude_at([1.0, 0.5, 0.0], [0.0, 0.8, 1.0]) == pytest.approx(0.25)
+
+
+def test_attribution_counts_every_alert_until_the_fault_ends():
+    names = ("a", "b", "c")
+    run = {"fault_class": "StuckAtLast", "sensor": 1, "fired": [
+        {"kind": "falling", "sensors": ["a"], "t": 30.0},       # a wrong first alert
+        {"kind": "rising", "sensors": ["b"], "t": 700.0},       # right, but after 10 min
+        {"kind": "falling", "sensors": ["b"], "t": 800.0},      # right sensor, wrong kind
+    ]}
+    verdict = suite.judge_run(run, names, 600.0)
+    assert verdict["detected"] is False and verdict["named"] is True
+    assert (verdict["alerts"], verdict["correct"], verdict["kind_right"]) == (3, 2, 1)
+    config = suite.SuiteConfig(classes=("StuckAtLast",), quick=True)
+    grid = config.magnitudes("StuckAtLast")
+    runs = [{**run, "magnitude": grid[0]},
+            {"fault_class": "StuckAtLast", "sensor": 0, "magnitude": grid[1],
+             "fired": [{"kind": "rising", "sensors": ["a"], "t": 120.0}]}]
+    dataset = suite.recording_dataset("abc", SensorStream(np.zeros((10, 3)), np.arange(10.0), names), split=5)
+    scored = suite.score({"healthy_fired": 0, "runs": runs}, dataset, config, "horde", 1.0)["classes"]["StuckAtLast"]
+    assert scored["attribution_precision"] == pytest.approx(3 / 4)
+    assert scored["attribution_recall"] == 1.0 and scored["detected"] == 0.5
+    assert scored["kind_accuracy"] == pytest.approx(2 / 3)
+    assert scored["curve"] == [0.0, 1.0] and scored["delay_median_s"] == 120.0
+
+
+def test_a_quick_run_on_the_ur3_recording(tmp_path):
+    assert UR3.exists(), f"the UR3 recording is missing: {UR3}"
+    out = tmp_path / "suite"
+    assert bench.main(["suite", "--quick", "--mpl-seeds", "--ur3", str(UR3), "--out", str(out)]) == 0
+    text = (out / "results.md").read_text()
+    assert "UR3 CobotOps" in text and "doi.org/10.24432/C5J891" in text
+    for method in suite.METHODS:
+        assert f"| {method} |" in text
+    results = json.loads((out / "results.json").read_text())["results"]
+    (ur3,) = results
+    assert ur3["split"] == 2869 and ur3["sensors"] == 19
+    assert set(ur3["methods"]) == set(suite.METHODS)
+    for method, scored in ur3["methods"].items():
+        assert set(scored["classes"]) == set(FAULT_SUITE)
+        for c in scored["classes"].values():
+            assert c["runs"] == 2 * 2 and len(c["curve"]) == 2
+        assert ur3["calibration"][method]["calibrated_on_rows"][1] == 2869
+    assert min(o for o, _ in ur3["plan"]["onsets"]) > 2869
