@@ -65,7 +65,13 @@ from the median x range (0, 0.1, 0.25, 0.5); BrokenNoise: std x range (0.1, 0.3,
 std x noise (1, 3, 10, 30); BiasStep: offset x noise (3, 10, 30, 100); SlowDrift: x range per hour
 (0.1, 0.3, 1, 3); GainChange: relative gain change (0.1, 0.25, 0.5, 1); Dropouts: fraction missing
 (0.1, 0.25, 0.5, 0.9); Spikes: spike size x range at rate 0.01 (0.25, 0.5, 1, 2). ``--quick``: the
-2nd and 4th of each.
+2nd and 4th of each, every other value of the River grids, KSWIN fed every 10 s, one MPL seed of
+0.75 h + 0.4 h, 10-minute faults at 1 moving + 1 resting onset (a smoke test, not the acceptance run).
+
+Defaults (the full run): MPL seeds 1, 2, 3 of 4 h + 8 h, the UR3 file, 5 + 5 onsets, 15-minute
+faults, KSWIN fed every 5 s (ADWIN every reading), ADWIN deltas 1e-1..1e-20, KSWIN alphas 1e-3..1e-10.
+The tail calibration runs at ``calibration_confidence`` 0.5 (point estimates): at its default 0.95
+the UR3's 0.4 h of calibration (one or two excursions) inflates every threshold many-fold.
 """
 
 from __future__ import annotations
@@ -412,13 +418,14 @@ def make_detector(name: str, config: SuiteConfig, dataset: Dataset, steps: Detec
     if name == "pca":
         return ReadingDetector(name, PCAMonitor(), names, steps.snapshot_every, config.attribution_ratio, "threshold",
                                config.calibration_confidence)
+    thin = (lambda grid: grid[::2]) if config.quick else (lambda grid: grid)
     if name == "adwin":
         return ReadingDetector(name, RiverDriftMonitor("ADWIN"), names, steps.snapshot_every, 0.5,
-                               ("ADWIN", "delta", ADWIN_DELTAS))
+                               ("ADWIN", "delta", thin(ADWIN_DELTAS)))
     if name == "kswin":
         stride = max(1, round(config.kswin_period_s / dataset.period_s))
         return ReadingDetector(name, RiverDriftMonitor("KSWIN", stride=stride), names, steps.snapshot_every, 0.5,
-                               ("KSWIN", "alpha", KSWIN_ALPHAS))
+                               ("KSWIN", "alpha", thin(KSWIN_ALPHAS)))
     raise ValueError(f"unknown method {name!r}; methods: {list(METHODS)}")
 
 
@@ -683,8 +690,8 @@ def main(argv=None) -> int:
                  "false_alarms_per_24h": args.false_alarms_per_24h}
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
     seeds = args.mpl_seeds if args.mpl_seeds is not None else ([1] if args.quick else [1, 2, 3])
-    cal_h = args.mpl_calibration_hours or (1.0 if args.quick else 4.0)
-    eval_h = args.mpl_evaluation_hours or (0.5 if args.quick else 8.0)
+    cal_h = args.mpl_calibration_hours or (0.75 if args.quick else 4.0)
+    eval_h = args.mpl_evaluation_hours or (0.4 if args.quick else 8.0)
     datasets = [lambda seed=seed: mpl_dataset(seed, cal_h, eval_h) for seed in seeds]
     if str(args.ur3).lower() != "none":
         if not args.ur3.exists():
