@@ -583,8 +583,11 @@ def score(method_results: dict, dataset: Dataset, config: SuiteConfig, method: s
         kind = None
         if method in KINDED and name in EXPECTED_KIND and correct:
             kind = sum(v["kind_right"] for v in verdicts) / correct
+        by_state = {state: [v["detected"] for r, v in zip(runs, verdicts) if r["state"] == state]
+                    for state in ("moving", "resting")}
         out["classes"][name] = {
             "runs": len(runs), "detected": float(np.mean([v["detected"] for v in verdicts])) if runs else None,
+            **{f"detected_{state}": float(np.mean(d)) if d else None for state, d in by_state.items()},
             "delay_median_s": float(np.median(delays)) if delays else None,
             "delay_p90_s": float(np.percentile(delays, 90)) if delays else None,
             "attribution_precision": correct / alerts if alerts else None,
@@ -647,20 +650,29 @@ def markdown(results: list[dict], config: SuiteConfig) -> str:
             fa = m["false_alarms"]
             lines.append(f"| {method} | {fa['count']} | {fa['hours']:.2f} | {fa['per_24h']:.1f} | "
                          f"{fa['upper_95_per_24h']:.1f} |")
-        lines += ["", "| class | method | detected ≤ 10 min | delay median s | p90 s | attr. precision | "
-                      "attr. recall | kind acc. | curve (magnitude: fraction) | 90 % at |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["", "| class | method | detected ≤ 10 min | moving / resting | delay median s | p90 s | "
+                      "attr. precision | attr. recall | kind acc. | curve (magnitude: fraction) | 90 % at |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for name in config.classes:
             for method, m in r["methods"].items():
                 c = m["classes"][name]
                 curve = ", ".join(f"{g:g}: {f:.2f}" for g, f in zip(c["magnitudes"], c["curve"]))
-                lines.append(f"| {name} | {method} | {_f(c['detected'])} | {_f(c['delay_median_s'], '{:.0f}')} | "
+                lines.append(f"| {name} | {method} | {_f(c['detected'])} | {_f(c['detected_moving'])} / "
+                             f"{_f(c['detected_resting'])} | {_f(c['delay_median_s'], '{:.0f}')} | "
                              f"{_f(c['delay_p90_s'], '{:.0f}')} | {_f(c['attribution_precision'])} | "
                              f"{_f(c['attribution_recall'])} | {_f(c['kind_accuracy'])} | {curve} | "
                              f"{_f(c['magnitude_90'], '{:.3g}', 'not reached')} |")
         lines.append("")
     lines += ["Magnitude units: " + "; ".join(f"{k}: {UNITS[k]}" for k in config.classes), ""]
     return "\n".join(lines)
+
+
+_FACTORIES: list = []
+_CONFIG: SuiteConfig | None = None
+
+
+def _run_factory(index: int) -> dict:
+    return run_dataset(_FACTORIES[index](), _CONFIG, log=lambda message: print(message, flush=True))
 
 
 def main(argv=None) -> int:
@@ -680,6 +692,7 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", nargs="+", choices=METHODS)
     parser.add_argument("--classes", nargs="+", choices=list(FAULT_SUITE))
     parser.add_argument("--false-alarms-per-24h", type=float)
+    parser.add_argument("--jobs", type=int, default=1, help="datasets learned in parallel processes")
     parser.add_argument("--out", type=Path, default=Path("bench-results/detection-suite"),
                         help="writes DIR/results.json and DIR/results.md")
     add_dialect_arguments(parser)
@@ -709,7 +722,15 @@ def main(argv=None) -> int:
                 datasets.append(lambda p=path: recording_dataset(p.name, read_csv(p, dialect),
                                                                  split_hours=args.split_hours, source=str(p)))
     started = time.perf_counter()
-    results = [run_dataset(make(), config, log=lambda message: print(message, flush=True)) for make in datasets]
+    global _FACTORIES, _CONFIG
+    _FACTORIES, _CONFIG = datasets, config
+    if args.jobs > 1 and len(datasets) > 1:  # one dataset per process (fork: the factories are inherited)
+        import multiprocessing
+
+        with multiprocessing.get_context("fork").Pool(min(args.jobs, len(datasets))) as pool:
+            results = pool.map(_run_factory, range(len(datasets)), chunksize=1)
+    else:
+        results = [_run_factory(i) for i in range(len(datasets))]
     text = markdown(results, config)
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -114,7 +114,7 @@ def test_the_90_percent_magnitude_is_interpolated():
 
 def test_attribution_counts_every_alert_until_the_fault_ends():
     names = ("a", "b", "c")
-    run = {"fault_class": "StuckAtLast", "sensor": 1, "fired": [
+    run = {"fault_class": "StuckAtLast", "sensor": 1, "state": "moving", "fired": [
         {"kind": "falling", "sensors": ["a"], "t": 30.0},       # a wrong first alert
         {"kind": "rising", "sensors": ["b"], "t": 700.0},       # right, but after 10 min
         {"kind": "falling", "sensors": ["b"], "t": 800.0},      # right sensor, wrong kind
@@ -125,7 +125,7 @@ def test_attribution_counts_every_alert_until_the_fault_ends():
     config = suite.SuiteConfig(classes=("StuckAtLast",), quick=True)
     grid = config.magnitudes("StuckAtLast")
     runs = [{**run, "magnitude": grid[0]},
-            {"fault_class": "StuckAtLast", "sensor": 0, "magnitude": grid[1],
+            {"fault_class": "StuckAtLast", "sensor": 0, "magnitude": grid[1], "state": "resting",
              "fired": [{"kind": "rising", "sensors": ["a"], "t": 120.0}]}]
     dataset = suite.recording_dataset("abc", SensorStream(np.zeros((10, 3)), np.arange(10.0), names), split=5)
     scored = suite.score({"healthy_fired": 0, "runs": runs}, dataset, config, "horde", 1.0)["classes"]["StuckAtLast"]
@@ -133,6 +133,7 @@ def test_attribution_counts_every_alert_until_the_fault_ends():
     assert scored["attribution_recall"] == 1.0 and scored["detected"] == 0.5
     assert scored["kind_accuracy"] == pytest.approx(2 / 3)
     assert scored["curve"] == [0.0, 1.0] and scored["delay_median_s"] == 120.0
+    assert (scored["detected_moving"], scored["detected_resting"]) == (0.0, 1.0)
 
 
 def test_a_quick_run_on_the_ur3_recording(tmp_path):
