@@ -91,6 +91,10 @@ def test_calibration_never_sees_evaluation_data():
         info = suite.calibrate_detector(detector, dataset, steps, TINY)
         assert info["calibrated_on_rows"] == [steps.baseline_step, dataset.split], method
         assert info.get("fitted_on_rows", [0, steps.baseline_step])[1] <= dataset.split
+        if method == "horde":  # the calibrated policy is in force, with the baseline learned before it
+            policy = detector.monitor.policy
+            assert policy.detector.threshold == info["threshold"] and policy.detector.baseline is not None
+            assert detector.monitor.pipeline.snapshot_every == steps.snapshot_every
 
 
 def test_the_false_alarm_upper_bound():
