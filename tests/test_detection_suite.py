@@ -158,3 +158,17 @@ def test_a_quick_run_on_the_ur3_recording(tmp_path):
             assert c["runs"] == 2 * 2 and len(c["curve"]) == 2
         assert ur3["calibration"][method]["calibrated_on_rows"][1] == 2869
     assert min(o for o, _ in ur3["plan"]["onsets"]) > 2869
+
+
+def test_the_splits_by_gap_by_time_and_by_file():
+    times = np.concatenate([np.arange(100.0), 5000.0 + np.arange(50.0), 12000.0 + np.arange(80.0)])
+    stream = SensorStream(np.random.default_rng(0).normal(size=(230, 2)), times, ("a", "b"))
+    assert suite.recording_dataset("gap", stream).split == 150  # the longest gap (6,951 s), not the first (4,901 s)
+    assert suite.recording_dataset("hours", stream, split_hours=0.5).split == 100  # 1,800 s from the start
+    calibration = SensorStream(np.zeros((40, 2)), np.arange(40.0), ("a", "b"))
+    evaluation = SensorStream(np.ones((30, 2)), np.arange(30.0), ("a", "b"))
+    dataset = suite.by_file_dataset("files", calibration, evaluation)
+    assert dataset.split == 40 and dataset.n == 70
+    assert np.all(np.diff(dataset.stream.times) > 0) and np.all(dataset.stream.values[40:] == 1.0)
+    with pytest.raises(ValueError):
+        suite.by_file_dataset("x", calibration, SensorStream(np.ones((3, 1)), np.arange(3.0), ("a",)))
