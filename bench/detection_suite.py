@@ -88,7 +88,7 @@ import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import zlib  # noqa: E402
-from dataclasses import asdict, dataclass, field, replace  # noqa: E402
+from dataclasses import asdict, dataclass, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -100,7 +100,8 @@ from app.monitoring.detection import monitor_for, policy_from_settings  # noqa: 
 from engine.alerting import AlertBook, Condition  # noqa: E402
 from engine.baselines import PCAMonitor, RollingRule  # noqa: E402
 from engine.calibration import calibrate_threshold  # noqa: E402
-from engine.datasets import CsvDialect, SensorStream, add_dialect_arguments, dialect_from_args, find_gaps, read_csv  # noqa: E402
+from engine.datasets import (  # noqa: E402
+    CsvDialect, SensorStream, add_dialect_arguments, dialect_from_args, find_gaps, read_csv)
 from engine.faults import FAULT_SUITE, MotionRule, SensorProfile, draw_onsets  # noqa: E402
 from engine.monitoring import DETECTOR_KINDS  # noqa: E402
 from engine.profile import EngineProfile  # noqa: E402
@@ -480,7 +481,7 @@ def plan_faults(config: SuiteConfig, dataset: Dataset, profile: SensorProfile) -
     for i, ((onset, state), sensor) in enumerate(zip(onsets, sensors)):
         end = int(np.searchsorted(times, times[onset] + config.fault_s))
         end = min(max(end, onset + 1), stream.n_steps)
-        for c, name in enumerate(config.classes):
+        for name in config.classes:
             for m, magnitude in enumerate(config.magnitudes(name)):
                 seed = zlib.crc32(f"{config.seed}:{i}:{name}:{m}".encode())
                 runs.append(FaultRun(name, float(magnitude), int(sensor), onset, end, state, seed))
