@@ -172,3 +172,18 @@ def test_the_splits_by_gap_by_time_and_by_file():
     assert np.all(np.diff(dataset.stream.times) > 0) and np.all(dataset.stream.values[40:] == 1.0)
     with pytest.raises(ValueError):
         suite.by_file_dataset("x", calibration, SensorStream(np.ones((3, 1)), np.arange(3.0), ("a",)))
+
+
+def test_any_recording_with_any_number_of_sensors(tmp_path):
+    dataset = synthetic(n=5000, sensors=3, seed=2)
+    path = tmp_path / "rec.csv"
+    rows = ["t;x;y;z"] + [f"{int(t)};" + ";".join(f"{v:.6f}".replace(".", ",") for v in row)
+                          for t, row in zip(dataset.stream.times, dataset.stream.values)]
+    path.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "out"
+    assert bench.main(["suite", "--quick", "--mpl-seeds", "--ur3", "none", "--data", str(path), "--split-hours", "0.7",
+                       "--separator", ";", "--decimal", ",", "--time-column", "t", "--methods", "horde", "rolling",
+                       "--classes", "StuckAtLast", "BrokenNoise", "--out", str(out)]) == 0
+    (result,) = json.loads((out / "results.json").read_text())["results"]
+    assert result["sensors"] == 3 and result["split"] == 2520 and set(result["methods"]) == {"horde", "rolling"}
+    assert "| StuckAtLast | horde |" in (out / "results.md").read_text()
