@@ -693,6 +693,7 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", nargs="+", choices=METHODS)
     parser.add_argument("--classes", nargs="+", choices=list(FAULT_SUITE))
     parser.add_argument("--false-alarms-per-24h", type=float)
+    parser.add_argument("--kswin-period", type=float, help="seconds of device time between KSWIN updates")
     parser.add_argument("--jobs", type=int, default=1, help="datasets learned in parallel processes")
     parser.add_argument("--out", type=Path, default=Path("bench-results/detection-suite"),
                         help="writes DIR/results.json and DIR/results.md")
@@ -701,7 +702,7 @@ def main(argv=None) -> int:
     config = SuiteConfig(**QUICK) if args.quick else SuiteConfig()
     overrides = {"onsets": args.onsets, "fault_s": args.fault_minutes and args.fault_minutes * 60,
                  "methods": args.methods and tuple(args.methods), "classes": args.classes and tuple(args.classes),
-                 "false_alarms_per_24h": args.false_alarms_per_24h}
+                 "false_alarms_per_24h": args.false_alarms_per_24h, "kswin_period_s": args.kswin_period}
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
     seeds = args.mpl_seeds if args.mpl_seeds is not None else ([1] if args.quick else [1, 2, 3])
     cal_h = args.mpl_calibration_hours or (0.75 if args.quick else 4.0)
