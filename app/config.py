@@ -134,10 +134,9 @@ class Settings(EngineSettings):
         0.5, ge=0, description="Pause of a caught-up learner before it reads the log again (batches "
         "its database writes; predictions lag by up to this much, acks not at all).")
     max_gap_seconds: float = Field(
-        60.0, gt=0, description="A reading more than this many seconds (device time) after the previous learned "
-        "one starts a new episode: no transition is learned across the gap (engine.pipeline, invariant 6). "
-        "Devices declare no sample period, so this is plain seconds: keep it well above the slowest device's "
-        "(e.g. 10 x); inf: never.")
+        60.0, gt=0, description="The floor of the gap limit: a reading more than max(this, 10 x the device's "
+        "measured sample period) seconds (device time) after the previous learned one starts a new episode: no "
+        "transition is learned across the gap (engine.pipeline, invariants 6 and 7); inf: never.")
 
     # --- retention ---------------------------------------------------------------------
     retention_seconds: float = Field(

@@ -45,14 +45,20 @@ Invariants, which make a restarted learner bit-identical to one that never stopp
    skipped: counted (``skipped_readings``), not learned, no transition, no time for the
    gap test, and the previous features stay (:attr:`LearnedReading.skipped`). A reading
    without a missing value goes through the hold unchanged, bit for bit.
-6. Time gaps: a learned reading more than ``max_gap_s`` after the previous *learned* one
-   (``t - previous_t > max_gap_s``; skipped readings do not count) starts a new episode,
+6. Time gaps: a learned reading more than the gap limit after the previous *learned* one
+   (``t - previous_t > gap_limit()``; skipped readings do not count) starts a new episode,
    as the first reading does: no transition and no TD step from the features before the
    gap, eligibility traces zeroed (none carries over the gap), the hold holds nothing from
    before it (:meth:`~engine.datasets.MissingValueHold.start_segment`), and ``gaps`` counts
    it (:attr:`LearnedReading.after_gap`). ``max_gap_s=None`` never starts one. Five hours
    without readings are not learned as one step of a robot that stood still. What an
    episode keeps: the weights, step sizes and meta-learning state (TIDBD's ``h``).
+7. The gap limit is the device's own: ``max(max_gap_s, GAP_FACTOR x its sample period)``,
+   the sample period measured as the median of the first :data:`PERIOD_SAMPLES` intervals
+   between learned readings (once :data:`MIN_PERIOD_SAMPLES` are known; ``max_gap_s`` alone
+   before). A device that reports once a minute is not cut into one-reading episodes by a
+   60 s floor: after its first intervals its limit is ten minutes. The intervals are part of
+   the stream state, so the limit a restarted learner applies is the one it had.
 """
 
 from __future__ import annotations
@@ -64,7 +70,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from engine.coding import SelectiveKanervaCoder
-from engine.datasets import MinMaxNormaliser, MissingValueHold
+from engine.datasets import GAP_FACTOR, MinMaxNormaliser, MissingValueHold
 from engine.horde import Horde
 from engine.profile import EngineProfile
 
@@ -78,7 +84,11 @@ LAST_ACTIVE_KEY = "last_active"
 #: the missing values per sensor, the readings skipped, the last learned reading's time (NaN
 #: before the first) and the episodes started at a gap.
 STREAM_KEYS = ("stream_held", "stream_reported", "stream_missing_counts", "stream_skipped_readings",
-               "stream_previous_t", "stream_gaps")
+               "stream_previous_t", "stream_gaps", "stream_intervals", "stream_n_intervals")
+#: Intervals between learned readings kept to measure a device's sample period (invariant 7).
+PERIOD_SAMPLES = 64
+#: Intervals needed before the measured period raises the gap limit.
+MIN_PERIOD_SAMPLES = 8
 
 
 def stream_in_use(stream: dict | None) -> bool:
@@ -212,6 +222,8 @@ class HordePipeline:
         self.hold = MissingValueHold(self.normaliser.low, self.normaliser.high, self.normaliser.sensor_names)
         self.previous_t: float | None = None
         self.gaps = 0
+        self.intervals = np.full(PERIOD_SAMPLES, np.nan)
+        self.n_intervals = 0
         # Invariant 4: rows that may differ from the last saved state; None: no saved state to
         # differ from (or every row may differ).
         self._rows_changed: np.ndarray | None = None
@@ -244,12 +256,11 @@ class HordePipeline:
         if np.isnan(raw).all():
             self.hold.fill(raw)  # counted; the held values do not change
             return self._skipped(t)
-        after_gap = self._is_gap(t, self.previous_t)
+        after_gap = self._advance_clock(t)
         if after_gap:
             self.hold.start_segment()
             self._start_episode()
         filled, _ = self.hold.fill(raw)
-        self.previous_t = t
         observation = self.normalise(filled)
         return self._learn_features(t, self.coder.encode(observation),
                                     observation if cumulants is None else cumulants, after_gap)
@@ -268,11 +279,8 @@ class HordePipeline:
             raise ValueError(f"expected {times.size} readings of {self.n_sensors} values, got shape {raw.shape}")
         skipped = np.isnan(raw).all(axis=1)
         kept = np.flatnonzero(~skipped)
-        starts = np.zeros(kept.size, dtype=bool)
-        if self.max_gap_s is not None and kept.size:
-            kept_times = times[kept]
-            before = np.concatenate([[np.nan if self.previous_t is None else self.previous_t], kept_times[:-1]])
-            starts = kept_times - before > self.max_gap_s  # the same float test as _is_gap (NaN: none)
+        # The clock in time order, as one at a time: the gap test and the measured period.
+        starts = np.array([self._advance_clock(float(t)) for t in times[kept]], dtype=bool)
         # Fill in time order, a new hold segment at each gap: rows before a gap's first
         # reading (skipped ones too) are filled with what was held before it, as one at a time.
         filled = np.empty_like(raw)
@@ -296,13 +304,33 @@ class HordePipeline:
                 continue
             if starts[k]:
                 self._start_episode()
-            self.previous_t = t
             learned.append(self._learn_features(t, features[k], cumulants[k], bool(starts[k])))
             k += 1
         return learned
 
-    def _is_gap(self, t: float, previous_t: float | None) -> bool:
-        return self.max_gap_s is not None and previous_t is not None and t - previous_t > self.max_gap_s
+    @property
+    def sample_period_s(self) -> float | None:
+        """The measured sample period (median of the first intervals), None before any."""
+        return float(np.median(self.intervals[: self.n_intervals])) if self.n_intervals else None
+
+    def gap_limit(self) -> float | None:
+        """Seconds after which a reading starts a new episode (invariant 7); None: never."""
+        if self.max_gap_s is None:
+            return None
+        if self.n_intervals < MIN_PERIOD_SAMPLES:
+            return self.max_gap_s
+        return max(self.max_gap_s, GAP_FACTOR * self.sample_period_s)
+
+    def _advance_clock(self, t: float) -> bool:
+        """Whether the learned reading at ``t`` starts a new episode; records its interval."""
+        previous_t, self.previous_t = self.previous_t, t
+        if previous_t is None:
+            return False
+        limit = self.gap_limit()  # from the intervals before this one
+        if self.n_intervals < PERIOD_SAMPLES:
+            self.intervals[self.n_intervals] = t - previous_t
+            self.n_intervals += 1
+        return limit is not None and t - previous_t > limit
 
     def _skipped(self, t: float) -> LearnedReading:
         return LearnedReading(t, self.predict(), None, None, skipped=True)
@@ -390,14 +418,24 @@ class HordePipeline:
                 "stream_skipped_readings": np.asarray(hold.skipped_readings, dtype=np.int64),
                 "stream_previous_t": np.asarray(np.nan if self.previous_t is None else self.previous_t,
                                                 dtype=np.float64),
-                "stream_gaps": np.asarray(self.gaps, dtype=np.int64)}
+                "stream_gaps": np.asarray(self.gaps, dtype=np.int64),
+                "stream_intervals": self.intervals.copy(),
+                "stream_n_intervals": np.asarray(self.n_intervals, dtype=np.int64)}
 
     def load_stream_state(self, stream: dict[str, Any] | None) -> None:
         """Set the stream state from :meth:`stream_state`'s entries (None: a new one)."""
         hold = MissingValueHold(self.normaliser.low, self.normaliser.high, self.normaliser.sensor_names)
+        self.intervals, self.n_intervals = np.full(PERIOD_SAMPLES, np.nan), 0
         if stream is None:
             self.hold, self.previous_t, self.gaps = hold, None, 0
             return
+        if "stream_intervals" in stream:
+            intervals = np.asarray(stream["stream_intervals"], dtype=np.float64)
+            if intervals.shape != (PERIOD_SAMPLES,):
+                raise ValueError(f"stream state's intervals have shape {intervals.shape}, expected ({PERIOD_SAMPLES},)")
+            self.intervals, self.n_intervals = intervals.copy(), int(np.asarray(stream["stream_n_intervals"]))
+        else:  # saved before the measured period (invariant 7): measured again from here on
+            stream = {**stream, "stream_intervals": None, "stream_n_intervals": None}
         absent = [key for key in STREAM_KEYS if key not in stream]
         if absent:
             raise KeyError(f"stream state lacks {absent}")

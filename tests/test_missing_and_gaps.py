@@ -393,7 +393,7 @@ def test_kill_9_with_missing_values_and_a_gap_ends_bit_identical(server):
     stream_frames(server, device["id"], token, frames[:300])
     server.wait_learned(device["id"], 299)
     # SMALL_ENGINE checkpoints every 100 steps: wait for one after the gap and the missing values.
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 180  # a wait, generous on a loaded machine
     while (checkpoint := newest_checkpoint(server.database_url, device["id"])) is None or checkpoint.seq < 150:
         assert time.monotonic() < deadline, "no checkpoint after the gap"
         time.sleep(0.05)
@@ -405,3 +405,25 @@ def test_kill_9_with_missing_values_and_a_gap_ends_bit_identical(server):
     assert model["state_sha256"] == expected.digest() != horde_digest(expected)
     assert (model["gaps"], model["skipped_readings"]) == (1, 3)
     assert model["missing_by_sensor"] == expected.missing_by_sensor()
+
+
+def test_a_slow_device_gets_a_gap_limit_from_its_own_measured_period():
+    # A device reporting every 120 s, above the 60 s floor: its first intervals are gaps,
+    # then its measured period (median of its intervals) raises the limit to 1,200 s and it
+    # learns transitions; a real 5-hour gap still starts an episode.
+    low, high = [0.0, 0.0], [1.0, 1.0]
+    rng = np.random.default_rng(2)
+    times = np.concatenate([np.arange(20) * 120.0, 20 * 120.0 + 5 * 3600 + np.arange(5) * 120.0])
+    values = rng.random((times.size, 2))
+    one = HordePipeline(low, high, EngineProfile(prototypes=200), max_gap_s=60.0)
+    learned = [one.learn(t, v) for t, v in zip(times, values)]
+    gaps = [r.after_gap for r in learned]
+    assert gaps[1:9] == [True] * 8 and not any(gaps[9:20]) and gaps[20] and not any(gaps[21:])
+    assert one.sample_period_s == 120.0 and one.gap_limit() == 1200.0 and one.gaps == 9
+    assert one.steps == 11 + 4  # transitions learned after the period was known, on both sides of the gap
+    batch = HordePipeline(low, high, EngineProfile(prototypes=200), max_gap_s=60.0)
+    batch.learn_batch(times[:7], values[:7])
+    batch.learn_batch(times[7:], values[7:])
+    assert batch.digest() == one.digest() and batch.gaps == one.gaps
+    restored = HordePipeline.from_state_dict(one.state_dict())
+    assert restored.gap_limit() == 1200.0 and restored.digest() == one.digest()

@@ -66,6 +66,8 @@ class ModelSnapshot:
     skipped_readings: int = 0
     gaps: int = 0
     max_gap_s: float | None = None
+    sample_period_s: float | None = None
+    gap_limit_s: float | None = None
 
 
 class DeviceLearner:
@@ -157,7 +159,8 @@ class DeviceLearner:
         with self.model_lock:
             pipeline = self.monitor.pipeline
             return ModelSnapshot(self.learned_seq, pipeline.steps, pipeline.digest(), pipeline.missing_by_sensor(),
-                                 pipeline.skipped_readings, pipeline.gaps, pipeline.max_gap_s)
+                                 pipeline.skipped_readings, pipeline.gaps, pipeline.max_gap_s,
+                                 pipeline.sample_period_s, pipeline.gap_limit())
 
     # ----------------------------------------------------------------- the thread
     def _run(self) -> None:

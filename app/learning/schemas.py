@@ -19,10 +19,15 @@ class ModelState(BaseModel):
         default_factory=dict, description="Per sensor, the values learned as missing (null in a JSON frame, NaN "
         "in a binary one): each was held at the sensor's last reported value, never 0.")
     skipped_readings: int = Field(0, description="Readings with every value missing: counted, not learned.")
-    gaps: int = Field(0, description="Readings that started a new episode: more than max_gap_seconds after the "
+    gaps: int = Field(0, description="Readings that started a new episode: more than gap_limit_seconds after the "
                       "previous learned reading (no transition is learned across a gap).")
-    max_gap_seconds: float | None = Field(None, description="The gap limit this learner applies "
-                                          "(HORDEWATCH_MAX_GAP_SECONDS); null: none.")
+    max_gap_seconds: float | None = Field(None, description="The floor of the gap limit "
+                                          "(HORDEWATCH_MAX_GAP_SECONDS); null: no gaps at all.")
+    sample_period_seconds: float | None = Field(None, description="The device's sample period as measured: the "
+                                                "median of its first 64 intervals between learned readings.")
+    gap_limit_seconds: float | None = Field(None, description="The gap limit applied now: the larger of "
+                                            "max_gap_seconds and 10 x the measured sample period (once 8 "
+                                            "intervals are known).")
 
 
 class CheckpointRead(BaseModel):

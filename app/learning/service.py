@@ -35,7 +35,8 @@ def model_state(session: Session, learners: LearnerPool, hub: IngestHub, device:
                       last_stored_seq=hub.last_stored_seq(session, device.id),
                       steps=snapshot.steps, state_sha256=snapshot.state_sha256, learner_state=learner.state,
                       missing_by_sensor=snapshot.missing_by_sensor, skipped_readings=snapshot.skipped_readings,
-                      gaps=snapshot.gaps, max_gap_seconds=snapshot.max_gap_s)
+                      gaps=snapshot.gaps, max_gap_seconds=snapshot.max_gap_s,
+                      sample_period_seconds=snapshot.sample_period_s, gap_limit_seconds=snapshot.gap_limit_s)
 
 
 def checkpoint_now(learners: LearnerPool, device: Device) -> CheckpointRead:
