@@ -265,6 +265,12 @@ class Horde:
         self.steps += 1
         return td_errors
 
+    def clear_traces(self) -> None:
+        """Zero every eligibility trace, as at the start of an episode (lambda > 0; else a no-op)."""
+        if self.traces is not None:
+            self.traces[...] = 0
+            self._n_traced = None  # the compiled step's list of traced rows: counted again (none)
+
     def predict(self, active) -> np.ndarray:
         """The prediction of every GVF for the state whose active features are given."""
         active = self._validated_indices("active", active)

@@ -342,11 +342,7 @@ class HordePipeline:
         self.last_active = None
         traces = getattr(self.horde, "traces", None)
         if traces is not None and traces.any():
-            traces[...] = 0  # in place: the rows were traced, so invariant 4 has them already
-            # The Horde caches how many rows are traced (its compiled step keeps their list);
-            # None makes it count them again (zero). A public Horde.clear_traces() would be
-            # the better place for this.
-            self.horde._n_traced = None
+            self.horde.clear_traces()  # the rows were traced, so invariant 4 has them already
 
     def _learn_features(self, t: float, active: np.ndarray, cumulants, after_gap: bool = False) -> LearnedReading:
         td_errors = None
