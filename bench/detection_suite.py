@@ -8,7 +8,7 @@ Datasets
 * **Simulated MPL** (``--mpl-seeds``): one :class:`engine.mpl.MPLSession` per seed; its first
   ``--mpl-calibration-hours`` are the calibration stretch, the next ``--mpl-evaluation-hours``
   the evaluation stretch (the sensors' declared ranges are the pipeline's).
-* **The UR3 recording** (``--ur3``, default ``/work/shared/data/ur3-cobotops/ur3-cobotops.csv``):
+* **The UR3 recording** (``--ur3``, default ``bench.shared_data.UR3_COBOTOPS``: ``../shared/data/ur3-cobotops/`` beside the repository):
   calibrated on its first session, evaluated on its second (split at its longest gap, 5 h 14 min).
   Source: M. Tyrovolas, K. Aliev, D. Antonelli and C. Stylios, "UR3 CobotOps", UCI Machine
   Learning Repository, 2024, https://doi.org/10.24432/C5J891 (CC BY 4.0).
@@ -96,6 +96,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.config import Settings  # noqa: E402
+from bench.shared_data import UR3_COBOTOPS  # noqa: E402
 from app.monitoring.detection import monitor_for, policy_from_settings  # noqa: E402
 from engine.alerting import AlertBook, Condition  # noqa: E402
 from engine.baselines import PCAMonitor, RollingRule  # noqa: E402
@@ -106,7 +107,7 @@ from engine.faults import FAULT_SUITE, MotionRule, SensorProfile, draw_onsets  #
 from engine.monitoring import DETECTOR_KINDS  # noqa: E402
 from engine.profile import EngineProfile  # noqa: E402
 
-UR3_PATH = Path("/work/shared/data/ur3-cobotops/ur3-cobotops.csv")
+UR3_PATH = UR3_COBOTOPS
 UR3_DIALECT = CsvDialect(separator=";", decimal=",", time_column="Timestamp", time_format="iso",
                          ignore=("Num", "cycle", "Robot_ProtectiveStop", "grip_lost"))
 UR3_SOURCE = ('M. Tyrovolas, K. Aliev, D. Antonelli and C. Stylios, "UR3 CobotOps", UCI Machine Learning '

@@ -21,9 +21,10 @@ from engine.datasets import (CsvDialect, CsvFormatError, MissingValueHold, Senso
                              dialect_from_args, fill_missing, find_gaps, read_csv, segment_slices, split_at_gaps,
                              write_csv)
 from engine.mpl import MPLSession
+from bench.shared_data import UR3_COBOTOPS, shared_data_candidates
 from tests.conftest import REPO
 
-UR3_PATH = REPO.parent / "shared" / "data" / "ur3-cobotops" / "ur3-cobotops.csv"
+UR3_PATH = UR3_COBOTOPS
 UR3_LABELS = ("Num", "cycle", "Robot_ProtectiveStop", "grip_lost")
 UR3_DIALECT = CsvDialect(separator=";", decimal=",", time_column="Timestamp", time_format="iso", ignore=UR3_LABELS)
 UR3_FLAGS = ["--separator", ";", "--decimal", ",", "--time-column", "Timestamp", "--time-format", "iso",
@@ -33,7 +34,7 @@ UR3_FLAGS = ["--separator", ";", "--decimal", ",", "--time-column", "Timestamp",
 @pytest.fixture(scope="module")
 def ur3_path() -> Path:
     if not UR3_PATH.is_file():
-        pytest.fail(f"the UR3 CobotOps recording is not at {UR3_PATH} (../shared/data from the repository root)")
+        pytest.fail(f"the UR3 CobotOps recording is in none of {[str(p) for p in shared_data_candidates()]}")
     return UR3_PATH
 
 

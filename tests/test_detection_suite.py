@@ -12,10 +12,11 @@ import pytest
 
 from bench import detection as bench
 from bench import detection_suite as suite
+from bench.shared_data import UR3_COBOTOPS
 from engine.datasets import SensorStream
 from engine.faults import FAULT_SUITE, SensorProfile
 
-UR3 = Path("/work/shared/data/ur3-cobotops/ur3-cobotops.csv")
+UR3 = UR3_COBOTOPS
 
 
 def synthetic(n=4000, sensors=4, seed=0, period=1.0) -> suite.Dataset:

@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench.shared_data import UR3_COBOTOPS
 from engine.datasets import CsvDialect, read_csv
 from engine.faults import (
     FAULT_SUITE, AddedNoise, BiasStep, BrokenNoise, Broken, Dropouts, FaultChain, GainChange, MotionRule,
     SensorProfile, SlowDrift, Spikes, Stuck, StuckAtLast, StuckAtLevel, draw_onsets, estimate_quantisation)
 from engine.mpl import MPLSession, session_periods
 
-UR3 = Path(__file__).resolve().parents[2] / "shared" / "data" / "ur3-cobotops" / "ur3-cobotops.csv"
+UR3 = UR3_COBOTOPS
 UR3_DIALECT = CsvDialect(separator=";", decimal=",", time_column="Timestamp", time_format="iso",
                          ignore=("Num", "cycle", "Robot_ProtectiveStop", "grip_lost"))
 SIGMA, STEP, PERIOD = 0.5, 0.1, 2.0
