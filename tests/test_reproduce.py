@@ -204,7 +204,9 @@ def _engine_imports():
 def test_core_engine_imports_nothing_but_numpy_numba_and_the_stdlib():
     import sys
 
-    allowed = set(sys.stdlib_module_names) | {"numpy", "numba", "engine"}
+    from tests.test_imports import CORE_ENGINE_ALLOWED  # the one list (llvmlite: numba's code generator)
+
+    allowed = set(sys.stdlib_module_names) | CORE_ENGINE_ALLOWED | {"engine"}
     imports = _engine_imports()
     assert {(module, name) for module, names in imports.items() for name in names
             if name.split(".")[0] not in allowed or name.startswith("engine.paper")} == set()
