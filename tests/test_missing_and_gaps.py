@@ -23,6 +23,7 @@ from conftest import run, stream_frames
 from engine.mpl import MPL_SENSORS, SENSOR_NAMES, MPLSession
 from engine.pipeline import STREAM_KEYS, HordePipeline, state_digest
 from engine.profile import EngineProfile
+from tests.test_pipeline import assert_same_reading  # the one comparison of two LearnedReadings
 
 LOW = np.array([spec.low for spec in MPL_SENSORS])
 HIGH = np.array([spec.high for spec in MPL_SENSORS])
@@ -58,18 +59,6 @@ def with_missing_and_gaps(times: np.ndarray, values: np.ndarray, seed: int = 3):
 def stream():
     session = MPLSession(duration_s=60.0, seed=4).generate()
     return with_missing_and_gaps(session.times, session.values)
-
-
-def assert_same_reading(a, b):
-    assert (a.t, a.skipped, a.after_gap) == (b.t, b.skipped, b.after_gap)
-    assert np.array_equal(a.predictions, b.predictions)
-    assert (a.td_errors is None) == (b.td_errors is None)
-    if a.td_errors is not None:
-        assert np.array_equal(a.td_errors, b.td_errors)
-    assert (a.snapshot is None) == (b.snapshot is None)
-    if a.snapshot is not None:
-        assert (a.snapshot.step, a.snapshot.t) == (b.snapshot.step, b.snapshot.t)
-        assert np.array_equal(a.snapshot.step_sizes, b.snapshot.step_sizes)
 
 
 # ---------------------------------------------------------------------------- the pipeline

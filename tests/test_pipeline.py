@@ -36,7 +36,7 @@ def pipeline_of(profile: EngineProfile, snapshot_every: int = 50) -> HordePipeli
 
 
 def assert_same_reading(a, b):
-    assert a.t == b.t
+    assert (a.t, a.skipped, a.after_gap) == (b.t, b.skipped, b.after_gap)
     assert np.array_equal(a.predictions, b.predictions)
     assert (a.td_errors is None) == (b.td_errors is None)
     if a.td_errors is not None:
