@@ -39,6 +39,12 @@ Protocol (per dataset)
   :class:`MotionRule` fitted on the calibration stretch), in ``[split + 1, n - fault rows)``; onset
   ``i`` gets one sensor (drawn among the sensors with a non-constant calibration stretch); every
   class and magnitude is injected at the same onsets into the same sensors (a paired design).
+* **horde_td** (:class:`HordeTDDetector`): the same service Horde's TD errors, one per GVF per learned
+  reading, into :class:`engine.residuals.TDResidualMonitor` (``td_window_s`` seconds, common-mode cancelled
+  by the median GVF); its healthy level and scale are fitted on every reading's window statistics in rows
+  ``[warmup_steps, baseline_step)`` and frozen, then its two thresholds (windowed mean, log spread) are set
+  on rows ``[baseline_step, split)`` for half the target rate each. Kinds: a moved mean or a fallen spread
+  is scored as ``rising`` (stuck-like), a risen spread as ``falling`` (noise-like).
 * **Alerts**: every method's conditions are evaluated once per snapshot interval (the Horde's
   ``histogram_every_steps``) and go through :class:`engine.alerting.AlertBook` with the service's
   pending and resolve times (60 s, 120 s).
@@ -131,8 +137,11 @@ UNITS = {name: cls.unit if isinstance(cls.unit, str) and cls.unit else "x noise 
 #: classes without one are not scored for kind.
 EXPECTED_KIND = {"StuckAtLast": "rising", "StuckAtLevel": "rising", "Dropouts": "rising",
                  "BrokenNoise": "falling", "AddedNoise": "falling", "Spikes": "falling"}
-METHODS = ("horde", "rolling", "pca", "adwin", "kswin")
-KINDED = {"horde", "rolling"}
+METHODS = ("horde", "horde_td", "rolling", "pca", "adwin", "kswin")
+KINDED = {"horde", "horde_td", "rolling"}
+#: horde_td's residual kinds as alert kinds: a moved mean (bias, drift, stuck level) and a spread that
+#: fell are scored as stuck-like ("rising"), a spread that rose as noise-like ("falling").
+TD_ALERT_KINDS = {"biased": "rising", "flat": "rising", "noisy": "falling"}
 ADWIN_DELTAS = (1e-1, 1e-2, 1e-3, 1e-5, 1e-8, 1e-12, 1e-20)
 KSWIN_ALPHAS = (1e-3, 1e-4, 1e-5, 1e-6, 1e-8, 1e-10)
 POISSON_ZERO_95 = -math.log(0.05)  # 2.996: the one-sided 95 % upper bound of a Poisson mean after 0 events
@@ -162,6 +171,7 @@ class SuiteConfig:
     # calibrate_threshold's confidence: 0.95 (its default) multiplies the tail's scale by up to 20 when
     # the calibration stretch has one or two excursions (the UR3's 0.4 h); 0.5 takes the point estimates.
     calibration_confidence: float = 0.5
+    td_window_s: float = 60.0  # horde_td: the TD-error window, seconds of device time
     seed: int = 0
 
     def magnitudes(self, name: str) -> tuple[float, ...]:
@@ -343,6 +353,79 @@ class HordeDetector:
         return self.monitor.policy.conditions(observation.score)
 
 
+class HordeTDDetector(HordeDetector):
+    """TD-error residuals of the service's own Horde (:class:`engine.residuals.TDResidualMonitor`).
+
+    The same ``monitor_for`` pipeline as ``horde`` learns every reading; its learned readings' TD
+    errors feed the residual monitor (no second learner). Calibration stretch only: the healthy
+    level and scale are fitted on the window statistics of every reading in rows
+    ``[warmup_steps, baseline_step)`` (after the learner's warm-up, the span the step-size baseline
+    sees) and frozen; each component's threshold (mean, spread) is then set on rows
+    ``[baseline_step, split)`` for half the target rate, on that component's largest ``|z|`` at each
+    snapshot (the evaluation cadence). Conditions: the implicated sensors, their kinds mapped by
+    :data:`TD_ALERT_KINDS`.
+    """
+
+    name = "horde_td"
+
+    def __init__(self, config: SuiteConfig, dataset: Dataset, steps: DetectorSteps):
+        from engine.residuals import TDResidualMonitor
+
+        super().__init__(config, dataset, steps)
+        self.residuals = TDResidualMonitor(len(self.names), window_s=config.td_window_s,
+                                           attribution_ratio=config.attribution_ratio, sensor_names=self.names)
+
+    def calibrate(self, times: np.ndarray, values: np.ndarray, false_alarms_per_hour: float) -> dict:
+        fit_rows = range(self.steps.warmup_steps, self.steps.baseline_step)
+        healthy, statistics = [], []
+        for row, (t, reading) in enumerate(zip(times, values)):
+            learned = self.monitor.learn(float(t), reading).learned
+            self.residuals.learn(learned)
+            if row in fit_rows:
+                features = self.residuals.features()
+                if features is not None:
+                    healthy.append(features)
+            elif row >= self.steps.baseline_step and learned.snapshot is not None:
+                if not self.residuals.fitted:
+                    if len(healthy) < 2:
+                        raise ValueError("the residual monitor had no healthy window before the calibration span")
+                    self.residuals.fit(healthy)
+                score = self.residuals.score()
+                if score is not None:
+                    statistics.append(score.component_statistics)
+        if not statistics:
+            raise ValueError("no residual statistic in the calibration span")
+        from engine.residuals import COMPONENTS
+
+        statistics = np.asarray(statistics)
+        hours = len(statistics) * self.steps.snapshot_every * self._period(times) / 3600.0
+        tails = [calibrate_threshold([statistics[:, c]], hours=hours, false_alarms_per_hour=false_alarms_per_hour / 2,
+                                     confidence=self.config.calibration_confidence) for c in range(len(COMPONENTS))]
+        self.residuals.thresholds = [tail.threshold for tail in tails]
+        self.info = {"threshold": {c: tail.threshold for c, tail in zip(COMPONENTS, tails)},
+                     "tail": {c: {"level": tail.level, "scale": tail.scale, "excursions_per_hour": tail.excursions_per_hour}
+                              for c, tail in zip(COMPONENTS, tails)},
+                     "healthy_maximum": dict(zip(COMPONENTS, statistics.max(axis=0).tolist())),
+                     "window_s": self.residuals.window_s,
+                     "fitted_on_rows": [int(self.steps.warmup_steps), int(self.steps.baseline_step)],
+                     "fit_windows": len(healthy), "calibrated_on_rows": [int(self.steps.baseline_step), len(values)],
+                     "hours": hours}
+        return self.info
+
+    def step(self, t: float, reading: np.ndarray):
+        learned = self.monitor.learn(float(t), reading).learned
+        self.residuals.learn(learned)
+        if learned.snapshot is None:
+            return None
+        score = self.residuals.score()
+        if score is None:
+            return None
+        component = {"biased": 0, "noisy": 1, "flat": 1}
+        return [Condition(TD_ALERT_KINDS[score.kinds[i]], (self.names[i],), "warning",
+                          float(abs(score.statistics[i])), float(score.thresholds[component[score.kinds[i]]]))
+                for i in score.implicated]
+
+
 class ReadingDetector:
     """A raw-reading monitor (``fit``/``score``), evaluated once per snapshot interval: an interval alerts
     on the sensors implicated by any of its readings whose device statistic reaches the threshold."""
@@ -414,6 +497,8 @@ def make_detector(name: str, config: SuiteConfig, dataset: Dataset, steps: Detec
     names = dataset.stream.sensor_names
     if name == "horde":
         return HordeDetector(config, dataset, steps)
+    if name == "horde_td":
+        return HordeTDDetector(config, dataset, steps)
     if name == "rolling":
         return ReadingDetector(name, RollingRule(), names, steps.snapshot_every, config.attribution_ratio, "threshold",
                                config.calibration_confidence)

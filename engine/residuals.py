@@ -1,0 +1,354 @@
+"""Residual detection on the Horde's TD errors (pure numpy).
+
+Each GVF of the Horde predicts one sensor; its TD error ``delta_i = c_i + gamma V_i(s') - V_i(s)``
+is that prediction's residual at every step. A healthy sensor's residuals keep a level and a
+spread that the calibration stretch shows; a faulty one's move: a bias, a drift or a stuck
+level shifts their mean, noise raises their spread, a flat line can lower it. A disturbance
+every sensor shares (a protective stop, the robot starting to move) moves every GVF's
+residuals at once, so each window statistic is taken relative to the median GVF's (common-mode
+cancelling), then standardised by its own healthy level and scale, fitted once and frozen: the
+faulty sensor is also an input of the coder, so the Horde partly learns the fault and its
+residuals fade; a baseline that kept adapting would fade with them.
+
+:class:`TDResidualMonitor` is fed one TD-error vector per learned reading
+(:attr:`engine.pipeline.LearnedReading.td_errors`, ``None`` when no step was taken) and keeps a
+window of the last ``window_s`` seconds of device time (the sample period is not assumed: the
+readings' own times are used).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["TDResidualMonitor", "ResidualScore", "RESIDUAL_KINDS", "COMPONENTS"]
+
+#: The window statistics, one row each of :meth:`TDResidualMonitor.features`.
+COMPONENTS = ("mean", "spread")
+#: What each kind means: the windowed mean residual moved (a bias, a drift, a stuck level), the
+#: residuals' spread rose (noise, a broken sensor) or fell (a flat line).
+RESIDUAL_KINDS = {"biased": "drifting/biased", "noisy": "noisy/broken", "flat": "flat/stuck"}
+
+
+@dataclass
+class ResidualScore:
+    """One evaluation of the window against the frozen healthy statistics.
+
+    ``components``: ``(2, n)`` standardised statistics (rows :data:`COMPONENTS`: the windowed
+    mean residual and the log spread, each relative to the median GVF, minus its healthy level,
+    over its healthy scale). ``statistics``: signed, per sensor, the component of larger magnitude;
+    ``kinds``: per sensor, ``"biased"`` (mean), ``"noisy"`` (spread up) or ``"flat"`` (spread down).
+    Once both thresholds are set, "larger" is in units of each component's threshold.
+    ``device_statistic``: the largest ``|z|``; ``component_statistics``: the largest ``|z|`` per
+    component (what each component's threshold is calibrated on); ``thresholds``: per component.
+    ``implicated``: sensors with a component at or beyond its threshold and within the attribution
+    ratio of that component's strongest sensor, strongest (in threshold units) first. ``covered_s``:
+    device seconds the window spans; ``samples``: TD-error vectors in it.
+    """
+
+    t: float
+    components: np.ndarray
+    statistics: np.ndarray
+    kinds: list[str]
+    device_statistic: float
+    component_statistics: np.ndarray
+    thresholds: np.ndarray
+    implicated: list[int] = field(default_factory=list)
+    covered_s: float = 0.0
+    samples: int = 0
+    sensor_names: tuple[str, ...] = ()
+
+    def evidence(self, sensor: int) -> str:
+        """A sentence for an operator: what moved, by how much, over how long."""
+        z = float(self.statistics[sensor])
+        name = self.sensor_names[sensor] if self.sensor_names else f"sensor {sensor}"
+        what = "prediction error" if self.kinds[sensor] == "biased" else "prediction-error spread"
+        side = "above" if z >= 0 else "below"
+        return (f"{name}: {what} {abs(z):.1f} healthy standard deviations {side} its level "
+                f"for {self.covered_s:.0f} s ({RESIDUAL_KINDS[self.kinds[sensor]]})")
+
+
+def _positive(name: str, value) -> float:
+    value = float(value)
+    if not value > 0 or not math.isfinite(value):  # NaN fails too
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return value
+
+
+class TDResidualMonitor:
+    """Windowed TD-error residuals per GVF, common-mode cancelled and standardised by healthy statistics.
+
+    Per sensor ``i``, over the TD errors of the last ``window_s`` seconds of device time:
+
+    * *mean*: ``m_i - median_j m_j``, with ``m_i`` the window's mean TD error of GVF ``i``;
+    * *spread*: ``log(s_i + spread_floor) - median_j log(s_j + spread_floor)``, with ``s_i`` the
+      window's standard deviation of GVF ``i``'s TD errors.
+
+    :meth:`fit` sets each component's healthy level (median) and scale (standard deviation, at
+    least ``min_relative_scale`` x the median sensor's scale of that component) from window
+    statistics taken on a healthy stretch, and freezes them. :meth:`score` standardises the
+    current window: ``z = (x - level) / scale``. A sensor's statistic is its component of larger
+    ``|z|``, signed; its kind ``"biased"`` (the mean), ``"noisy"`` (spread, ``z > 0``) or
+    ``"flat"`` (spread, ``z < 0``). The device statistic is the largest ``|z|``; a sensor is
+    implicated when a component's ``|z|`` reaches that component's threshold (:attr:`thresholds`)
+    and at least ``attribution_ratio`` x that component's largest over the sensors.
+
+    The window is emptied at a new episode (``new_episode=True``: the pipeline's ``after_gap``)
+    and when time goes backwards; a reading without a TD error (the first of an episode, a skipped
+    one) adds nothing. The window is scored once it spans at least ``min_coverage`` x
+    ``window_s`` seconds and holds ``min_samples`` TD-error vectors.
+
+    Parameters
+    ----------
+    n_sensors
+        GVFs (one per sensor), at least 3 (a median of fewer cancels nothing).
+    window_s
+        The window, in seconds of device time.
+    min_coverage
+        Fraction of ``window_s`` the window must span to be scored, in ``(0, 1]``.
+    min_samples
+        TD-error vectors the window must hold to be scored, at least 2.
+    spread_floor
+        Added to each standard deviation before its log (cumulants are normalised into
+        ``[0, 1)``, so TD errors are of order 0.01-0.1; a flat sensor's are 0).
+    min_relative_scale
+        Each sensor's healthy scale is at least this fraction of the median sensor's, per
+        component (a sensor that never moved in the healthy stretch is not infinitely sensitive).
+    attribution_ratio
+        Implicated sensors are within this fraction of the strongest, in ``(0, 1]``.
+    sensor_names
+        Optional, for evidence strings.
+
+    Attributes
+    ----------
+    thresholds
+        ``(2,)``: per component, the ``|z|`` at which a sensor is implicated (``inf`` until set).
+        The components behave differently on healthy data (the spread moves with protective
+        stops and with the learner settling; the mean hardly), so each gets its own: calibrate
+        each on its :attr:`ResidualScore.component_statistics` for half the false-alarm rate
+        with :func:`engine.calibration.calibrate_threshold`.
+    level, scale
+        ``(2, n)``: the frozen healthy statistics (None before :meth:`fit`).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> monitor = TDResidualMonitor(5, window_s=10.0)
+    >>> healthy = []
+    >>> for k in range(600):   # 0.5 s readings, 5 min
+    ...     monitor.update(0.5 * k, rng.normal(0.0, 0.02, 5) + 0.01 * np.sin(k / 40))
+    ...     features = monitor.features()
+    ...     if features is not None:
+    ...         healthy.append(features)
+    >>> monitor = monitor.fit(healthy)
+    >>> monitor.thresholds = np.array([6.0, 6.0])
+    >>> for k in range(600, 640):  # sensor 2's residuals get a bias of 0.03; every GVF's a common 0.05
+    ...     monitor.update(0.5 * k, rng.normal(0.0, 0.02, 5) + 0.05 + np.array([0, 0, 0.03, 0, 0]))
+    >>> score = monitor.score()
+    >>> score.implicated, score.kinds[2], bool(score.device_statistic > 6.0)
+    ([2], 'biased', True)
+    >>> score.evidence(2)
+    'sensor 2: prediction error 8.3 healthy standard deviations above its level for 10 s (drifting/biased)'
+    >>> again = TDResidualMonitor.from_state_dict(monitor.state_dict())
+    >>> again.update(320.0, np.zeros(5)); monitor.update(320.0, np.zeros(5))
+    >>> bool(np.array_equal(again.score().components, monitor.score().components))
+    True
+
+    References
+    ----------
+    Sutton, Modayil, Delp, Degris, Pilarski, White & Precup (2011). Horde: a scalable real-time
+    architecture for learning knowledge from unsupervised sensorimotor interaction. AAMAS.
+    Isermann (2006). Fault-Diagnosis Systems: An Introduction from Fault Detection to Fault
+    Tolerance. Springer (residual generation and evaluation).
+    Basseville & Nikiforov (1993). Detection of Abrupt Changes: Theory and Application.
+    Prentice Hall (changes in the mean and in the variance of residuals).
+    """
+
+    def __init__(self, n_sensors: int, window_s: float = 60.0, min_coverage: float = 0.5, min_samples: int = 5,
+                 spread_floor: float = 1e-4, min_relative_scale: float = 0.1, attribution_ratio: float = 0.5,
+                 sensor_names: Sequence[str] | None = None):
+        if int(n_sensors) != n_sensors or n_sensors < 3:
+            raise ValueError(f"n_sensors must be an integer >= 3 (the median of fewer cancels nothing), "
+                             f"got {n_sensors!r}")
+        self.n_sensors = int(n_sensors)
+        self.window_s = _positive("window_s", window_s)
+        self.min_coverage = float(min_coverage)
+        if not 0 < self.min_coverage <= 1:
+            raise ValueError(f"min_coverage must be in (0, 1], got {min_coverage!r}")
+        if int(min_samples) != min_samples or min_samples < 2:
+            raise ValueError(f"min_samples must be an integer >= 2, got {min_samples!r}")
+        self.min_samples = int(min_samples)
+        self.spread_floor = _positive("spread_floor", spread_floor)
+        self.min_relative_scale = float(min_relative_scale)
+        if not 0 <= self.min_relative_scale <= 1:
+            raise ValueError(f"min_relative_scale must be in [0, 1], got {min_relative_scale!r}")
+        self.attribution_ratio = float(attribution_ratio)
+        if not 0 < self.attribution_ratio <= 1:
+            raise ValueError(f"attribution_ratio must be in (0, 1], got {attribution_ratio!r}")
+        if sensor_names is not None and len(sensor_names) != self.n_sensors:
+            raise ValueError(f"sensor_names has {len(sensor_names)} names for {self.n_sensors} sensors")
+        self.sensor_names = tuple(sensor_names) if sensor_names is not None else ()
+        self._thresholds = np.full(len(COMPONENTS), math.inf)
+        self.level: np.ndarray | None = None
+        self.scale: np.ndarray | None = None
+        self.resets = 0
+        self._times: deque[float] = deque()
+        self._errors: deque[np.ndarray] = deque()
+
+    # ------------------------------------------------------------------ streaming
+    @property
+    def thresholds(self) -> np.ndarray:
+        return self._thresholds
+
+    @thresholds.setter
+    def thresholds(self, value) -> None:
+        thresholds = np.array(value, dtype=np.float64).reshape(-1)
+        if thresholds.shape != (len(COMPONENTS),) or np.any(np.isnan(thresholds)) or np.any(thresholds <= 0):
+            raise ValueError(f"thresholds must be {len(COMPONENTS)} positive numbers (inf: unset), got {value!r}")
+        self._thresholds = thresholds
+
+    @property
+    def fitted(self) -> bool:
+        return self.level is not None
+
+    def reset_window(self) -> None:
+        """Forget the window (a new episode): the next statistics start from the next TD error."""
+        self._times.clear()
+        self._errors.clear()
+        self.resets += 1
+
+    def update(self, t: float, td_errors, new_episode: bool = False) -> None:
+        """One reading at device time ``t``: its TD errors (None: no step was taken)."""
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t!r}")
+        if new_episode or (self._times and t < self._times[-1]):
+            self.reset_window()
+        if td_errors is None:
+            return
+        errors = np.array(td_errors, dtype=np.float64).reshape(-1)
+        if errors.size != self.n_sensors:
+            raise ValueError(f"expected {self.n_sensors} TD errors, got {errors.size}")
+        if not np.all(np.isfinite(errors)):
+            raise ValueError(f"TD errors must be finite; not at sensors {np.flatnonzero(~np.isfinite(errors)).tolist()}")
+        self._times.append(t)
+        self._errors.append(errors)
+        self._trim(t)
+
+    def learn(self, learned) -> None:
+        """Feed an :class:`engine.pipeline.LearnedReading` (its ``t``, ``td_errors`` and ``after_gap``)."""
+        self.update(learned.t, learned.td_errors, new_episode=bool(learned.after_gap))
+
+    def _trim(self, now: float) -> None:
+        while self._times and self._times[0] <= now - self.window_s:
+            self._times.popleft()
+            self._errors.popleft()
+
+    @property
+    def samples(self) -> int:
+        return len(self._times)
+
+    @property
+    def covered_s(self) -> float:
+        """Device seconds between the window's first and last TD error."""
+        return self._times[-1] - self._times[0] if self._times else 0.0
+
+    def ready(self) -> bool:
+        """Whether the window is full enough to be scored."""
+        return self.samples >= self.min_samples and self.covered_s >= self.min_coverage * self.window_s
+
+    def features(self) -> np.ndarray | None:
+        """The window's statistics, ``(2, n)`` (rows :data:`COMPONENTS`), relative to the median
+        GVF; None while the window is not :meth:`ready`."""
+        if not self.ready():
+            return None
+        errors = np.array(self._errors)
+        mean = errors.mean(axis=0)
+        spread = np.log(errors.std(axis=0) + self.spread_floor)
+        return np.vstack([mean - np.median(mean), spread - np.median(spread)])
+
+    # ------------------------------------------------------------------ healthy statistics
+    def fit(self, healthy_features) -> "TDResidualMonitor":
+        """Freeze each component's healthy level and scale from window statistics of a healthy
+        stretch (``(k, 2, n)``: :meth:`features` taken there, at least 2)."""
+        samples = np.asarray(healthy_features, dtype=np.float64)
+        if samples.ndim != 3 or samples.shape[1:] != (2, self.n_sensors):
+            raise ValueError(f"expected (k, 2, {self.n_sensors}) window statistics, got shape {samples.shape}")
+        if samples.shape[0] < 2:
+            raise ValueError(f"fit needs at least 2 window statistics, got {samples.shape[0]}")
+        if not np.all(np.isfinite(samples)):
+            raise ValueError("the healthy window statistics must be finite")
+        level = np.median(samples, axis=0)
+        scale = samples.std(axis=0)
+        floor = self.min_relative_scale * np.median(scale, axis=1, keepdims=True)
+        scale = np.maximum(scale, np.maximum(floor, 1e-12))
+        self.level, self.scale = level, scale
+        return self
+
+    def score(self) -> ResidualScore | None:
+        """The current window against the healthy statistics; None while not :meth:`ready`."""
+        if not self.fitted:
+            raise ValueError("the monitor is not fitted: call fit() on a healthy stretch's window statistics first")
+        features = self.features()
+        if features is None:
+            return None
+        z = (features - self.level) / self.scale
+        magnitude = np.abs(z)
+        per_component = magnitude.max(axis=1)
+        thresholds = self.thresholds
+        # Each component in units of its own threshold (both unset: in healthy standard deviations).
+        units = magnitude / thresholds[:, None] if np.all(np.isfinite(thresholds)) else magnitude
+        component = np.argmax(units, axis=0)  # ties: the mean
+        sensors = np.arange(self.n_sensors)
+        statistics = z[component, sensors]
+        kinds = ["biased" if c == 0 else ("noisy" if s > 0 else "flat") for c, s in zip(component, statistics)]
+        beyond = (magnitude >= thresholds[:, None]) & (magnitude >= self.attribution_ratio * per_component[:, None])
+        chosen = np.flatnonzero(beyond.any(axis=0))
+        strength = units[component, sensors]
+        implicated = [int(i) for i in chosen[np.argsort(-strength[chosen], kind="stable")]]
+        return ResidualScore(self._times[-1], z, statistics, kinds, float(magnitude.max()), per_component,
+                             thresholds.copy(), implicated, self.covered_s, self.samples, self.sensor_names)
+
+    # ------------------------------------------------------------------ saving
+    PARAMETERS = ("n_sensors", "window_s", "min_coverage", "min_samples", "spread_floor", "min_relative_scale",
+                  "attribution_ratio")
+
+    def state_dict(self) -> dict:
+        """Parameters, frozen statistics, threshold and the window (numpy arrays and plain values)."""
+        return {**{name: getattr(self, name) for name in self.PARAMETERS},
+                "sensor_names": list(self.sensor_names), "thresholds": self.thresholds.copy(),
+                "level": None if self.level is None else self.level.copy(),
+                "scale": None if self.scale is None else self.scale.copy(), "resets": int(self.resets),
+                "times": np.array(self._times, dtype=np.float64),
+                "errors": np.array(self._errors, dtype=np.float64).reshape(-1, self.n_sensors)}
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> "TDResidualMonitor":
+        missing = set(cls.PARAMETERS) | {"thresholds", "level", "scale", "times", "errors"}
+        missing -= set(state)
+        if missing:
+            raise ValueError(f"the state lacks {sorted(missing)}")
+        monitor = cls(**{name: state[name] for name in cls.PARAMETERS},
+                      sensor_names=state.get("sensor_names") or None)
+        monitor.thresholds = state["thresholds"]
+        if state["level"] is not None:
+            monitor.level = np.array(state["level"], dtype=np.float64)
+            monitor.scale = np.array(state["scale"], dtype=np.float64)
+            if monitor.level.shape != (2, monitor.n_sensors) or monitor.scale.shape != monitor.level.shape:
+                raise ValueError(f"level and scale must be (2, {monitor.n_sensors})")
+        monitor.resets = int(state.get("resets", 0))
+        times = np.asarray(state["times"], dtype=np.float64).reshape(-1)
+        errors = np.asarray(state["errors"], dtype=np.float64).reshape(-1, monitor.n_sensors)
+        if times.size != errors.shape[0]:
+            raise ValueError(f"the window has {times.size} times and {errors.shape[0]} TD-error vectors")
+        monitor._times = deque(float(t) for t in times)
+        monitor._errors = deque(row.copy() for row in errors)
+        return monitor
+
+    def __repr__(self) -> str:
+        return (f"TDResidualMonitor(n_sensors={self.n_sensors}, window_s={self.window_s:g}, "
+                f"fitted={self.fitted}, thresholds={self.thresholds.tolist()}, samples={self.samples})")
