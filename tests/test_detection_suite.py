@@ -87,7 +87,7 @@ def test_calibration_never_sees_evaluation_data():
     suite.run_method(Spy(), dataset, runs[:3], profile, TINY)
     assert min(t for _, t in SEEN) == times[dataset.split]
     # The real methods: each records the row ranges it was fitted and calibrated on.
-    for method in ("horde", "rolling", "pca", "adwin"):
+    for method in ("horde", "horde_td", "rolling", "pca", "adwin"):
         detector = suite.make_detector(method, TINY, dataset, steps)
         info = suite.calibrate_detector(detector, dataset, steps, TINY)
         assert info["calibrated_on_rows"] == [steps.baseline_step, dataset.split], method
@@ -96,6 +96,33 @@ def test_calibration_never_sees_evaluation_data():
             policy = detector.monitor.policy
             assert policy.detector.threshold == info["threshold"] and policy.detector.baseline is not None
             assert detector.monitor.pipeline.snapshot_every == steps.snapshot_every
+        if method == "horde_td":  # fitted after the warm-up, thresholds on the rest of the calibration stretch
+            assert info["fitted_on_rows"] == [steps.warmup_steps, steps.baseline_step]
+            assert detector.residuals.fitted and np.all(np.isfinite(detector.residuals.thresholds))
+            assert list(detector.residuals.thresholds) == [info["threshold"]["mean"], info["threshold"]["spread"]]
+
+
+def test_horde_td_runs_on_the_service_horde_s_own_td_errors():
+    """horde_td learns through the service's monitor (one learner: its TD errors feed the residuals),
+    and runs the whole suite on a tiny configuration."""
+    from dataclasses import replace
+
+    dataset = synthetic()
+    config = replace(TINY, methods=("horde_td",), td_window_s=30.0)
+    steps = suite.detector_steps(config, dataset)
+    detector = suite.make_detector("horde_td", config, dataset, steps)
+    seen = []
+    learn = detector.monitor.pipeline.learn
+    detector.monitor.pipeline.learn = lambda t, values: seen.append(t) or learn(t, values)
+    suite.calibrate_detector(detector, dataset, steps, config)
+    assert len(seen) == dataset.split and detector.monitor.pipeline.steps == dataset.split - 1
+    assert detector.residuals.window_s == 30.0 and detector.residuals.samples > 0
+    result = suite.run_dataset(dataset, config, log=lambda message: None)
+    scored = result["methods"]["horde_td"]
+    assert set(scored["classes"]) == set(FAULT_SUITE)
+    assert all(c["runs"] == 2 * TINY.onsets * 2 for c in scored["classes"].values())
+    for raw in scored["raw_runs"]:
+        assert all(alert["kind"] in ("rising", "falling") for alert in raw["fired"])
 
 
 def test_the_false_alarm_upper_bound():
