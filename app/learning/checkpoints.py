@@ -44,7 +44,7 @@ import logging
 import zipfile
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 from sqlalchemy import delete, func, select
@@ -381,15 +381,18 @@ def restore_newest(session: Session, pipeline: HordePipeline, device_id: int) ->
 
 def save_checkpoint(session_factory: sessionmaker[Session], device_id: int, seq: int, steps: int,
                     encoded: EncodedCheckpoint, base_id: int | None, detector_state: dict,
-                    kept: int) -> CheckpointInfo:
+                    kept: int, fence: Callable[[Session], None] | None = None) -> CheckpointInfo:
     """Store a checkpoint (a delta on ``base_id``), then keep the ``kept`` newest restorable
     checkpoints and the chains they need.
 
-    Raises :class:`BrokenChain` (storing nothing) if a delta's base is not there.
+    Raises :class:`BrokenChain` (storing nothing) if a delta's base is not there; whatever
+    ``fence`` raises (called first in the transaction: a worker's lease check), storing nothing.
     """
     if (encoded.kind == DELTA) != (base_id is not None):
         raise ValueError(f"a {encoded.kind} checkpoint with base {base_id}")
     with session_factory() as session:
+        if fence is not None:
+            fence(session)
         if base_id is not None and session.scalar(select(Checkpoint.id).where(
                 Checkpoint.id == base_id, Checkpoint.device_id == device_id)) is None:
             raise BrokenChain(f"base checkpoint {base_id} of device {device_id} is gone")
@@ -417,7 +420,8 @@ def list_checkpoints(session: Session, device_id: int) -> list[CheckpointRead]:
     return [CheckpointRead(**row._mapping) for row in rows]
 
 
-def prune_readings(session_factory: sessionmaker[Session], device_id: int, retention_seconds: float) -> int:
+def prune_readings(session_factory: sessionmaker[Session], device_id: int, retention_seconds: float,
+                   fence: Callable[[Session], None] | None = None) -> int:
     """Delete readings older than the retention window and covered by the oldest restorable checkpoint.
 
     The oldest, not the newest: should the newest checkpoint fail to load, an older one
@@ -425,6 +429,8 @@ def prune_readings(session_factory: sessionmaker[Session], device_id: int, reten
     nothing. Predictions go with their readings.
     """
     with session_factory() as session:
+        if fence is not None:
+            fence(session)
         covered = oldest_restorable_seq(_metas(session, device_id))
         if covered is None:
             return 0

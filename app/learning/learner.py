@@ -15,6 +15,13 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
 5. A checkpoint is a delta on the learner's previous one only when that one is the device's
    newest and what this learner stored or restored; the pipeline's changed rows are cleared
    only once the checkpoint is committed, so a failed write never loses a row.
+6. With a ``fence`` (a learner in a ``hordewatch worker``, :class:`app.fleet.service.Fence`),
+   every transaction that writes (the restore's deletions, derived rows and alerts,
+   baselines, checkpoints, pruning) first checks the device's lease is still the learner's
+   epoch; a refused write (:class:`app.fleet.service.LeaseLost`) rolls back whole and the
+   learner stops ("fenced"), writing nothing more: another worker has the device and
+   continues from the last committed checkpoint. Without a fence (the server's own learners)
+   nothing is checked.
 
 Each learner drives one :class:`engine.monitoring.HordeMonitor` (the engine's
 :class:`~engine.pipeline.HordePipeline` and :class:`~engine.monitoring.BaselinePolicy`),
@@ -40,6 +47,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.alerts.service import AlertTransition, observe_conditions
 from app.config import Settings
 from app.database import utc_now
+from app.fleet.service import LeaseLost
 from app.ingest.models import VALUES_DTYPE, Reading
 from app.learning import checkpoints
 from app.learning.checkpoints import ChainPosition, CheckpointInfo
@@ -79,8 +87,12 @@ class DeviceLearner:
 
     def __init__(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict,
                  settings: Settings, session_factory: sessionmaker[Session],
-                 on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None):
+                 on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None,
+                 fence: Callable[[Session], None] | None = None):
         self.device_id = device_id
+        # Called inside every writing transaction, before it writes (invariant 6); None: no check.
+        self.fence = fence
+        self.writes_refused = 0
         self.on_alert_transitions = on_alert_transitions
         self.sensors = sensors
         self.profile = profile
@@ -127,6 +139,9 @@ class DeviceLearner:
     def stop(self, final_checkpoint: bool = True, timeout: float | None = None) -> None:
         self.begin_stop(final_checkpoint)
         self._thread.join(timeout)
+
+    def is_alive(self) -> bool:
+        return self._thread.is_alive()
 
     def request(self, action: Callable[[], Any]) -> concurrent.futures.Future:
         """Run ``action`` on the learner thread between chunks; the future gets its result."""
@@ -189,6 +204,13 @@ class DeviceLearner:
             if self._final_checkpoint and self.steps > self._last_checkpoint_steps:
                 self._write_checkpoint()
             self.state = "stopped"
+        except LeaseLost as error:  # another worker has the device: stop, write nothing more
+            self.writes_refused += 1
+            self.state = "fenced"
+            self.error = str(error)
+            log.warning("learner of device %s stops: %s", self.device_id, error)
+            while not self._requests.empty():
+                self._requests.get()[1].set_exception(RuntimeError(self.error))
         except Exception as error:  # a learner failure must not take the server down
             self.state = "failed"
             self.error = f"{type(error).__name__}: {error}"
@@ -215,6 +237,10 @@ class DeviceLearner:
         time.sleep(1.0)
         self._restore_when_database_answers()
 
+    def _check_fence(self, session: Session) -> None:
+        if self.fence is not None:
+            self.fence(session)
+
     def _new_monitor(self) -> HordeMonitor:
         profile = self.profile if isinstance(self.profile, EngineProfile) else EngineProfile.from_dict(self.profile)
         return monitor_for(self.sensors, self.settings, profile)
@@ -235,6 +261,7 @@ class DeviceLearner:
                 base = restored.position if restored.newest else None
             else:
                 covered = -1
+            self._check_fence(session)
             # Derived rows after the checkpoint may exist (a kill between their commit and
             # the next checkpoint): replay writes them again, bit for bit. Baselines are
             # derived too (fitted at the end of the warm-up sample); a baseline captured or
@@ -289,6 +316,7 @@ class DeviceLearner:
         self.steps_learned_total += pipeline.steps - steps_before
         transitions: list[AlertTransition] = []
         with self.session_factory() as session:
+            self._check_fence(session)
             monitoring.store_derived(session, predictions, snapshots)
             for row, observation, version, conditions in judged:  # in snapshot order: alerts run on device time
                 if observation.fitted is not None:
@@ -322,6 +350,7 @@ class DeviceLearner:
             with self.model_lock:
                 fitted = monitor.policy.capture(log_means)
                 version = monitor.issue_version()
+            self._check_fence(session)
             monitoring.retire_active_baseline(session, self.device_id)
             newest = recent[-1]
             # seq: the model's, so that a restart from an older checkpoint drops it with the rest.
@@ -339,6 +368,7 @@ class DeviceLearner:
         The open step-size alerts were judged against the retired baseline: they resolve now
         (an operator resets after a repair, or to accept a new normal)."""
         with self.session_factory() as session:
+            self._check_fence(session)
             with self.model_lock:
                 self.monitor.policy.reset(self.monitor.pipeline.steps)
             monitoring.retire_active_baseline(session, self.device_id)
@@ -390,13 +420,13 @@ class DeviceLearner:
         try:
             info = checkpoints.save_checkpoint(self.session_factory, self.device_id, seq, steps, encoded,
                                                base.checkpoint_id if kind == checkpoints.DELTA else None,
-                                               detector_state, kept)
+                                               detector_state, kept, fence=self.fence)
         except checkpoints.BrokenChain as error:
             log.warning("learner of device %s writes a full checkpoint instead: %s", self.device_id, error)
             with self.model_lock:
                 encoded = checkpoints.encode_full(pipeline, self.learned_seq)
             info = checkpoints.save_checkpoint(self.session_factory, self.device_id, seq, steps, encoded, None,
-                                               detector_state, kept)
+                                               detector_state, kept, fence=self.fence)
         pipeline.mark_saved()
         self._checkpoint_base = ChainPosition(
             info.id, 0 if info.kind == checkpoints.FULL else base.deltas_since_full + 1)
@@ -408,4 +438,5 @@ class DeviceLearner:
         if time.monotonic() - self._last_prune_time < self.settings.prune_every_seconds:
             return
         self._last_prune_time = time.monotonic()
-        checkpoints.prune_readings(self.session_factory, self.device_id, self.settings.retention_seconds)
+        checkpoints.prune_readings(self.session_factory, self.device_id, self.settings.retention_seconds,
+                                   fence=self.fence)

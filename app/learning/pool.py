@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from typing import Callable, Protocol
 
 import numpy as np
@@ -49,17 +50,19 @@ class LearnerPool:
         self._learners: dict[int, DeviceLearner] = {}
         self._lock = threading.Lock()
 
-    def start(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict) -> DeviceLearner:
+    def start(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict,
+              fence: Callable[[Session], None] | None = None) -> DeviceLearner:
+        """Start a device's learner; ``fence``: checked in each of its writing transactions (a worker's lease)."""
         with self._lock:
             learner = DeviceLearner(device_id, sensors, profile, self.settings, self.session_factory,
-                                    self.on_alert_transitions)
+                                    self.on_alert_transitions, fence=fence)
             self._learners[device_id] = learner
         learner.start()
         return learner
 
-    def start_device(self, device: DeviceLike) -> DeviceLearner:
+    def start_device(self, device: DeviceLike, fence: Callable[[Session], None] | None = None) -> DeviceLearner:
         """Start the learner of a device row (its sensors and stored engine profile)."""
-        return self.start(device.id, device.sensors, device.engine_profile)
+        return self.start(device.id, device.sensors, device.engine_profile, fence)
 
     def get(self, device_id: int) -> DeviceLearner | None:
         return self._learners.get(device_id)
@@ -80,6 +83,27 @@ class LearnerPool:
             learner = self._learners.pop(device_id, None)
         if learner is not None:
             learner.stop(final_checkpoint=False)
+
+    def abandon(self, device_id: int) -> DeviceLearner | None:
+        """Tell a device's learner to stop without a final checkpoint, and forget it without
+        waiting (a worker that lost the lease: whatever it still tries to write is fenced)."""
+        with self._lock:
+            learner = self._learners.pop(device_id, None)
+        if learner is not None:
+            learner.begin_stop(final_checkpoint=False)
+        return learner
+
+    def stop_some(self, device_ids, timeout: float | None = None) -> list[DeviceLearner]:
+        """Stop these devices' learners with final checkpoints, in parallel; wait at most
+        ``timeout`` seconds in all. Returns those still running after it."""
+        with self._lock:
+            learners = [self._learners.pop(device_id) for device_id in list(device_ids) if device_id in self._learners]
+        for learner in learners:  # all at once: the final checkpoints are written in parallel
+            learner.begin_stop()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for learner in learners:
+            learner.stop(timeout=None if deadline is None else max(0.0, deadline - time.monotonic()))
+        return [learner for learner in learners if learner.is_alive()]
 
     def stop_all(self) -> None:
         with self._lock:

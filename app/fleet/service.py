@@ -1,0 +1,195 @@
+"""Leases and fencing: which worker learns which device, with the database as the coordinator.
+
+A device's lease row has an ``owner`` (a worker id, None when free), an ``epoch`` and an
+``expires_at``. The rules, each one statement or one transaction:
+
+- **claim**: a worker takes free or expired leases with one conditional ``UPDATE``; each one
+  taken gets ``epoch + 1``. On Postgres the rows are picked with ``SELECT ... FOR UPDATE SKIP
+  LOCKED`` (workers claiming at once take different rows, none waits on another); on SQLite
+  the single writer serialises the statement.
+- **renew**: the owner pushes ``expires_at`` forward for the leases it holds (owner and epoch
+  both still its own); those it no longer holds come back as lost.
+- **release**: the owner frees its leases (after its final checkpoints); the next claim
+  increments the epoch as after an expiry.
+- **fence**: every derived write (predictions, snapshots, baselines, alerts, checkpoints,
+  pruning) calls :func:`check_fence` inside its own transaction, before it writes. It raises
+  :class:`LeaseLost` unless the lease is still (owner, epoch); and it holds the lease row until
+  the transaction ends (Postgres: ``FOR SHARE``, which a claim's ``UPDATE`` must wait for;
+  SQLite: a no-op conditional ``UPDATE``, which takes the database's one write lock), so a
+  takeover commits either before the write (which is then refused) or after it (and the new
+  owner's restore sees it and replays over it). An expired lease nobody took is still the
+  writer's: expiry only lets others claim it, the epoch decides who may write.
+
+Times are the workers' clocks (``now``): skew between hosts shortens or lengthens a lease by
+the skew, it never lets two epochs write (the fence compares epochs, not times). Keep
+``lease_seconds`` well above the skew.
+
+Balance: a worker holds at most ``ceil(devices / live workers)`` (:func:`fair_share`); live
+workers are those whose heartbeat row (``workers``) has not expired. A worker heartbeats in the
+same transaction as it renews, with the same expiry, so a dead worker stops counting exactly
+when its leases become claimable.
+
+Every function takes the caller's session and flushes; the caller commits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+from sqlalchemy import delete, func, insert, select, text, update
+from sqlalchemy.orm import Session
+
+from app.devices.models import Device
+from app.fleet.models import Lease, Worker
+
+#: The Postgres channel a server notifies when a device is created: workers listening on it
+#: poll their leases at once instead of at their next poll.
+DEVICES_CHANNEL = "hordewatch_devices"
+
+
+class LeaseLost(RuntimeError):
+    """A write refused: the device's lease is no longer held by this writer's (owner, epoch)."""
+
+    def __init__(self, device_id: int, owner: str, epoch: int, found_owner: str | None, found_epoch: int | None):
+        self.device_id, self.owner, self.epoch = device_id, owner, epoch
+        self.found_owner, self.found_epoch = found_owner, found_epoch
+        found = "no lease" if found_epoch is None else f"owner {found_owner!r} at epoch {found_epoch}"
+        super().__init__(f"device {device_id}: write refused, the lease of {owner!r} at epoch {epoch} is gone "
+                         f"({found})")
+
+
+@dataclass(frozen=True)
+class Fence:
+    """What a learner's writes are checked against: callable on the write's session."""
+
+    device_id: int
+    owner: str
+    epoch: int
+
+    def __call__(self, session: Session) -> None:
+        check_fence(session, self.device_id, self.owner, self.epoch)
+
+
+def _dialect(session: Session) -> str:
+    return session.get_bind().dialect.name
+
+
+def check_fence(session: Session, device_id: int, owner: str, epoch: int) -> None:
+    """Raise :class:`LeaseLost` unless the device's lease is (owner, epoch); call it inside the
+    transaction of the write it guards, before writing. The lease row stays locked against a
+    takeover until that transaction ends."""
+    if _dialect(session) == "sqlite":
+        held = session.execute(update(Lease).where(Lease.device_id == device_id, Lease.owner == owner,
+                                                   Lease.epoch == epoch).values(epoch=Lease.epoch)
+                               .execution_options(synchronize_session=False)).rowcount
+        if held == 1:
+            return
+        found = session.execute(select(Lease.owner, Lease.epoch).where(Lease.device_id == device_id)).first()
+    else:
+        found = session.execute(select(Lease.owner, Lease.epoch).where(Lease.device_id == device_id)
+                                .with_for_update(read=True)).first()
+        if found is not None and found.owner == owner and found.epoch == epoch:
+            return
+    raise LeaseLost(device_id, owner, epoch, found.owner if found else None, found.epoch if found else None)
+
+
+# --------------------------------------------------------------------------- leases
+def ensure_leases(session: Session) -> int:
+    """Give every device without a lease row a free one (epoch 0); returns how many were added."""
+    missing = select(Device.id).where(~select(Lease.device_id).where(Lease.device_id == Device.id).exists())
+    if _dialect(session) == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert as pg_insert
+
+        statement = pg_insert(Lease).from_select(["device_id"], missing).on_conflict_do_nothing()
+    else:
+        from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+
+        statement = sqlite_insert(Lease).from_select(["device_id"], missing).on_conflict_do_nothing()
+    return session.execute(statement).rowcount or 0
+
+
+def claim(session: Session, worker_id: str, now: datetime, lease_seconds: float, limit: int) -> dict[int, int]:
+    """Take up to ``limit`` free or expired leases; returns {device_id: new epoch}."""
+    if limit <= 0:
+        return {}
+    claimable = (select(Lease.device_id)
+                 .where((Lease.owner.is_(None)) | (Lease.expires_at.is_(None)) | (Lease.expires_at < now))
+                 .order_by(Lease.device_id).limit(limit)
+                 .with_for_update(skip_locked=True))  # (SQLite renders no FOR UPDATE: one writer anyway)
+    rows = session.execute(
+        update(Lease).where(Lease.device_id.in_(claimable.scalar_subquery()))
+        .values(owner=worker_id, epoch=Lease.epoch + 1, expires_at=now + timedelta(seconds=lease_seconds),
+                acquired_at=now)
+        .returning(Lease.device_id, Lease.epoch)
+        .execution_options(synchronize_session=False)).all()
+    return {device_id: epoch for device_id, epoch in rows}
+
+
+def renew(session: Session, worker_id: str, held: dict[int, int], now: datetime,
+          lease_seconds: float) -> dict[int, int]:
+    """Extend the leases in ``held`` ({device_id: epoch}) still ours at that epoch; returns
+    the lost ones ({device_id: epoch}), taken over or deleted with their device."""
+    if not held:
+        return {}
+    rows = session.execute(
+        update(Lease).where(Lease.owner == worker_id, Lease.device_id.in_(list(held)))
+        .values(expires_at=now + timedelta(seconds=lease_seconds))
+        .returning(Lease.device_id, Lease.epoch)
+        .execution_options(synchronize_session=False)).all()
+    kept = {device_id for device_id, epoch in rows if held.get(device_id) == epoch}
+    return {device_id: epoch for device_id, epoch in held.items() if device_id not in kept}
+
+
+def release(session: Session, worker_id: str, held: dict[int, int]) -> int:
+    """Free the leases in ``held`` ({device_id: epoch}) that are still ours; returns how many."""
+    released = 0
+    for device_id, epoch in held.items():
+        released += session.execute(
+            update(Lease).where(Lease.device_id == device_id, Lease.owner == worker_id, Lease.epoch == epoch)
+            .values(owner=None, expires_at=None)
+            .execution_options(synchronize_session=False)).rowcount
+    return released
+
+
+def leases(session: Session) -> list[Lease]:
+    return list(session.scalars(select(Lease).order_by(Lease.device_id)))
+
+
+def notify_devices_changed(session: Session) -> None:
+    """On Postgres, wake the listening workers (delivered when the caller commits); elsewhere nothing."""
+    if _dialect(session) == "postgresql":
+        session.execute(text(f"NOTIFY {DEVICES_CHANNEL}"))
+
+
+# --------------------------------------------------------------------------- workers, balance
+def heartbeat(session: Session, worker_id: str, now: datetime, lease_seconds: float) -> None:
+    """Say this worker is live until ``now + lease_seconds`` (same expiry as its renewed leases)."""
+    expires = now + timedelta(seconds=lease_seconds)
+    updated = session.execute(update(Worker).where(Worker.id == worker_id)
+                              .values(heartbeat_at=now, expires_at=expires)
+                              .execution_options(synchronize_session=False)).rowcount
+    if not updated:
+        session.execute(insert(Worker).values(id=worker_id, started_at=now, heartbeat_at=now, expires_at=expires))
+    # Workers gone for a while (killed: they never said goodbye) are forgotten.
+    session.execute(delete(Worker).where(Worker.expires_at < now - timedelta(seconds=10 * lease_seconds)))
+
+
+def forget_worker(session: Session, worker_id: str) -> None:
+    session.execute(delete(Worker).where(Worker.id == worker_id))
+
+
+def live_workers(session: Session, now: datetime) -> int:
+    return session.scalar(select(func.count()).select_from(Worker).where(Worker.expires_at >= now))
+
+
+def fair_share(devices: int, live: int) -> int:
+    """The most devices one of ``live`` workers takes: ceil(devices / live)."""
+    return math.ceil(devices / max(1, live))
+
+
+def share_for(session: Session, now: datetime) -> int:
+    """This moment's fair share: ceil(devices with a lease row / live workers)."""
+    devices = session.scalar(select(func.count()).select_from(Lease))
+    return fair_share(devices, live_workers(session, now))
