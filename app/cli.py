@@ -1,4 +1,4 @@
-"""The ``hordewatch`` command: serve, demo, migrate, calibrate, reproduce."""
+"""The ``hordewatch`` command: serve, worker, demo, migrate, calibrate, reproduce."""
 
 from __future__ import annotations
 
@@ -64,6 +64,26 @@ def cmd_serve(args: argparse.Namespace) -> None:
 
     config = _uvicorn_config(settings)
     GracefulServer(config, config.app, settings.shutdown_drain_seconds).run()
+
+
+def cmd_worker(args: argparse.Namespace) -> None:
+    """Learn the devices this process holds leases on, until SIGTERM (app.fleet.worker)."""
+    from app.database import make_engine
+    from app.fleet.worker import run_worker
+    from app.migrations import current_revision, head_revision
+    from app.ops.logging import configure_logging
+
+    settings = get_settings()
+    configure_logging(settings.log_level, settings.log_format, ())
+    engine = make_engine(settings)
+    try:
+        found, head = current_revision(engine), head_revision()
+    finally:
+        engine.dispose()
+    if found != head:  # the server migrates; a worker never changes the schema
+        raise SystemExit(f"hordewatch worker: the database schema is at revision {found}, the code needs {head}: "
+                         "run `hordewatch migrate` (or start `hordewatch serve` first)")
+    run_worker(settings)
 
 
 def cmd_migrate(args: argparse.Namespace) -> None:
@@ -404,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--fault-after", type=int, default=300, metavar="READINGS",
                       help="readings after the baseline at which the fault starts (default 300, ~80 s)")
 
+    commands.add_parser("worker", help="learn devices in this process, holding leases in the database (with "
+                        "HORDEWATCH_LEARNERS=external on the servers); SIGTERM hands them back")
+
     migrate = commands.add_parser("migrate", help="bring the database schema to a revision (default head)")
     migrate.add_argument("--revision", default="head")
     migrate.add_argument("--downgrade", metavar="REVISION", help="downgrade to REVISION instead (e.g. base)")
@@ -439,7 +462,8 @@ def main(argv: list[str] | None = None) -> None:
     if argv and argv[0] == "reproduce":
         return cmd_reproduce(argparse.Namespace(), argv[1:])
     args = build_parser().parse_args(argv)
-    command = {"serve": cmd_serve, "migrate": cmd_migrate, "demo": cmd_demo, "calibrate": cmd_calibrate}[args.command]
+    command = {"serve": cmd_serve, "migrate": cmd_migrate, "demo": cmd_demo, "calibrate": cmd_calibrate,
+               "worker": cmd_worker}[args.command]
     try:
         command(args)
     except ValidationError as error:

@@ -147,6 +147,21 @@ class Settings(EngineSettings):
     )
     prune_every_seconds: float = Field(600.0, gt=0)
 
+    # --- fleet: learning in worker processes (issue 13) --------------------------------
+    learners: Literal["in-process", "external"] = Field(
+        "in-process", description="Who learns: 'in-process', the server's own learner threads (one per device; "
+        "run one server per database); 'external', `hordewatch worker` processes holding leases in the "
+        "database (the server then only stores and serves; its model and baseline requests answer 409).")
+    lease_seconds: float = Field(
+        10.0, gt=0, description="A worker's lease on a device (and its heartbeat) lasts this long unless "
+        "renewed: a worker that died is replaced after at most this plus worker_poll_seconds.")
+    worker_poll_seconds: float = Field(
+        1.0, gt=0, description="How often a worker renews its leases and claims free or expired ones "
+        "(keep it well below lease_seconds).")
+    worker_stop_seconds: float = Field(
+        4.0, gt=0, description="On SIGTERM, longest wait for a worker's final checkpoints before its leases "
+        "are released anyway.")
+
     gil_switch_interval_s: float = Field(
         0.0005, gt=0, description="sys.setswitchinterval of the server (Python's default: 0.005).")
 
@@ -316,6 +331,8 @@ class Settings(EngineSettings):
 
     @model_validator(mode="after")
     def _check_ranges(self) -> "Settings":
+        if self.worker_poll_seconds >= self.lease_seconds:
+            raise ValueError("worker_poll_seconds must be below lease_seconds (a worker renews at each poll)")
         if self.histogram_log10_min >= self.histogram_log10_max:
             raise ValueError("histogram_log10_min must be below histogram_log10_max")
         try:

@@ -17,6 +17,7 @@ from app.alerts.webhooks import WebhookNotifier
 from app.config import Settings
 from app.database import make_engine, make_session_factory
 from app.devices.models import Device
+from app.fleet.service import notify_devices_changed
 from app.ingest.service import IngestHub, ReadingLogWriter
 from app.learning.pool import LearnerPool, warm_up_engine
 from app.migrations import current_revision, head_revision
@@ -73,9 +74,15 @@ class Runtime:
             raise SchemaNotCurrent(
                 f"database schema is at revision {found}, the code needs {head}: run `hordewatch migrate`"
             )
-        warm_up_engine()
         self.notifier.start()
         self.log_writer.start()
+        if self.external_learners:
+            # `hordewatch worker` processes learn, holding leases (app.fleet); this server only
+            # stores and serves, and its learner pool stays empty.
+            self.no_data_watcher.start()
+            log.info("started without learners (HORDEWATCH_LEARNERS=external): workers learn")
+            return
+        warm_up_engine()
         with self.session_factory() as session:
             devices = session.scalars(select(Device).order_by(Device.id)).all()
         for device in devices:
@@ -83,8 +90,21 @@ class Runtime:
         self.no_data_watcher.start()
         log.info("started: %d device learners", len(devices))
 
+    @property
+    def external_learners(self) -> bool:
+        return self.settings.learners == "external"
+
     def start_learner(self, device: Device) -> None:
-        """Start a device's learner (the same as ``self.learners.start_device(device)``)."""
+        """Start a device's learner (the same as ``self.learners.start_device(device)``); with
+        external learners, wake the workers instead (Postgres NOTIFY; they poll anyway)."""
+        if self.external_learners:
+            try:
+                with self.session_factory() as session:
+                    notify_devices_changed(session)
+                    session.commit()
+            except Exception as error:  # only a wake-up: the workers' next poll finds the device
+                log.warning("could not notify the workers of device %s: %s", device.id, error)
+            return
         self.learners.start_device(device)
 
     def _stored_top(self, device_id: int) -> int | None:

@@ -1,0 +1,201 @@
+"""``hordewatch worker``: a process that learns the devices it holds leases on.
+
+Every ``worker_poll_seconds`` (sooner on a Postgres ``NOTIFY`` of a new device, see
+:data:`app.fleet.service.DEVICES_CHANNEL`) the worker, in one transaction: gives new devices
+a lease row, renews its leases and its heartbeat (same expiry), and learns which leases it
+lost. Then it
+stops the learners of lost devices (without a final checkpoint: their writes would be refused
+anyway), moves towards its fair share (``ceil(devices / live workers)``): it claims free or
+expired leases up to it, or hands back what is above it (final checkpoint, then release), and
+starts a learner, fenced by (worker id, epoch), for each device claimed. A learner resumes
+from the device's newest checkpoint and replays the log: the same model, bit for bit, as if
+it had never moved.
+
+SIGTERM (or SIGINT): every learner stops after its chunk and writes its final checkpoint (in
+parallel), then the leases are released and the heartbeat row deleted: the other workers
+claim the devices at their next poll. The whole is bounded by ``worker_stop_seconds``: a
+learner still running then is abandoned, and anything it writes later is refused.
+
+Learners find new readings by polling the log (a caught-up learner looks once a second):
+the server's log writer notifies only its own process's learners.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+
+from sqlalchemy import event, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.alerts.silences import SilenceFilter
+from app.alerts.webhooks import WebhookNotifier
+from app.config import Settings
+from app.database import make_engine, make_session_factory, utc_now
+from app.devices.models import Device
+from app.fleet import service
+from app.learning.pool import LearnerPool, warm_up_engine
+
+log = logging.getLogger("hordewatch.worker")
+
+
+def new_worker_id() -> str:
+    return f"{socket.gethostname()[:60]}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+class FleetWorker:
+    """The lease loop around a :class:`LearnerPool` (see the module's docstring)."""
+
+    def __init__(self, settings: Settings, worker_id: str | None = None):
+        self.settings = settings
+        self.worker_id = worker_id or new_worker_id()
+        self.engine = make_engine(settings)
+        if self.engine.dialect.name == "postgresql":
+            # A worker paused inside a transaction (SIGSTOP, a lost host) must not keep its lease
+            # row locked past the lease: the server ends such a session, its locks go with it.
+            idle_ms = int(max(1.0, settings.lease_seconds) * 1000)
+
+            @event.listens_for(self.engine, "connect")
+            def _session_limits(dbapi_connection, _record):
+                with dbapi_connection.cursor() as cursor:
+                    cursor.execute(f"SET idle_in_transaction_session_timeout = {idle_ms}")
+                dbapi_connection.commit()
+
+        self.session_factory: sessionmaker[Session] = make_session_factory(self.engine)
+        # Alert notifications of this worker's learners; the repeats of firing alerts are the
+        # server's (it reads them from the database), so none here.
+        self.notifier = WebhookNotifier.from_settings(settings)
+        self.notifier.firing_alerts = None
+        self.silence_filter = SilenceFilter(self.session_factory, self.notifier)
+        self.pool = LearnerPool(settings, self.session_factory, on_alert_transitions=self.silence_filter.notify)
+        self.held: dict[int, int] = {}  # device_id -> epoch
+        self.stopping = threading.Event()
+        self._wake = threading.Event()
+        self._listener: threading.Thread | None = None
+        self.writes_refused = 0
+
+    # ------------------------------------------------------------------ one poll
+    def step(self) -> None:
+        """Renew, drop what was lost, then claim up to (or hand back down to) the fair share."""
+        settings = self.settings
+        now = utc_now()
+        with self.session_factory() as session:
+            service.ensure_leases(session)
+            lost = service.renew(session, self.worker_id, self.held, now, settings.lease_seconds)
+            service.heartbeat(session, self.worker_id, now, settings.lease_seconds)
+            session.commit()
+        for device_id in lost:
+            log.warning("worker %s lost the lease of device %s (epoch %s): its learner stops",
+                        self.worker_id, device_id, lost[device_id])
+            self.held.pop(device_id, None)
+            self._forget(self.pool.abandon(device_id))
+        for device_id, learner in self.pool.all().items():
+            if learner.state == "fenced":  # its own write found the lease gone before the renew did
+                self.held.pop(device_id, None)
+                self._forget(self.pool.abandon(device_id))
+        with self.session_factory() as session:
+            share = service.share_for(session, now)
+        if len(self.held) > share:
+            self.hand_back(sorted(self.held)[share:])
+        elif len(self.held) < share:
+            self._claim(share - len(self.held))
+
+    def _forget(self, learner) -> None:
+        if learner is not None:
+            self.writes_refused += learner.writes_refused
+
+    def _claim(self, wanted: int) -> None:
+        now = utc_now()
+        with self.session_factory() as session:
+            claimed = service.claim(session, self.worker_id, now, self.settings.lease_seconds, wanted)
+            session.commit()
+        if not claimed:
+            return
+        with self.session_factory() as session:
+            devices = {device.id: device for device in
+                       session.scalars(select(Device).where(Device.id.in_(list(claimed))))}
+        for device_id, epoch in sorted(claimed.items()):
+            device = devices.get(device_id)
+            if device is None:  # deleted meanwhile (its lease went with it)
+                continue
+            self.held[device_id] = epoch
+            log.info("worker %s learns device %s (epoch %s)", self.worker_id, device_id, epoch)
+            self.pool.start_device(device, fence=service.Fence(device_id, self.worker_id, epoch))
+
+    def hand_back(self, device_ids, timeout: float | None = None) -> None:
+        """Final checkpoints of these devices' learners, then release their leases."""
+        device_ids = [device_id for device_id in device_ids if device_id in self.held]
+        if not device_ids:
+            return
+        timeout = self.settings.worker_stop_seconds if timeout is None else timeout
+        still_running = self.pool.stop_some(device_ids, timeout)
+        for learner in still_running:
+            log.warning("worker %s: learner of device %s did not stop in %.1f s; its lease is released anyway "
+                        "(its later writes are refused)", self.worker_id, learner.device_id, timeout)
+        handed = {device_id: self.held.pop(device_id) for device_id in device_ids}
+        with self.session_factory() as session:
+            service.release(session, self.worker_id, handed)
+            session.commit()
+        log.info("worker %s handed back devices %s", self.worker_id, sorted(handed))
+
+    # ------------------------------------------------------------------ the process
+    def run(self) -> None:
+        warm_up_engine()
+        self.notifier.start()
+        if self.engine.dialect.name == "postgresql":
+            self._listener = threading.Thread(target=self._listen, name="worker-listen", daemon=True)
+            self._listener.start()
+        log.info("worker %s started", self.worker_id)
+        while not self.stopping.is_set():
+            try:
+                self.step()
+            except Exception as error:  # the database may be away for a while: try again next poll
+                log.warning("worker %s: lease poll failed: %s", self.worker_id, error)
+            self._wake.wait(self.settings.worker_poll_seconds)
+            self._wake.clear()
+        self.shutdown()
+
+    def stop(self) -> None:
+        self.stopping.set()
+        self._wake.set()
+
+    def shutdown(self) -> None:
+        started = time.monotonic()
+        try:
+            self.hand_back(list(self.held), self.settings.worker_stop_seconds)
+            with self.session_factory() as session:
+                service.forget_worker(session, self.worker_id)
+                session.commit()
+        finally:
+            self.notifier.stop(timeout=1.0)
+            self.engine.dispose()
+        log.info("worker %s stopped in %.2f s", self.worker_id, time.monotonic() - started)
+
+    def _listen(self) -> None:
+        """Postgres LISTEN on :data:`app.fleet.service.DEVICES_CHANNEL`: a new device wakes the lease loop at once."""
+        import psycopg
+
+        url = self.engine.url.set(drivername="postgresql").render_as_string(hide_password=False)
+        while not self.stopping.is_set():
+            try:
+                with psycopg.connect(url, autocommit=True) as connection:
+                    connection.execute(f"LISTEN {service.DEVICES_CHANNEL}")
+                    while not self.stopping.is_set():
+                        for _notice in connection.notifies(timeout=1.0):
+                            self._wake.set()
+            except Exception as error:  # reconnect after a pause; polling goes on meanwhile
+                log.warning("worker %s: LISTEN failed: %s", self.worker_id, error)
+                self.stopping.wait(self.settings.worker_poll_seconds)
+
+
+def run_worker(settings: Settings) -> None:
+    """Run a worker until SIGTERM or SIGINT (``hordewatch worker``)."""
+    worker = FleetWorker(settings)
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: worker.stop())
+    worker.run()

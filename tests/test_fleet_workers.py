@@ -1,0 +1,334 @@
+"""Real ``hordewatch worker`` processes beside a server that has no learners of its own
+(HORDEWATCH_LEARNERS=external), on SQLite and Postgres:
+
+- SIGKILL of a worker while devices stream: its devices learn again on the other worker
+  within 15 s, nothing acknowledged is lost, and after two more handovers (a worker joining,
+  then SIGTERM of the first) every model and every stored prediction is the uninterrupted
+  run's, bit for bit;
+- SIGTERM hands a worker's devices over (final checkpoints, leases released) in under 5 s;
+- a SIGSTOPped worker whose lease was taken over has its writes refused after SIGCONT, and
+  the new owner's rows are unchanged by it.
+
+The measured times are printed (``pytest -s``)."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import create_engine, func, select, text
+from sqlalchemy.engine import make_url
+
+from app.alerts.models import Alert
+from app.fleet.models import Lease, Worker
+from app.ingest.client import IngestClient
+from app.ingest.models import Reading
+from app.learning.models import Checkpoint
+from app.monitoring.models import Prediction
+from conftest import ADMIN_TOKEN, REPO, SMALL_ENGINE, reference_run, run
+
+FLEET = {"HORDEWATCH_LEASE_SECONDS": "3", "HORDEWATCH_WORKER_POLL_SECONDS": "0.5",
+         "HORDEWATCH_WORKER_STOP_SECONDS": "4"}
+N_DEVICES = 4
+N_FRAMES = 600
+FRAMES_PER_SECOND = 30.0  # per device: 120 readings/s in all, about 20 s of streaming
+BATCH = 5
+
+
+@pytest.fixture(scope="module")
+def server_env():
+    return {"HORDEWATCH_LEARNERS": "external", **FLEET}
+
+
+class WorkerProcess:
+    """``python -m app.cli worker`` in a subprocess."""
+
+    def __init__(self, database_url: str, data_dir: Path, name: str):
+        self.env = {**os.environ, **SMALL_ENGINE, **FLEET, "HORDEWATCH_DATABASE_URL": database_url,
+                    "HORDEWATCH_DATA_DIR": str(data_dir), "HORDEWATCH_ADMIN_TOKEN": ADMIN_TOKEN,
+                    "HORDEWATCH_LOG_LEVEL": "info"}
+        self.log_path = data_dir / f"worker-{name}.log"
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> "WorkerProcess":
+        self.process = subprocess.Popen([sys.executable, "-m", "app.cli", "worker"], cwd=REPO, env=self.env,
+                                        stdout=open(self.log_path, "ab"), stderr=subprocess.STDOUT)
+        return self
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def signal(self, signum: int) -> None:
+        self.process.send_signal(signum)
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGCONT)
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(20)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+class Fleet:
+    """What the test reads of the database (the server has no learner to ask)."""
+
+    def __init__(self, database_url: str):
+        self.url = database_url
+        self.engine = create_engine(database_url)
+
+    def scalar(self, query):
+        with self.engine.connect() as connection:
+            return connection.scalar(query)
+
+    def owners(self) -> dict[int, tuple[str | None, int]]:
+        with self.engine.connect() as connection:
+            return {row.device_id: (row.owner, row.epoch)
+                    for row in connection.execute(select(Lease.device_id, Lease.owner, Lease.epoch))}
+
+    def worker_ids(self) -> dict[int, str]:
+        """pid -> worker id of the workers with a heartbeat row (ids end in -<pid>-<random>)."""
+        with self.engine.connect() as connection:
+            return {int(worker_id.rsplit("-", 2)[1]): worker_id for worker_id in connection.scalars(select(Worker.id))}
+
+    def top_prediction(self, device_id: int) -> int:
+        return self.scalar(select(func.coalesce(func.max(Prediction.seq), -1)).where(Prediction.device_id == device_id))
+
+    def predictions(self, device_id: int) -> dict[int, bytes]:
+        with self.engine.connect() as connection:
+            return dict(connection.execute(select(Prediction.seq, Prediction.values)
+                                           .where(Prediction.device_id == device_id)).all())
+
+    def checkpoints(self, device_id: int) -> list[tuple]:
+        with self.engine.connect() as connection:
+            return [tuple(row) for row in connection.execute(
+                select(Checkpoint.id, Checkpoint.seq, Checkpoint.state_sha256)
+                .where(Checkpoint.device_id == device_id).order_by(Checkpoint.id))]
+
+    def alerts(self, device_id: int) -> list[tuple]:
+        with self.engine.connect() as connection:
+            return [tuple(row) for row in connection.execute(
+                select(Alert.id, Alert.state, Alert.last_seen_t).where(Alert.device_id == device_id))]
+
+    def log(self, device_id: int) -> dict[int, bytes]:
+        with self.engine.connect() as connection:
+            return dict(connection.execute(select(Reading.seq, Reading.values)
+                                           .where(Reading.device_id == device_id)).all())
+
+    def is_writable(self) -> bool:
+        """Can a write start at once? (A process stopped inside a write holds SQLite's lock.)"""
+        url = make_url(self.url)
+        if url.get_backend_name() == "sqlite":
+            connection = sqlite3.connect(url.database, timeout=0.5)
+            try:
+                connection.execute("BEGIN IMMEDIATE")
+                connection.rollback()
+                return True
+            except sqlite3.OperationalError:
+                return False
+            finally:
+                connection.close()
+        with self.engine.connect() as connection:
+            try:
+                connection.execute(text("SET LOCAL lock_timeout = '500ms'"))
+                connection.execute(select(Lease.device_id).with_for_update())
+                return True
+            except Exception:
+                return False
+            finally:
+                connection.rollback()
+
+
+@pytest.fixture(scope="module")
+def fleet(server):
+    database = Fleet(server.database_url)
+    yield database
+    database.engine.dispose()
+
+
+def wait_until(condition, timeout: float, what: str, every: float = 0.05) -> float:
+    """Poll until ``condition()`` holds; returns the seconds it took."""
+    started = time.monotonic()
+    while not condition():
+        assert time.monotonic() - started < timeout, f"timed out after {timeout} s waiting for {what}"
+        time.sleep(every)
+    return time.monotonic() - started
+
+
+def held_by(fleet: Fleet, worker_id: str) -> set[int]:
+    return {device for device, (owner, _epoch) in fleet.owners().items() if owner == worker_id}
+
+
+async def stream(server, device_id: int, token: str, frames, per_second: float) -> IngestClient:
+    client = IngestClient(server.ws_url(device_id), token)
+    await client.connect()
+    for start in range(0, len(frames), BATCH):
+        await client.send(frames[start:start + BATCH])
+        await asyncio.sleep(BATCH / per_second)
+    await client.wait_acked(frames[-1].seq, timeout=60)
+    await client.close()
+    return client
+
+
+def test_sigkill_fails_over_within_15_s_and_sigterm_hands_over_within_5_s_all_bit_identical(
+        server, fleet, mpl_session, tmp_path):
+    devices = [server.create_device() for _ in range(N_DEVICES)]
+    ids = [device["id"] for device, _token in devices]
+    frames = mpl_session.frames(0, N_FRAMES)
+    expected_log = {frame.seq: np.asarray(frame.values, dtype="<f8").tobytes() for frame in frames}
+    reference = reference_run(devices[0][0], frames)  # same sensors, profile and readings for every device
+    first, second = (WorkerProcess(server.database_url, tmp_path, name).start() for name in ("1", "2"))
+    third = WorkerProcess(server.database_url, tmp_path, "3")
+    measured = {}
+    try:
+        # Balanced: two devices each (one may take all at first and hand two back).
+        wait_until(lambda: {first.pid, second.pid} <= set(fleet.worker_ids()), 60, "both workers to start")
+        ids_of = fleet.worker_ids()
+        wait_until(lambda: len(held_by(fleet, ids_of[first.pid])) == len(held_by(fleet, ids_of[second.pid])) == 2,
+                   30, f"2 devices per worker: {fleet.owners()}")
+        victims = sorted(held_by(fleet, ids_of[first.pid]))
+
+        async def scenario():
+            streams = [asyncio.create_task(stream(server, device["id"], token, frames, FRAMES_PER_SECOND))
+                       for device, token in devices]
+            # Under load: kill once every device has a checkpoint and is well into the stream.
+            await asyncio.to_thread(wait_until, lambda: all(
+                fleet.checkpoints(device_id) and fleet.top_prediction(device_id) >= 200 for device_id in ids),
+                60, "a checkpoint and 200 readings learned on every device")
+            first.signal(signal.SIGKILL)
+            killed_at = time.monotonic()
+            first.process.wait(10)
+            top_at_kill = {device_id: fleet.top_prediction(device_id) for device_id in victims}
+            # Learning again: a prediction past anything the dead worker wrote, under the other's lease.
+            await asyncio.to_thread(wait_until, lambda: all(
+                fleet.owners()[device_id][0] == ids_of[second.pid]
+                and fleet.top_prediction(device_id) > top_at_kill[device_id] for device_id in victims),
+                30, "the killed worker's devices to learn again on the other worker")
+            measured["failover_s"] = time.monotonic() - killed_at
+            measured["unlearned_at_kill"] = {device_id: N_FRAMES - 1 - top for device_id, top in top_at_kill.items()}
+            return await asyncio.gather(*streams)
+
+        clients = run(scenario())
+        assert measured["unlearned_at_kill"] and all(n > 0 for n in measured["unlearned_at_kill"].values()), \
+            "the stream should still be running at the failover"
+        assert measured["failover_s"] < 15, measured
+        for client in clients:
+            assert client.stats.errors == [] and client.acked_seq == frames[-1].seq
+        # 0 acknowledged readings lost (the server stores; workers only read).
+        for device_id in ids:
+            assert fleet.log(device_id) == expected_log, device_id
+
+        # A worker joins: the survivor hands two devices back (final checkpoint, release).
+        third.start()
+        wait_until(lambda: third.pid in fleet.worker_ids(), 60, "the third worker to start")
+        ids_of = fleet.worker_ids()
+        wait_until(lambda: len(held_by(fleet, ids_of[third.pid])) == 2, 30, f"rebalance: {fleet.owners()}")
+        held_by_second = held_by(fleet, ids_of[second.pid])
+        assert len(held_by_second) == 2
+
+        # SIGTERM: the second worker's devices are released (after final checkpoints) in < 5 s.
+        second.signal(signal.SIGTERM)
+        sent = time.monotonic()
+        wait_until(lambda: not held_by(fleet, ids_of[second.pid]) and second.process.poll() is not None,
+                   10, "the SIGTERMed worker to release its leases and exit", every=0.02)
+        measured["sigterm_handover_s"] = time.monotonic() - sent
+        assert second.process.returncode == 0, second.log()[-3000:]
+        assert measured["sigterm_handover_s"] < 5, measured
+        for device_id in held_by_second:  # its final checkpoint covers what it had learned
+            assert fleet.checkpoints(device_id), device_id
+        wait_until(lambda: len(held_by(fleet, ids_of[third.pid])) == N_DEVICES, 30, "the third to take all")
+        wait_until(lambda: all(fleet.top_prediction(device_id) == frames[-1].seq for device_id in ids), 60,
+                   "every device learned to the end")
+        third.signal(signal.SIGTERM)
+        third.process.wait(10)
+        assert third.process.returncode == 0, third.log()[-3000:]
+    finally:
+        for worker in (first, second, third):
+            worker.stop()
+    print(f"\nfleet failover ({server.database_url.split(':')[0]}): {measured}")
+
+    # Every model is the uninterrupted run's, and so is every prediction stored for it.
+    digest = reference.digest()
+    expected_predictions = {seq: values.astype("<f8").tobytes() for seq, values in reference.predictions.items()}
+    for device_id in ids:
+        checkpoints = fleet.checkpoints(device_id)
+        assert checkpoints[-1][1:] == (frames[-1].seq, digest), (device_id, checkpoints)
+        assert fleet.predictions(device_id) == expected_predictions, device_id
+    logs = first.log() + second.log() + third.log()
+    assert "write refused" not in logs, "no worker here should have been fenced"
+
+
+def test_a_paused_worker_whose_lease_was_taken_has_every_write_refused(server, fleet, mpl_session, tmp_path):
+    with server.http() as http:  # the first test's devices go (their leases with them)
+        for device_id in list(fleet.owners()):
+            assert http.delete(f"/api/devices/{device_id}").status_code == 204
+    device, token = server.create_device()
+    device_id = device["id"]
+    frames = mpl_session.frames(0, 400)
+    paused = WorkerProcess(server.database_url, tmp_path, "paused").start()
+    other = WorkerProcess(server.database_url, tmp_path, "other")
+    measured = {}
+    try:
+        wait_until(lambda: paused.pid in fleet.worker_ids(), 60, "the worker to start")
+        paused_id = fleet.worker_ids()[paused.pid]
+        wait_until(lambda: fleet.owners().get(device_id, (None, 0))[0] == paused_id, 30, "the worker to claim")
+        first_epoch = fleet.owners()[device_id][1]
+        run(stream(server, device_id, token, frames[:200], 1000.0))
+        wait_until(lambda: fleet.top_prediction(device_id) == 199, 60, "the first 200 readings learned")
+        for _attempt in range(20):  # pause it outside any write (SQLite: it would hold the lock)
+            paused.signal(signal.SIGSTOP)
+            time.sleep(0.05)
+            if fleet.is_writable():
+                break
+            paused.signal(signal.SIGCONT)
+            time.sleep(0.2)
+        else:
+            pytest.fail("the worker was always inside a write when paused")
+        stopped = time.monotonic()
+        other.start()
+        run(stream(server, device_id, token, frames[200:], 1000.0))
+        wait_until(lambda: fleet.owners()[device_id][0] not in (None, paused_id), 30, "the takeover")
+        measured["takeover_s"] = time.monotonic() - stopped
+        other_id, epoch = fleet.owners()[device_id]
+        assert epoch == first_epoch + 1
+        wait_until(lambda: fleet.top_prediction(device_id) == frames[-1].seq, 60, "the new owner to learn all")
+        before = (fleet.predictions(device_id), fleet.checkpoints(device_id), fleet.alerts(device_id))
+
+        paused.signal(signal.SIGCONT)
+        resumed = time.monotonic()
+        # It wakes with 200 readings to learn: it learns a chunk, and its write is refused.
+        wait_until(lambda: f"device {device_id}: write refused" in paused.log(), 15, "the refused write")
+        measured["refused_after_sigcont_s"] = time.monotonic() - resumed
+        wait_until(lambda: "lost the lease" in paused.log(), 15, "the worker to see its lease lost")
+        time.sleep(1.5)  # a few more polls of the resumed worker: still nothing written
+        assert (fleet.predictions(device_id), fleet.checkpoints(device_id), fleet.alerts(device_id)) == before
+        assert fleet.owners()[device_id] == (other_id, epoch)
+
+        other.signal(signal.SIGTERM)
+        other.process.wait(10)
+        paused.signal(signal.SIGTERM)
+        paused.process.wait(10)
+        assert (other.process.returncode, paused.process.returncode) == (0, 0)
+    finally:
+        paused.stop()
+        other.stop()
+    print(f"\nfleet fencing ({server.database_url.split(':')[0]}): {measured}")
+    reference = reference_run(device, frames)
+    assert fleet.checkpoints(device_id)[-1][1:] == (frames[-1].seq, reference.digest())
+    assert fleet.predictions(device_id) == {seq: values.astype("<f8").tobytes()
+                                            for seq, values in reference.predictions.items()}
+    assert "write refused" not in other.log()
