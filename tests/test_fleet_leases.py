@@ -79,6 +79,8 @@ def lease_of(session_factory, device_id: int) -> tuple[str | None, int]:
 def test_claim_renew_expiry_and_takeover_increment_the_epoch(sessions):
     (device,) = add_devices(sessions, 1)
     assert lease_of(sessions, device) == (None, 0)
+    with sessions() as session:  # the coordinator's clock (Postgres's own on Postgres), timezone-aware
+        assert abs((service.database_now(session) - utc_now()).total_seconds()) < 5
     now = utc_now()
     with sessions() as session:
         assert service.claim(session, "a", now, LEASE, 5) == {device: 1}

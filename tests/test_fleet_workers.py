@@ -38,8 +38,8 @@ from conftest import ADMIN_TOKEN, REPO, SMALL_ENGINE, reference_run, run
 FLEET = {"HORDEWATCH_LEASE_SECONDS": "3", "HORDEWATCH_WORKER_POLL_SECONDS": "0.5",
          "HORDEWATCH_WORKER_STOP_SECONDS": "4"}
 N_DEVICES = 4
-N_FRAMES = 600
-FRAMES_PER_SECOND = 30.0  # per device: 120 readings/s in all, about 20 s of streaming
+N_FRAMES = 450
+FRAMES_PER_SECOND = 30.0  # per device: 120 readings/s in all, 15 s of streaming
 BATCH = 5
 
 
@@ -207,8 +207,8 @@ def test_sigkill_fails_over_within_15_s_and_sigterm_hands_over_within_5_s_all_bi
                        for device, token in devices]
             # Under load: kill once every device has a checkpoint and is well into the stream.
             await asyncio.to_thread(wait_until, lambda: all(
-                fleet.checkpoints(device_id) and fleet.top_prediction(device_id) >= 200 for device_id in ids),
-                60, "a checkpoint and 200 readings learned on every device")
+                fleet.checkpoints(device_id) and fleet.top_prediction(device_id) >= 150 for device_id in ids),
+                60, "a checkpoint and 150 readings learned on every device")
             first.signal(signal.SIGKILL)
             killed_at = time.monotonic()
             first.process.wait(10)

@@ -20,9 +20,10 @@ A device's lease row has an ``owner`` (a worker id, None when free), an ``epoch`
   owner's restore sees it and replays over it). An expired lease nobody took is still the
   writer's: expiry only lets others claim it, the epoch decides who may write.
 
-Times are the workers' clocks (``now``): skew between hosts shortens or lengthens a lease by
-the skew, it never lets two epochs write (the fence compares epochs, not times). Keep
-``lease_seconds`` well above the skew.
+Times (``now``) are the coordinator's clock, :func:`database_now`: Postgres's own ``now()``,
+one clock for every host; on SQLite, whose workers share one machine, that machine's. Clocks
+only decide when a lease may be claimed; they never let two epochs write (the fence compares
+epochs, not times).
 
 Balance: a worker holds at most ``ceil(devices / live workers)`` (:func:`fair_share`); live
 workers are those whose heartbeat row (``workers``) has not expired. A worker heartbeats in the
@@ -41,6 +42,7 @@ from datetime import datetime, timedelta
 from sqlalchemy import delete, func, insert, select, text, update
 from sqlalchemy.orm import Session
 
+from app.database import utc_now
 from app.devices.models import Device
 from app.fleet.models import Lease, Worker
 
@@ -74,6 +76,13 @@ class Fence:
 
 def _dialect(session: Session) -> str:
     return session.get_bind().dialect.name
+
+
+def database_now(session: Session) -> datetime:
+    """The clock leases are read against: the database server's on Postgres, this machine's on SQLite."""
+    if _dialect(session) == "postgresql":
+        return session.scalar(select(func.now()))
+    return utc_now()
 
 
 def check_fence(session: Session, device_id: int, owner: str, epoch: int) -> None:

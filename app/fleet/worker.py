@@ -36,7 +36,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.alerts.silences import SilenceFilter
 from app.alerts.webhooks import WebhookNotifier
 from app.config import Settings
-from app.database import make_engine, make_session_factory, utc_now
+from app.database import make_engine, make_session_factory
 from app.devices.models import Device
 from app.fleet import service
 from app.learning.pool import LearnerPool, warm_up_engine
@@ -83,8 +83,8 @@ class FleetWorker:
     def step(self) -> None:
         """Renew, drop what was lost, then claim up to (or hand back down to) the fair share."""
         settings = self.settings
-        now = utc_now()
         with self.session_factory() as session:
+            now = service.database_now(session)
             service.ensure_leases(session)
             lost = service.renew(session, self.worker_id, self.held, now, settings.lease_seconds)
             service.heartbeat(session, self.worker_id, now, settings.lease_seconds)
@@ -101,7 +101,8 @@ class FleetWorker:
         with self.session_factory() as session:
             share = service.share_for(session, now)
         if len(self.held) > share:
-            self.hand_back(sorted(self.held)[share:])
+            # Not longer than half a lease: the leases kept are renewed only at the next poll.
+            self.hand_back(sorted(self.held)[share:], min(settings.worker_stop_seconds, settings.lease_seconds / 2))
         elif len(self.held) < share:
             self._claim(share - len(self.held))
 
@@ -110,8 +111,8 @@ class FleetWorker:
             self.writes_refused += learner.writes_refused
 
     def _claim(self, wanted: int) -> None:
-        now = utc_now()
         with self.session_factory() as session:
+            now = service.database_now(session)
             claimed = service.claim(session, self.worker_id, now, self.settings.lease_seconds, wanted)
             session.commit()
         if not claimed:

@@ -23,6 +23,9 @@ REQUEST_TIMEOUT_SECONDS = 120
 
 def running_learner(learners: LearnerPool, device_id: int) -> DeviceLearner:
     learner = learners.get(device_id)
+    if learner is None and learners.settings.learners == "external":
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"device {device_id} is learned by a `hordewatch worker` "
+                            "(HORDEWATCH_LEARNERS=external): this server holds no learner to ask")
     if learner is None or learner.monitor is None:
         raise HTTPException(status.HTTP_409_CONFLICT, detail=f"the learner of device {device_id} is not running yet")
     return learner
