@@ -1,0 +1,178 @@
+"""Fleet benchmark: one server without learners (HORDEWATCH_LEARNERS=external) and W
+``hordewatch worker`` processes; D simulated devices at 4 Hz each over real WebSockets.
+
+For each W (default 1 and 2) and each D it prints the acknowledged readings/s, ack latency
+p50/p99, frames never acknowledged, the learner lag at the end of the window (the largest
+over devices of readings stored but not yet learned, in seconds of readings) and the CPU use
+of the server and of the workers; "ok" means p99 ack <= 100 ms, nothing lost and a lag of at
+most 5 s (issue 13's bar). The last line per W is the most devices that were ok.
+
+    python bench/fleet.py                                   # default engine, SQLite
+    python bench/fleet.py --paper --devices 20,40,60        # the paper's 30,000 prototypes
+    python bench/fleet.py --database postgresql+psycopg://postgres@127.0.0.1:5432/test
+
+Everything runs on this machine (clients, server, workers share its cores); each W gets a
+fresh database. Devices are added between levels and the workers' leases spread them
+before a level is measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import importlib.util
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import create_engine, func, select
+from sqlalchemy.engine import make_url
+
+REPO = Path(__file__).resolve().parent.parent
+# Not bench/ itself first on the path: bench/engine.py would shadow the engine package.
+sys.path[:1] = [str(REPO), str(REPO / "tests")]
+from conftest import SMALL_ENGINE, ServerProcess  # noqa: E402  (the tests' server launcher)
+
+from app.fleet.models import Lease  # noqa: E402
+from app.ingest.models import Reading  # noqa: E402
+from app.monitoring.models import Prediction  # noqa: E402
+from engine.mpl import MPLSession  # noqa: E402
+
+_spec = importlib.util.spec_from_file_location("bench_ingest", REPO / "bench" / "ingest.py")
+ingest = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(ingest)  # fresh_database, cpu_seconds, SimulatedDevice: the ingest benchmark's
+
+P99_LIMIT_S = 0.100
+LAG_LIMIT_S = 5.0
+
+
+class Worker:
+    def __init__(self, env: dict[str, str], log_path: Path):
+        self.process = subprocess.Popen([sys.executable, "-m", "app.cli", "worker"], cwd=REPO, env=env,
+                                        stdout=open(log_path, "ab"), stderr=subprocess.STDOUT)
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(30)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+def learner_lag(engine, device_ids: list[int]) -> int:
+    """The largest count over devices of readings stored but without a prediction yet."""
+    with engine.connect() as connection:
+        stored = dict(connection.execute(select(Reading.device_id, func.max(Reading.seq))
+                                         .where(Reading.device_id.in_(device_ids)).group_by(Reading.device_id)).all())
+        learned = dict(connection.execute(select(Prediction.device_id, func.max(Prediction.seq))
+                                          .where(Prediction.device_id.in_(device_ids))
+                                          .group_by(Prediction.device_id)).all())
+    return max((top - learned.get(device_id, -1) for device_id, top in stored.items()), default=0)
+
+
+def all_leased(engine, n: int) -> bool:
+    with engine.connect() as connection:
+        return connection.scalar(select(func.count()).select_from(Lease).where(Lease.owner.is_not(None))) >= n
+
+
+async def run_level(server, workers, engine, devices, seconds: float, rate_hz: float) -> dict:
+    for device in devices:
+        device.client.stats.ack_latencies_s.clear()
+        device.client.stats.frames_acked = 0
+    pids = [server.process.pid] + [worker.process.pid for worker in workers]
+    cpu_before, wall_before = [ingest.cpu_seconds(pid) for pid in pids], time.perf_counter()
+    start_at = time.perf_counter() + 0.5
+    sent = await asyncio.gather(*[d.run(start_at + i / (rate_hz * len(devices)), seconds, rate_hz)
+                                  for i, d in enumerate(devices)])
+    wall = time.perf_counter() - wall_before
+    cpu = [(ingest.cpu_seconds(pid) - before) / wall for pid, before in zip(pids, cpu_before)]
+    lag = await asyncio.to_thread(learner_lag, engine, [d.device_id for d in devices])
+    deadline = time.perf_counter() + 10
+    for device in devices:
+        while device.client.unacked_frames() and time.perf_counter() < deadline:
+            await asyncio.sleep(0.05)
+    latencies = [s for d in devices for s in d.client.stats.ack_latencies_s]
+    acked = sum(d.client.stats.frames_acked for d in devices)
+    return {"sustained": acked / seconds, "p50": statistics.median(latencies) if latencies else float("nan"),
+            "p99": float(np.percentile(latencies, 99)) if latencies else float("nan"),
+            "lost": sum(sent) - acked, "errors": sum(len(d.client.stats.errors) for d in devices),
+            "lag_s": lag / rate_hz, "cpu_server": cpu[0], "cpu_workers": sum(cpu[1:])}
+
+
+async def bench_workers(args, n_workers: int, stream) -> int:
+    folder = Path(tempfile.mkdtemp(prefix="hordewatch-fleet-"))
+    database_url, drop = ingest.fresh_database(args.database, folder)
+    env = {"HORDEWATCH_ENGINE_PROTOTYPES": str(30000 if args.paper else args.prototypes),
+           "HORDEWATCH_ENGINE_ACTIVE_RATIO": "0.032", "HORDEWATCH_LEARNERS": "external"}
+    server = ServerProcess(database_url, folder / "data", env)
+    for name in SMALL_ENGINE:  # the server's own defaults, not the tests' small engine
+        server.env.pop(name, None)
+    server.env.update(env)
+    server.start()
+    workers = [Worker({**server.env, "HORDEWATCH_LOG_LEVEL": "warning"}, folder / f"worker-{i}.log")
+               for i in range(n_workers)]
+    engine = create_engine(database_url)
+    devices, best = [], 0
+    print(f"--- {n_workers} worker(s); engine {env['HORDEWATCH_ENGINE_PROTOTYPES']} prototypes; database "
+          f"{make_url(database_url).get_backend_name()}; {args.seconds:.0f} s per level at {args.rate:g} Hz; "
+          f"cores {os.cpu_count()}", flush=True)
+    print(f"{'D':>4} {'offered/s':>9} {'acked/s':>8} {'p50 ms':>7} {'p99 ms':>7} {'lost':>5} {'errors':>6} "
+          f"{'lag s':>6} {'cpu srv':>7} {'cpu wrk':>7}  verdict", flush=True)
+    try:
+        for level in args.devices:
+            while len(devices) < level:
+                created, token = server.create_device()
+                devices.append(ingest.SimulatedDevice(server, created, token, stream, offset=len(devices) * 997))
+            deadline = time.monotonic() + 60
+            while not all_leased(engine, level) and time.monotonic() < deadline:
+                await asyncio.sleep(0.2)
+            result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate)
+            ok = result["p99"] <= P99_LIMIT_S and result["lost"] == 0 and result["lag_s"] <= LAG_LIMIT_S
+            best = level if ok else best
+            print(f"{level:>4} {level * args.rate:>9.0f} {result['sustained']:>8.1f} {result['p50'] * 1e3:>7.1f} "
+                  f"{result['p99'] * 1e3:>7.1f} {result['lost']:>5} {result['errors']:>6} {result['lag_s']:>6.1f} "
+                  f"{result['cpu_server']:>7.0%} {result['cpu_workers']:>7.0%}  {'ok' if ok else 'BEHIND'}",
+                  flush=True)
+            if not ok and not args.keep_going:
+                break
+    finally:
+        for device in devices:
+            await device.client.close()
+        for worker in workers:
+            worker.stop()
+        server.stop()
+        engine.dispose()
+        drop()
+    print(f"most devices ok with {n_workers} worker(s): {best}", flush=True)
+    return best
+
+
+async def bench(args) -> None:
+    stream = MPLSession(duration_s=1800.0, seed=11).generate()
+    results = {n: await bench_workers(args, n, stream) for n in args.workers}
+    print("summary: " + ", ".join(f"{n} worker(s): {best} devices" for n, best in results.items()), flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--devices", type=lambda s: [int(x) for x in s.split(",")], default=[25, 50, 100, 200, 400])
+    parser.add_argument("--workers", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2])
+    parser.add_argument("--seconds", type=float, default=20.0, help="measured window per level")
+    parser.add_argument("--rate", type=float, default=4.0, help="readings per second per device")
+    parser.add_argument("--paper", action="store_true", help="the paper's engine: 30,000 prototypes")
+    parser.add_argument("--prototypes", type=int, default=4000)
+    parser.add_argument("--database", help="a Postgres URL (a fresh database is made in it); default SQLite")
+    parser.add_argument("--keep-going", action="store_true", help="run every level even when behind")
+    asyncio.run(bench(parser.parse_args()))
+
+
+if __name__ == "__main__":
+    main()
