@@ -199,9 +199,10 @@ def main(argv=None):
           f"{REPEATS}; load average {os.getloadavg()[0]:.1f}")
 
     coder.encode(observations[0])  # warm the caches and any compiled kernel
-    reused_before = coder.scans_reused
+    reused_before, shortlisted_before = coder.scans_reused, coder.selections_shortlisted
     encode_rate = rate(args.steps, lambda: [coder.encode(o) for o in observations[: args.steps]])
     reused_fraction = (coder.scans_reused - reused_before) / (args.steps * REPEATS)
+    shortlisted_fraction = (coder.selections_shortlisted - shortlisted_before) / (args.steps * REPEATS)
     # The stream alternates blocks of 100 moving and 100 resting readings: each kind alone.
     moving = [o for step, o in enumerate(observations[: args.steps]) if (step // 100) % 2 == 0]
     resting = [o for step, o in enumerate(observations[: args.steps]) if (step // 100) % 2 == 1]
@@ -270,7 +271,8 @@ def main(argv=None):
         print(f"{name:52s} {fast_rate:10.1f} {base:14.2f} {fast_rate / base:7.1f}x")
 
     print(f"\nencode by kind of reading: {reused_fraction:.0%} of the stream's readings reused the last scan "
-          f"(resting); moving {1e6 / moving_rate:.0f} us per reading, resting {1e6 / resting_rate:.0f} us")
+          f"(resting); moving {1e6 / moving_rate:.0f} us per reading, resting {1e6 / resting_rate:.0f} us; "
+          f"{shortlisted_fraction:.0%} of the selections were proven from the scan's shortlist alone")
 
     # The roofline: bytes each stage must move per step, at this machine's bandwidth.
     bandwidth = memory_bandwidth()

@@ -31,7 +31,7 @@ lower index. Every path returns exactly that:
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -100,6 +100,40 @@ def _choose(keys, indices, n_active):
     ties = np.flatnonzero(keys == worst)[: n_active - int(chosen.sum())]
     chosen[ties] = True
     return indices[chosen], worst
+
+
+class _Scan(NamedTuple):
+    """The last quantised scan of ``SelectiveKanervaCoder._nearest_one``: a cache, never state.
+
+    ``scores`` are the approximate keys of ``observation`` within ``bound``;
+    ``shortlist`` holds (increasing) every prototype scoring at most ``cutoff``;
+    ``largest`` is the largest score among the chosen prototypes and ``shift`` how far
+    that moved between recent scans (decaying).
+    """
+
+    observation: np.ndarray
+    scores: np.ndarray
+    low: float
+    high: float
+    bound: float
+    shortlist: np.ndarray
+    cutoff: float
+    largest: float
+    shift: float
+
+    def next_cutoff(self, bound: float) -> float:
+        """The next scan's shortlist cutoff: a guess, checked by the selection.
+
+        The next scan's ``n_active``-th score lies near this one's (``largest``, moved by
+        about ``shift``); its candidates reach 2 of its bounds above that, and those of a
+        reading reusing it up to 3 (``_RESCAN_AT``); plus the histogram's bins of slack.
+        A cutoff too low costs a pass over every score, never a wrong feature.
+        """
+        return self.cutoff_at(self.largest, self.low, bound, self.shift)
+
+    @staticmethod
+    def cutoff_at(largest: float, low: float, bound: float, shift: float) -> float:
+        return largest + 4.0 * shift + 3.5 * bound + 0.002 * (largest - low)
 
 
 class SelectiveKanervaCoder:
@@ -204,11 +238,14 @@ class SelectiveKanervaCoder:
         self._quantised = None  # blocked uint8 prototypes and their error norm, on first use
         self._prototypes32_cache = None
         self._zeros = np.zeros(self.n_prototypes)
+        self._every_index = np.arange(self.n_prototypes, dtype=np.int64)
         self._max_prototype_norm = float(np.sqrt(2.0 * self._max_half_squared_norm)) * (1.0 + 1e-12)
         # The last quantised scan (observation, scores, their min and max, bound), reused while
         # the observation stays close to it (``_nearest_one``); a cache, never state.
         self._last_scan = None
         self.scans_reused = 0
+        # selections proven from a shortlist alone (scans and reuses): the guess's hit count
+        self.selections_shortlisted = 0
 
     @property
     def _prototypes32(self) -> np.ndarray:
@@ -397,6 +434,12 @@ class SelectiveKanervaCoder:
         are ranked by their exact keys; the choice is proven exact when the worst chosen
         key is at most ``tau - B`` (``tau`` the candidates' score limit: every other
         prototype's key exceeds it), and otherwise ranked again with a wider limit.
+
+        The scan also keeps a shortlist: every prototype scoring at most a cutoff guessed
+        from the last scan (``_Scan.next_cutoff``). The selection works on it alone when
+        its threshold stays below the cutoff (every prototype outside scores above it, so
+        the proof is the same), and on every score otherwise: the guess costs time when
+        wrong, never exactness.
         """
         if self.n_prototypes <= _EXACT_UP_TO:
             return self._nearest_reference(observation)
@@ -405,22 +448,46 @@ class SelectiveKanervaCoder:
         out = np.empty(self.n_active, dtype=np.int64)
         acc, approx, candidates, keys, counts = self._buffers()
         last_scan = self._last_scan  # read once: another thread may replace it meanwhile
+        cutoff = -np.inf
         if last_scan is not None:
-            scanned_at, scores, low, high, bound = last_scan
-            drift = self._drift_bound(observation, scanned_at)
-            if drift <= _RESCAN_AT * bound:
-                kernels.select_scored(scores, low, high, self._half_squared_norms, self.prototypes, observation,
-                                      bound + drift, self.n_active, candidates, keys, counts, out)
+            drift = self._drift_bound(observation, last_scan.observation)
+            if drift <= _RESCAN_AT * last_scan.bound:
+                shortlisted = kernels.select_exact(
+                    last_scan.scores, last_scan.low, last_scan.high, last_scan.shortlist, last_scan.shortlist.size,
+                    last_scan.cutoff, self._every_index, self._half_squared_norms, self.prototypes, observation,
+                    last_scan.bound + drift, self.n_active, approx, candidates, keys, counts, out)[1]
                 self.scans_reused += 1
+                self.selections_shortlisted += shortlisted
                 return out
         blocks, _, centring = self._quantisation()
         bound = float(self._bounds(observation, quantised=True))
-        low, high = kernels.scan_scores(blocks, observation.astype(np.float32), 1.0 / _LEVELS,
-                                        self._half_squared_norms, centring, float(observation.mean()), approx)
+        if last_scan is not None:
+            cutoff = last_scan.next_cutoff(bound)
+        shortlist = np.empty(self.n_prototypes, dtype=np.int64)
+        low, high, n_short = kernels.scan_scores(blocks, observation.astype(np.float32), 1.0 / _LEVELS,
+                                                 self._half_squared_norms, centring, float(observation.mean()),
+                                                 approx, cutoff, shortlist)
+        largest, shortlisted = kernels.select_exact(
+            approx, low, high, shortlist, n_short, cutoff, self._every_index, self._half_squared_norms,
+            self.prototypes, observation, bound, self.n_active, np.empty(self.n_prototypes), candidates, keys,
+            counts, out)
+        # Kept for the readings that reuse this scan: the shortlist their candidates need
+        # (``_Scan.cutoff_at`` with no shift), from every score when the guess was too low
+        # (a first scan, or a jump), else narrowed from the guess's.
+        tight = _Scan.cutoff_at(largest, low, bound, 0.0)
+        self.selections_shortlisted += shortlisted
+        if not shortlisted or cutoff > tight:
+            n_short = kernels.shortlist(approx, tight, shortlist, n_short if shortlisted else -1)
+            cutoff = tight
+        shift = 0.0
+        if last_scan is not None:
+            # how far the threshold moved, learnt only from scans the guess served: a jump
+            # (a gap in the readings) says nothing of the next step
+            moved = abs(largest - last_scan.largest) if shortlisted else 0.0
+            shift = max(moved, 0.5 * last_scan.shift)
         # ``approx`` is this call's own array, never written again: safe to share read-only.
-        self._last_scan = (observation.copy(), approx, low, high, bound)
-        kernels.select_scored(approx, low, high, self._half_squared_norms, self.prototypes, observation, bound,
-                              self.n_active, candidates, keys, counts, out)
+        self._last_scan = _Scan(observation.copy(), approx, low, high, bound, shortlist[:n_short], cutoff,
+                                largest, shift)
         return out
 
     def _drift_bound(self, observation: np.ndarray, scanned_at: np.ndarray) -> float:
@@ -450,7 +517,8 @@ class SelectiveKanervaCoder:
             if kernels.AVAILABLE:
                 kernels.select_rows(
                     products, 1.0, self._half_squared_norms, self._zeros, self.prototypes, rows, bounds,
-                    self.n_active, *self._buffers()[1:], nearest[start:start + len(rows)],
+                    self.n_active, self._buffers()[1], self._every_index, *self._buffers()[2:],
+                    nearest[start:start + len(rows)],
                     np.empty(len(rows), dtype=np.int64),
                 )
             else:

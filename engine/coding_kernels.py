@@ -3,7 +3,7 @@
 The uint8 scan of the prototypes (the one kernel compiled with floating-point contraction:
 its error bound holds for any order and fusing), and the proven selection from approximate
 scores (histogram threshold, candidates, exact float64 keys in a fixed order, the proof,
-and the wider second round). ``engine.coding`` documents the exactness scheme and has the
+and the wider second round), over every score or over the shortlist a scan keeps. ``engine.coding`` documents the exactness scheme and has the
 numpy transcription used where numba is not installed.
 """
 
@@ -13,53 +13,13 @@ import numpy as np
 
 from engine.kernels import AVAILABLE, _prefetch_row, numba
 
-__all__ = ["SCAN_LANES", "scan_scores", "scan_u8", "select_rows", "select_scored"]
+__all__ = ["SCAN_LANES", "scan_scores", "select_exact", "select_rows", "select_scored", "shortlist"]
 
 
 #: Prototypes per block of the quantised layout (``engine.coding``).
 SCAN_LANES = 32
 #: Bins of the histogram that places the selection's threshold.
 _BINS = 4096
-
-
-def _scan_u8(blocks, x32, out):
-    """``out[i] = sum_j q_ij x32_j`` in float32, for the blocked uint8 prototypes.
-
-    ``blocks`` is ``n_blocks x n_dims x SCAN_LANES``: block b holds prototypes
-    ``b * SCAN_LANES ...``, dimension-major, so the loop over the lanes is contiguous
-    and vectorised. Compiled with floating-point contraction (FMA): the caller's error
-    bound holds for any order and any fusing of the sum.
-    """
-    n_blocks, n_dims, lanes = blocks.shape
-    acc = np.empty(lanes, np.float32)
-    whole = n_dims - n_dims % 8
-    for b in range(n_blocks):
-        for lane in range(lanes):
-            acc[lane] = 0.0
-        # Eight dimensions per update of the accumulators: the sum's order differs from
-        # left to right, which the bound allows, and the accumulators' store-to-load
-        # chain is paid once per eight dimensions, not once per dimension.
-        for j in range(0, whole, 8):
-            x0, x1, x2, x3 = x32[j], x32[j + 1], x32[j + 2], x32[j + 3]
-            x4, x5, x6, x7 = x32[j + 4], x32[j + 5], x32[j + 6], x32[j + 7]
-            c0, c1, c2, c3 = blocks[b, j], blocks[b, j + 1], blocks[b, j + 2], blocks[b, j + 3]
-            c4, c5, c6, c7 = blocks[b, j + 4], blocks[b, j + 5], blocks[b, j + 6], blocks[b, j + 7]
-            for lane in range(lanes):
-                acc[lane] += (
-                    (np.float32(c0[lane]) * x0 + np.float32(c1[lane]) * x1)
-                    + (np.float32(c2[lane]) * x2 + np.float32(c3[lane]) * x3)
-                ) + (
-                    (np.float32(c4[lane]) * x4 + np.float32(c5[lane]) * x5)
-                    + (np.float32(c6[lane]) * x6 + np.float32(c7[lane]) * x7)
-                )
-        for j in range(whole, n_dims):
-            xj = x32[j]
-            column = blocks[b, j]
-            for lane in range(lanes):
-                acc[lane] += np.float32(column[lane]) * xj
-        base = b * lanes
-        for lane in range(lanes):
-            out[base + lane] = acc[lane]
 
 
 def _exact_key(prototypes, half_squared_norms, index, x):
@@ -178,7 +138,7 @@ def _approximate_scores(acc, scale, half_squared_norms, centring, shift, approx)
 
 
 def _select(acc, scale, half_squared_norms, centring, shift, prototypes, x, bound, n_active, approx,
-            candidates, keys, counts, out):
+            every_index, candidates, keys, counts, out):
     """Exact nearest prototypes from approximate scores: ``out`` gets their sorted indices.
 
     The approximate score of prototype i is ``a_i = h_i - acc_i * scale - shift *
@@ -193,29 +153,31 @@ def _select(acc, scale, half_squared_norms, centring, shift, prototypes, x, boun
     rounds (1 when the first choice was proven; 0: every prototype was ranked).
     """
     low, high = _approximate_scores(acc, scale, half_squared_norms, centring, shift, approx)
-    return _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active,
-                          candidates, keys, counts, out)
+    return _select_scored(approx, low, high, every_index, np.inf, half_squared_norms, prototypes, x, bound,
+                          n_active, candidates, keys, counts, out)
 
 
-def _select_sure(approx, tau, sure, half_squared_norms, prototypes, x, bound, n_active, candidates,
-                 keys, out):
+def _select_sure(approx, index_of, tau, sure, half_squared_norms, prototypes, x, bound, n_active,
+                 candidates, keys, out):
     """The proven choice with exact keys only where the scores cannot decide.
 
-    Candidates: ``a_i <= tau``. Of these, those with ``a_i < sure`` are taken without an
-    exact key, the others (the band around the threshold) are ranked by their keys, and
-    ``need = n_active - n_sure`` of them chosen. Proof, checked: every prototype left out
-    has ``k_i >= a_i - bound > tau - bound >= worst``, and every one taken unranked has
-    ``k_i <= a_i + bound < worst``; so the chosen are exactly the ``n_active`` smallest
-    keys, ties to the lower index. Returns False (nothing proven) otherwise.
+    ``approx[k]`` is the score of prototype ``index_of[k]`` (``index_of`` increasing), and
+    every prototype scoring at most ``tau`` is among them. Candidates: ``a <= tau``. Of
+    these, those with ``a < sure`` are taken without an exact key, the others (the band
+    around the threshold) are ranked by their keys, and ``need = n_active - n_sure`` of
+    them chosen. Proof, checked: every prototype left out has ``k_i >= a_i - bound >
+    tau - bound >= worst``, and every one taken unranked has ``k_i <= a_i + bound <
+    worst``; so the chosen are exactly the ``n_active`` smallest keys, ties to the lower
+    index. Returns False (nothing proven) otherwise.
     """
-    n_prototypes = approx.shape[0]
+    n_scores = approx.shape[0]
     m = 0
     n_band = 0
     sure_max = -np.inf
-    for i in range(n_prototypes):
-        a = approx[i]
+    for k in range(n_scores):
+        a = approx[k]
         if a <= tau:
-            candidates[m] = i
+            candidates[m] = k  # a position in ``approx``, mapped to a prototype below
             m += 1
             if a < sure:
                 sure_max = max(sure_max, a)
@@ -228,7 +190,7 @@ def _select_sure(approx, tau, sure, half_squared_norms, prototypes, x, bound, n_
     j = 0
     for c in range(m):
         if approx[candidates[c]] >= sure:
-            band[j] = candidates[c]
+            band[j] = index_of[candidates[c]]
             j += 1
     _exact_keys_of(prototypes, half_squared_norms, band, n_band, x, keys)
     worst = np.partition(keys[:n_band].copy(), need - 1)[need - 1]
@@ -242,9 +204,9 @@ def _select_sure(approx, tau, sure, half_squared_norms, prototypes, x, bound, n_
     n = 0
     j = 0
     for c in range(m):
-        index = candidates[c]
-        if approx[index] < sure:
-            out[n] = index
+        position = candidates[c]
+        if approx[position] < sure:
+            out[n] = index_of[position]
             n += 1
             continue
         key = keys[j]
@@ -252,20 +214,29 @@ def _select_sure(approx, tau, sure, half_squared_norms, prototypes, x, bound, n_
         if key < worst or (key == worst and ties > 0):
             if key == worst:
                 ties -= 1
-            out[n] = index
+            out[n] = index_of[position]
             n += 1
     return True
 
 
-def _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, n_active, candidates,
-                   keys, counts, out):
-    """``_select`` once the approximate scores (and their min and max) are computed."""
-    n_prototypes = half_squared_norms.shape[0]
+def _select_scored(approx, low, high, index_of, limit, half_squared_norms, prototypes, x, bound, n_active,
+                   candidates, keys, counts, out):
+    """``_select`` once the approximate scores (and their min and max) are computed.
+
+    ``approx[k]`` is the score of prototype ``index_of[k]`` (increasing): every prototype,
+    with ``limit = inf``, or a shortlist that holds every prototype scoring at most
+    ``limit``. A choice is made only from what the scores prove: when the shortlist
+    cannot prove it (too few entries, or a threshold above ``limit``), returns -1 and
+    ``out`` means nothing. Otherwise the number of rounds (0: every prototype ranked).
+    """
+    n_scores = approx.shape[0]
+    if n_scores < n_active:
+        return -1
     for b in range(_BINS):
         counts[b] = 0
     inverse_width = _BINS / (high - low) if high > low else 0.0
-    for i in range(n_prototypes):
-        b = int((approx[i] - low) * inverse_width)
+    for k in range(n_scores):
+        b = int((approx[k] - low) * inverse_width)
         counts[min(b, _BINS - 1)] += 1
     total = 0
     top = 0
@@ -277,27 +248,36 @@ def _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, 
     # Every a_i in bins <= top is at most this (one bin of slack for the rounding).
     threshold = low + (top + 2) / inverse_width if inverse_width > 0.0 else high
     tau = threshold + 2.0 * bound
+    if tau > limit:
+        return -1
     if inverse_width > 0.0 and top > 0:
         # At most the n_active-th smallest score (one bin of slack): a prototype scoring
         # 2 bounds below it is chosen whatever its exact key, and needs none.
         sure = low + (top - 1) / inverse_width - 2.0 * bound
-        if _select_sure(approx, tau, sure, half_squared_norms, prototypes, x, bound, n_active,
+        if _select_sure(approx, index_of, tau, sure, half_squared_norms, prototypes, x, bound, n_active,
                         candidates, keys, out):
             return 1
     for rounds in range(1, 4):
         m = 0
-        for i in range(n_prototypes):
-            if approx[i] <= tau:
-                candidates[m] = i
+        for k in range(n_scores):
+            if approx[k] <= tau:
+                candidates[m] = index_of[k]
                 m += 1
         if m < n_active:  # cannot happen with a valid bound; widen
             tau = high + 2.0 * bound
+            if tau > limit:
+                return -1
             continue
         _exact_keys_of(prototypes, half_squared_norms, candidates, m, x, keys)
         worst = _choose(keys, candidates, m, n_active, out)
         if worst <= tau - bound:
             return rounds
         tau = worst + 2.0 * bound
+        if tau > limit:
+            return -1
+    if limit < np.inf:
+        return -1
+    n_prototypes = half_squared_norms.shape[0]
     for i in range(n_prototypes):
         candidates[i] = i
         keys[i] = _exact_key(prototypes, half_squared_norms, i, x)
@@ -305,14 +285,74 @@ def _select_scored(approx, low, high, half_squared_norms, prototypes, x, bound, 
     return 0
 
 
-def _scan_scores(blocks, x32, scale, half_squared_norms, centring, shift, approx):
-    """``_scan_u8`` with the scores of ``_approximate_scores`` computed as each block ends
-    (no pass over the products); returns the scores' min and max."""
+def _select_exact(approx, low, high, shortlist, n_short, limit, every_index, half_squared_norms, prototypes,
+                  x, bound, n_active, short_scores, candidates, keys, counts, out):
+    """The exact choice from one scan's scores: from its shortlist when that proves it, else
+    from every score. Returns the largest score among the chosen (at least the
+    ``n_active``-th smallest score, and within ``2 bound`` of it) and whether the
+    shortlist sufficed.
+
+    ``shortlist[:n_short]`` holds, in increasing order, every prototype whose score is at
+    most ``limit`` (``_scan_scores``); the proofs of ``_select_scored`` then need only
+    those, a few per cent of the prototypes instead of all of them.
+    """
+    rounds = -1
+    if n_short >= n_active:
+        short_high = -np.inf
+        for k in range(n_short):
+            a = approx[shortlist[k]]
+            short_scores[k] = a
+            short_high = max(short_high, a)
+        rounds = _select_scored(short_scores[:n_short], low, short_high, shortlist[:n_short], limit,
+                                half_squared_norms, prototypes, x, bound, n_active, candidates, keys, counts,
+                                out)
+    if rounds < 0:
+        _select_scored(approx, low, high, every_index, np.inf, half_squared_norms, prototypes, x, bound,
+                       n_active, candidates, keys, counts, out)
+    largest = -np.inf
+    for c in range(n_active):
+        largest = max(largest, approx[out[c]])
+    return largest, rounds >= 0
+
+
+def _shortlist(approx, cutoff, shortlist, n_short):
+    """Keep in ``shortlist`` the indices whose score is at most ``cutoff``, in order; returns
+    how many. ``n_short < 0``: choose among every index (``shortlist`` is then written
+    from the start), else among ``shortlist[:n_short]`` (narrowed in place)."""
+    kept = 0
+    if n_short < 0:
+        for i in range(approx.shape[0]):
+            if approx[i] <= cutoff:
+                shortlist[kept] = i
+                kept += 1
+        return kept
+    for k in range(n_short):
+        i = shortlist[k]
+        if approx[i] <= cutoff:
+            shortlist[kept] = i
+            kept += 1
+    return kept
+
+
+def _scan_scores(blocks, x32, scale, half_squared_norms, centring, shift, approx, cutoff, shortlist):
+    """The uint8 scan: ``acc_i = sum_j q_ij x32_j`` in float32 for the blocked prototypes,
+    and the scores of ``_approximate_scores`` computed from it as each block ends (no pass
+    over the products).
+
+    ``blocks`` is ``n_blocks x n_dims x SCAN_LANES``: block b holds prototypes
+    ``b * SCAN_LANES ...``, dimension-major, so the loop over the lanes is contiguous and
+    vectorised. Eight dimensions per update of the accumulators: the sum's order differs
+    from left to right, which the caller's error bound allows (it holds for any order and
+    any fusing: this kernel is compiled with floating-point contraction), and the
+    accumulators' store-to-load chain is paid once per eight dimensions. ``shortlist`` receives, in increasing order, every
+    prototype scoring at most ``cutoff`` (none for ``-inf``); returns the scores' min and
+    max and the shortlist's length."""
     n_blocks, n_dims, lanes = blocks.shape
     n = half_squared_norms.shape[0]
     acc = np.empty(lanes, np.float32)
     lows = np.full(lanes, np.inf)
     highs = np.full(lanes, -np.inf)
+    n_short = 0
     whole = n_dims - n_dims % 8
     for b in range(n_blocks):
         for lane in range(lanes):
@@ -350,22 +390,24 @@ def _scan_scores(blocks, x32, scale, half_squared_norms, centring, shift, approx
                 approx[i] = a
                 lows[lane] = min(lows[lane], a)
                 highs[lane] = max(highs[lane], a)
-    return lows.min(), highs.max()
+        for i in range(base, min(base + lanes, n)):
+            if approx[i] <= cutoff:
+                shortlist[n_short] = i
+                n_short += 1
+    return lows.min(), highs.max(), n_short
 
 
 def _select_rows(acc, scale, half_squared_norms, centring, prototypes, observations, bounds, n_active,
-                 approx, candidates, keys, counts, out, rounds):
+                 approx, every_index, candidates, keys, counts, out, rounds):
     """``_select`` for every row of a matrix of approximate products (the batched path)."""
     for r in range(acc.shape[0]):
         rounds[r] = _select(acc[r], scale, half_squared_norms, centring, 0.0, prototypes,
-                            observations[r], bounds[r], n_active, approx, candidates, keys, counts,
-                            out[r])
+                            observations[r], bounds[r], n_active, approx, every_index, candidates, keys,
+                            counts, out[r])
 
 
 if AVAILABLE:
     _jit = numba.njit(cache=True, nogil=True)
-    scan_u8 = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_scan_u8)
-    _scan_u8 = scan_u8
     _exact_key = _jit(_exact_key)
     _exact_key4 = _jit(_exact_key4)
     _exact_keys_of = _jit(_exact_keys_of)
@@ -373,9 +415,11 @@ if AVAILABLE:
     _choose = _jit(_choose)
     _select_sure = _jit(_select_sure)
     _select_scored = _jit(_select_scored)
+    _select_exact = _jit(_select_exact)
+    _shortlist = _jit(_shortlist)
     _select = _jit(_select)
     _scan_scores = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_scan_scores)
     select_rows = _jit(_select_rows)
-    scan_scores, select_scored = _scan_scores, _select_scored
+    scan_scores, select_scored, select_exact, shortlist = _scan_scores, _select_scored, _select_exact, _shortlist
 else:  # pragma: no cover - exercised where numba is not installed
-    scan_u8 = select_rows = scan_scores = select_scored = None
+    select_rows = scan_scores = select_scored = select_exact = shortlist = None

@@ -279,3 +279,40 @@ def test_the_reused_scan_stays_exact_at_near_ties():
         reading = observation + step * 1e-6
         np.testing.assert_array_equal(coder.encode(reading), reference_nearest(coder, reading))
     assert coder.scans_reused == 4  # one scan, four reuses at the near-tie
+
+
+def test_the_shortlist_guess_serves_smooth_motion_and_a_wrong_guess_costs_no_feature():
+    # A moving arm, a rest, a jump (a gap in the readings), a stall and a near-tie: every
+    # reading gets the reference's features, whether the scan's shortlist (guessed from
+    # the last scan) proved the choice or the selection fell back to every score.
+    coder = SelectiveKanervaCoder(108, 6000, 192, seed=4)
+    rng = np.random.default_rng(12)
+    position = rng.random(108)
+    readings = []
+    for _ in range(30):  # moving
+        position = np.clip(position + rng.normal(0, 0.01, 108), 0, 1)
+        readings.append(position.copy())
+    readings += [np.clip(position + rng.normal(0, 1e-4, 108), 0, 1) for _ in range(10)]  # resting
+    readings += [rng.random(108) for _ in range(3)]  # jumps: the guess is wrong
+    readings += [readings[-1].copy() for _ in range(3)]  # a stalled sensor: identical readings
+    for reading in readings:
+        np.testing.assert_array_equal(coder.encode(reading), reference_nearest(coder, reading))
+        shortlist = coder._last_scan.shortlist
+        assert np.all(np.diff(shortlist) > 0) and np.all(coder._last_scan.scores[shortlist] <= coder._last_scan.cutoff)
+    # the smooth stretches were served by the shortlist, the jumps were not
+    assert len(readings) - 6 <= coder.selections_shortlisted < len(readings) - 1
+    # and the shortlist is a small part of the prototypes
+    assert coder._last_scan.shortlist.size < coder.n_prototypes // 4
+
+
+def test_a_shortlist_that_cannot_prove_the_choice_falls_back_to_every_score():
+    # A cutoff far too low: the shortlist holds fewer than n_active prototypes, or its
+    # threshold lies above the cutoff; the choice is then made from every score.
+    coder = SelectiveKanervaCoder(20, 4000, 30, seed=5)
+    observations = np.random.default_rng(2).random((12, 20))
+    coder.encode(observations[0])
+    for observation in observations[1:]:
+        scan = coder._last_scan
+        coder._last_scan = scan._replace(largest=scan.largest - 1e3, shift=0.0)  # a guess far too low
+        np.testing.assert_array_equal(coder.encode(observation), reference_nearest(coder, observation))
+    assert coder.selections_shortlisted == 0
