@@ -218,6 +218,10 @@ class Horde:
             else None
         )
         self.steps = 0
+        # Folds of a step-size scale into every row (``_rescale``), counted over this
+        # object's life (not state): a caller that tracks changed rows learns from it that
+        # a step changed every row.
+        self.scale_folds = 0
         # Scratch of the compiled step, and the number of rows with a non-zero trace
         # (derived from ``traces``; None: to be counted).
         self._scratch = None
@@ -484,6 +488,7 @@ class Horde:
         if far.size:
             self.relative_step_sizes[:, far] *= np.exp(self.log_step_size_scale[far]).astype(self.dtype)
             self.log_step_size_scale[far] = 0.0
+            self.scale_folds += 1
 
     # ------------------------------------------------------------------ validation
     def _per_gvf(self, name: str, value) -> np.ndarray:

@@ -347,13 +347,12 @@ class HordePipeline:
     def _learn_features(self, t: float, active: np.ndarray, cumulants, after_gap: bool = False) -> LearnedReading:
         td_errors = None
         if self.last_active is not None:
-            scale_before = getattr(self.horde, "log_step_size_scale", None)
-            scale_before = None if scale_before is None or self._rows_changed is None else scale_before.copy()
+            folds_before = self.horde.scale_folds
             td_errors = self.horde.update(self.last_active, active, cumulants)
             if self._rows_changed is not None:
                 self._rows_changed[self.last_active] = True
                 self._rows_changed[active] = True
-                if scale_before is not None and _scale_folded(scale_before, self.horde.log_step_size_scale):
+                if self.horde.scale_folds != folds_before:  # a fold rescaled every row
                     self._rows_changed = None
         self.last_active = active
         snapshot = None
@@ -491,13 +490,3 @@ class HordePipeline:
         return (f"HordePipeline({self.n_sensors} sensors, {p.prototypes} prototypes / {p.n_active} active, "
                 f"{p.learner}, gamma={p.gamma}, steps={self.steps})")
 
-
-def _scale_folded(before: np.ndarray, after: np.ndarray) -> bool:
-    """Whether a TIDBD step may have folded a GVF's log step-size scale into every row.
-
-    Without a fold the scale only falls (it loses ``log M`` with overshoot ``M >= 1``); a
-    fold sets it to exactly 0. So a scale that rose, or that is 0 and was 0 (a fold from 0,
-    or ``M = 1`` after an earlier fold: taken as a fold, which costs a full checkpoint and
-    never a missed row), means every row may have changed.
-    """
-    return bool(np.any((after > before) | ((after == 0.0) & (before == 0.0))))
