@@ -1,4 +1,7 @@
-# hordewatch and its PostgreSQL. `docker compose up` (set HORDEWATCH_ADMIN_TOKEN first).
+# hordewatch on PostgreSQL: the database, `hordewatch serve` (stores readings, answers REST,
+# WebSocket and the dashboard; learns nothing) and `hordewatch worker` processes (learn the
+# devices they hold leases on). `docker compose up --scale worker=3` (set HORDEWATCH_ADMIN_TOKEN
+# first). More than one `app` needs a load balancer in front (its port is published once here).
 # Not run on the development machines (no Docker engine): see README "Running in production".
 services:
   db:
@@ -33,6 +36,7 @@ services:
       HORDEWATCH_METRICS_PUBLIC: ${HORDEWATCH_METRICS_PUBLIC:-false}
       HORDEWATCH_RATE_LIMIT_READINGS_PER_SECOND: ${HORDEWATCH_RATE_LIMIT_READINGS_PER_SECOND:-1000}
       HORDEWATCH_SHUTDOWN_DRAIN_SECONDS: ${HORDEWATCH_SHUTDOWN_DRAIN_SECONDS:-10}
+      HORDEWATCH_LEARNERS: external  # the worker service learns
     ports:
       - "8000:8000"
     volumes:
@@ -45,6 +49,27 @@ services:
       retries: 3
     # SIGTERM, then up to the drain (10 s) + uvicorn's graceful timeout (30 s) before SIGKILL.
     stop_grace_period: 45s
+    restart: unless-stopped
+
+  worker:
+    build: .
+    command: ["hordewatch", "worker"]
+    depends_on:
+      db:
+        condition: service_healthy
+      app:
+        condition: service_healthy  # the server migrates the schema; a worker refuses an old one
+    environment:
+      HORDEWATCH_DATABASE_URL: postgresql+psycopg://hordewatch:${POSTGRES_PASSWORD:-hordewatch}@db:5432/hordewatch
+      HORDEWATCH_DATA_DIR: /var/lib/hordewatch
+      HORDEWATCH_LOG_LEVEL: ${HORDEWATCH_LOG_LEVEL:-info}
+      HORDEWATCH_LOG_FORMAT: ${HORDEWATCH_LOG_FORMAT:-json}
+      HORDEWATCH_LEASE_SECONDS: ${HORDEWATCH_LEASE_SECONDS:-10}
+    # no HTTP port: the image's /ready health check does not apply
+    healthcheck:
+      disable: true
+    # SIGTERM: final checkpoints, leases released (HORDEWATCH_WORKER_STOP_SECONDS, 4 s)
+    stop_grace_period: 15s
     restart: unless-stopped
 
 volumes:
