@@ -11,8 +11,8 @@ most 5 s (issue 13's bar). The last line per W is the most devices that were ok.
     python bench/fleet.py --paper --devices 20,40,60        # the paper's 30,000 prototypes
     python bench/fleet.py --database postgresql+psycopg://postgres@127.0.0.1:5432/test
 
-Everything runs on this machine (clients, server, workers share its cores); each W gets a
-fresh database. Devices are added between levels and the workers' leases spread them
+Everything runs on this machine (clients, server, workers and the database share its cores:
+run it on a quiet machine, the load average beside the figures); each W gets a fresh database. Devices are added between levels and the workers' leases spread them
 before a level is measured.
 """
 
@@ -22,6 +22,7 @@ import argparse
 import asyncio
 import importlib.util
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -134,7 +135,12 @@ async def bench_workers(args, n_workers: int, stream) -> int:
             deadline = time.monotonic() + 60
             while not all_leased(engine, level) and time.monotonic() < deadline:
                 await asyncio.sleep(0.2)
-            result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate)
+            try:
+                result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate)
+            except (OSError, TimeoutError) as error:  # a server too busy to accept every socket
+                print(f"{level:>4} {level * args.rate:>9.0f}  connection failed: {type(error).__name__}: {error}  "
+                      "BEHIND", flush=True)
+                break
             ok = result["p99"] <= P99_LIMIT_S and result["lost"] == 0 and result["lag_s"] <= LAG_LIMIT_S
             best = level if ok else best
             print(f"{level:>4} {level * args.rate:>9.0f} {result['sustained']:>8.1f} {result['p50'] * 1e3:>7.1f} "
@@ -151,6 +157,7 @@ async def bench_workers(args, n_workers: int, stream) -> int:
         server.stop()
         engine.dispose()
         drop()
+        shutil.rmtree(folder, ignore_errors=True)
     print(f"most devices ok with {n_workers} worker(s): {best}", flush=True)
     return best
 

@@ -201,6 +201,28 @@ def test_concurrent_claims_never_give_a_device_to_two_workers(sessions):
             assert lease_of(sessions, device_id) == (owner, epoch)
 
 
+def test_a_new_device_notifies_listening_workers_on_postgres(db, sessions, database_url):
+    settings, _ = db
+    with sessions() as session:
+        dialect = session.get_bind().dialect.name
+    if dialect != "postgresql":  # SQLite: nothing to listen on, workers poll
+        with sessions() as session:
+            service.notify_devices_changed(session)
+            session.commit()
+        return
+    import psycopg
+    from sqlalchemy.engine import make_url
+
+    libpq = make_url(database_url).set(drivername="postgresql").render_as_string(hide_password=False)
+    with psycopg.connect(libpq, autocommit=True) as listener:
+        listener.execute(f"LISTEN {service.DEVICES_CHANNEL}")
+        with sessions() as session:
+            service.notify_devices_changed(session)
+            session.commit()
+        notices = list(listener.notifies(timeout=5.0, stop_after=1))
+    assert [notice.channel for notice in notices] == [service.DEVICES_CHANNEL]
+
+
 # ------------------------------------------------------------------ a learner that is fenced
 def add_readings(session_factory, device_id: int, frames) -> None:
     with session_factory() as session:

@@ -347,10 +347,10 @@ class DeviceLearner:
                     f"a baseline needs {needed} step-size snapshots in the last "
                     f"{span} steps; device {self.device_id} has {len(recent)}")
             log_means = np.array([np.frombuffer(snapshot.log_step_size_means, "<f8") for snapshot in recent])
+            self._check_fence(session)  # before the model changes: a refused capture changes nothing
             with self.model_lock:
                 fitted = monitor.policy.capture(log_means)
                 version = monitor.issue_version()
-            self._check_fence(session)
             monitoring.retire_active_baseline(session, self.device_id)
             newest = recent[-1]
             # seq: the model's, so that a restart from an older checkpoint drops it with the rest.
@@ -400,6 +400,9 @@ class DeviceLearner:
             action, future = self._requests.get()
             try:
                 future.set_result(action())
+            except LeaseLost as error:  # the requester hears why, and the learner stops
+                future.set_exception(error)
+                raise
             except Exception as error:
                 future.set_exception(error)
 
