@@ -240,16 +240,20 @@ def test_sigkill_fails_over_within_15_s_and_sigterm_hands_over_within_5_s_all_bi
         held_by_second = held_by(fleet, ids_of[second.pid])
         assert len(held_by_second) == 2
 
+        wait_until(lambda: all(fleet.top_prediction(device_id) == frames[-1].seq for device_id in held_by_second),
+                   60, "the second worker to learn its devices to the end")
         # SIGTERM: the second worker's devices are released (after final checkpoints) in < 5 s.
         second.signal(signal.SIGTERM)
         sent = time.monotonic()
-        wait_until(lambda: not held_by(fleet, ids_of[second.pid]) and second.process.poll() is not None,
-                   10, "the SIGTERMed worker to release its leases and exit", every=0.02)
+        wait_until(lambda: not held_by(fleet, ids_of[second.pid]), 10, "the SIGTERMed worker to release its leases",
+                   every=0.02)
         measured["sigterm_handover_s"] = time.monotonic() - sent
+        second.process.wait(10)
+        measured["sigterm_exit_s"] = time.monotonic() - sent
         assert second.process.returncode == 0, second.log()[-3000:]
         assert measured["sigterm_handover_s"] < 5, measured
-        for device_id in held_by_second:  # its final checkpoint covers what it had learned
-            assert fleet.checkpoints(device_id), device_id
+        for device_id in held_by_second:  # its final checkpoints cover all it learned (not the last 100-step one)
+            assert fleet.checkpoints(device_id)[-1][1] == frames[-1].seq, fleet.checkpoints(device_id)
         wait_until(lambda: len(held_by(fleet, ids_of[third.pid])) == N_DEVICES, 30, "the third to take all")
         wait_until(lambda: all(fleet.top_prediction(device_id) == frames[-1].seq for device_id in ids), 60,
                    "every device learned to the end")

@@ -97,6 +97,10 @@ def check_fence(session: Session, device_id: int, owner: str, epoch: int) -> Non
             return
         found = session.execute(select(Lease.owner, Lease.epoch).where(Lease.device_id == device_id)).first()
     else:
+        # The device row first (FOR KEY SHARE, the lock the write's own foreign keys take anyway),
+        # then the lease: the order a device's deletion takes them (the row, then its cascade to
+        # the lease), so that a write and a deletion queue instead of deadlocking.
+        session.execute(select(Device.id).where(Device.id == device_id).with_for_update(read=True, key_share=True))
         found = session.execute(select(Lease.owner, Lease.epoch).where(Lease.device_id == device_id)
                                 .with_for_update(read=True)).first()
         if found is not None and found.owner == owner and found.epoch == epoch:

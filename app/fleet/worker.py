@@ -195,8 +195,20 @@ class FleetWorker:
 
 
 def run_worker(settings: Settings) -> None:
-    """Run a worker until SIGTERM or SIGINT (``hordewatch worker``)."""
+    """Run a worker until SIGTERM or SIGINT (``hordewatch worker``), then end the process at once.
+
+    Everything it did is committed by then (final checkpoints, leases released): the
+    interpreter's teardown (the engine's compiled code, abandoned learner threads) is skipped,
+    so that the process is gone soon after its leases are.
+    """
     worker = FleetWorker(settings)
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: worker.stop())
-    worker.run()
+    try:
+        worker.run()
+    except BaseException:
+        log.exception("worker %s failed", worker.worker_id)
+        logging.shutdown()
+        os._exit(1)
+    logging.shutdown()
+    os._exit(0)
