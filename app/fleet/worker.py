@@ -77,7 +77,6 @@ class FleetWorker:
         self.stopping = threading.Event()
         self._wake = threading.Event()
         self._listener: threading.Thread | None = None
-        self.writes_refused = 0
 
     # ------------------------------------------------------------------ one poll
     def step(self) -> None:
@@ -93,11 +92,11 @@ class FleetWorker:
             log.warning("worker %s lost the lease of device %s (epoch %s): its learner stops",
                         self.worker_id, device_id, lost[device_id])
             self.held.pop(device_id, None)
-            self._forget(self.pool.abandon(device_id))
+            self.pool.abandon(device_id)
         for device_id, learner in self.pool.all().items():
             if learner.state == "fenced":  # its own write found the lease gone before the renew did
                 self.held.pop(device_id, None)
-                self._forget(self.pool.abandon(device_id))
+                self.pool.abandon(device_id)
         with self.session_factory() as session:
             share = service.share_for(session, now)
         if len(self.held) > share:
@@ -105,10 +104,6 @@ class FleetWorker:
             self.hand_back(sorted(self.held)[share:], min(settings.worker_stop_seconds, settings.lease_seconds / 2))
         elif len(self.held) < share:
             self._claim(share - len(self.held))
-
-    def _forget(self, learner) -> None:
-        if learner is not None:
-            self.writes_refused += learner.writes_refused
 
     def _claim(self, wanted: int) -> None:
         with self.session_factory() as session:
@@ -152,6 +147,16 @@ class FleetWorker:
             self._listener = threading.Thread(target=self._listen, name="worker-listen", daemon=True)
             self._listener.start()
         log.info("worker %s started", self.worker_id)
+        # Heartbeat first and claim one poll later: workers started together then see each
+        # other before claiming, instead of the first taking every device and handing most back.
+        try:
+            with self.session_factory() as session:
+                service.heartbeat(session, self.worker_id, service.database_now(session), self.settings.lease_seconds)
+                session.commit()
+        except Exception as error:
+            log.warning("worker %s: first heartbeat failed: %s", self.worker_id, error)
+        self._wake.wait(self.settings.worker_poll_seconds)
+        self._wake.clear()
         while not self.stopping.is_set():
             try:
                 self.step()
