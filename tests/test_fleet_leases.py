@@ -294,6 +294,39 @@ def test_a_learner_whose_lease_was_taken_writes_nothing_and_the_new_owner_contin
         assert values == reference.predictions[seq].astype("<f8").tobytes(), seq
 
 
+def test_deleting_a_device_while_its_learner_writes_neither_fails_nor_leaves_rows(db, sessions, mpl_session):
+    """The deletion cascades to the lease; the learner's next write is refused (or it had
+    nothing left to write). Neither side deadlocks or errs, at whatever moment the deletion
+    comes (the fence takes the device row before the lease, as the deletion's cascade does)."""
+    settings, _ = db
+    frames = mpl_session.frames(0, 330)
+    for delay in (0.0, 0.05, 0.15, 0.3):
+        (device_id,) = add_devices(sessions, 1, settings)
+        with sessions() as session:
+            device = session.get(Device, device_id)
+            sensors, profile = device.sensors, device.engine_profile
+        add_readings(sessions, device_id, frames)
+        with sessions() as session:
+            (epoch,) = service.claim(session, "a", utc_now(), LEASE, 1).values()
+            session.commit()
+        learner = DeviceLearner(device_id, sensors, profile, settings, sessions,
+                                fence=service.Fence(device_id, "a", epoch))
+        learner.start()
+        time.sleep(delay)
+        with sessions() as session:
+            session.execute(delete(Device).where(Device.id == device_id))
+            session.commit()
+        learner.notify()
+        learner.stop(timeout=30)
+        assert not learner.is_alive()
+        assert learner.state in ("fenced", "stopped"), (delay, learner.state, learner.error)
+        assert learner.state == "stopped" or "write refused" in learner.error
+        predictions, checkpoints = derived(sessions, device_id)
+        assert predictions == {} and checkpoints == [], delay
+        with sessions() as session:
+            assert session.scalar(select(func.count()).select_from(Lease).where(Lease.device_id == device_id)) == 0
+
+
 def test_0006_down_and_up_again(database_url, db):
     """Below 0006 there are no leases; up again they are empty (runs last: it drops the tables)."""
     downgrade(database_url, "0005")
