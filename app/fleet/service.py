@@ -14,11 +14,15 @@ A device's lease row has an ``owner`` (a worker id, None when free), an ``epoch`
 - **fence**: every derived write (predictions, snapshots, baselines, alerts, checkpoints,
   pruning) calls :func:`check_fence` inside its own transaction, before it writes. It raises
   :class:`LeaseLost` unless the lease is still (owner, epoch); and it holds the lease row until
-  the transaction ends (Postgres: ``FOR SHARE``, which a claim's ``UPDATE`` must wait for;
+  the transaction ends (Postgres: ``FOR SHARE``, which a claim's ``UPDATE`` must wait for,
+  taken after the device row's ``FOR KEY SHARE``;
   SQLite: a no-op conditional ``UPDATE``, which takes the database's one write lock), so a
   takeover commits either before the write (which is then refused) or after it (and the new
   owner's restore sees it and replays over it). An expired lease nobody took is still the
-  writer's: expiry only lets others claim it, the epoch decides who may write.
+  writer's: expiry only lets others claim it, the epoch decides who may write. A writer
+  paused inside such a transaction keeps the row locked (a claim skips it): on Postgres the
+  worker's sessions have ``idle_in_transaction_session_timeout`` = ``lease_seconds``, so the
+  server ends it and the lock goes; on SQLite it holds the one write lock, and everything waits.
 
 Times (``now``) are the coordinator's clock, :func:`database_now`: Postgres's own ``now()``,
 one clock for every host; on SQLite, whose workers share one machine, that machine's. Clocks
