@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from engine.datasets import CsvDialect, CsvFormatError, add_dialect_arguments, dialect_from_args, read_csv, write_csv
@@ -32,7 +33,7 @@ from engine.paper import experiments
 from engine.paper.experiments import CONFIGS, run_all, source
 from engine.paper.findings import findings_markdown
 from engine.paper.report import write_report
-from engine.paper.streams import NORMALISATIONS, load_stream
+from engine.paper.streams import NORMALISATIONS, fault_group, load_stream
 
 __all__ = ["main", "parse_args"]
 
@@ -44,7 +45,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         size.add_argument(f"--{name}", dest="size", action="store_const", const=name,
                           help=_SIZE_HELP[name])
     parser.add_argument("--data", metavar="FILE.csv",
-                        help="a recorded session: one column per sensor and a time column (see the dialect flags)")
+                        help="a recorded session: one column per sensor and a time column (see the dialect flags); "
+                             "its gaps start new episodes, its missing values are held (see the report)")
+    parser.add_argument("--fault-sensors", metavar="NAMES", default=None,
+                        help="with --data: the sensors (comma-separated names) the paper's faults go into, as into "
+                             "the MPL's elbow; default: the MPL's elbow by name, a Universal Robots arm's joint J2 "
+                             "(its elbow: Current_J2, Speed_J2, Temperature_J2), else the first four columns (said so)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (runs/ inside it is the resume cache)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default 2; 1 for --tiny)")
     parser.add_argument("--select", choices=("normalised", "paper"), default="normalised",
@@ -72,9 +78,11 @@ def prepared_data(path: str, dialect: CsvDialect, out_dir: Path, log=print) -> s
     stream = read_csv(path, dialect)
     gaps = stream.gaps() if stream.n_steps > 1 else []
     log(f"{path}: {stream.n_steps} readings of {stream.n_sensors} sensors, sample period "
-        f"{stream.sample_period_s:.4g} s, {len(gaps)} gap(s) over 10 sample periods (learned across: the paper's "
-        f"runs have no episodes), {int(stream.missing_counts().sum())} missing value(s) (held at the sensor's last "
-        "value, readings with none skipped: engine.datasets.MissingValueHold)")
+        f"{stream.sample_period_s:.4g} s, {len(gaps)} gap(s) over 10 sample periods ("
+        + ", ".join(f"{gap.seconds:,.0f} s before reading {gap.index}" for gap in gaps)
+        + ("; " if gaps else "") + "each starts a new episode in every run, returns are cut there, nothing is "
+        f"filled in), {int(stream.missing_counts().sum())} missing value(s) (held at the sensor's last "
+        "value within a stretch, readings with none skipped: engine.datasets.MissingValueHold)")
     if dialect == CsvDialect():
         return path
     if "t" in stream.sensor_names:
@@ -108,12 +116,21 @@ def main(argv=None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     config = CONFIGS[args.size]
+    if args.fault_sensors:
+        if not args.data:
+            raise SystemExit("hordewatch reproduce: --fault-sensors is for a recording (--data); the simulated "
+                             "session's faults go into its elbow, as the paper's")
+        config = replace(config, fault_sensors=tuple(n.strip() for n in args.fault_sensors.split(",") if n.strip()))
     if args.data:
         try:
             args.data = prepared_data(args.data, dialect_from_args(args), out_dir,
                                       log=lambda line: print(line, file=sys.stderr, flush=True))
+            stream = load_stream(source(config, args.data, 0))
+            group = fault_group(stream.sensor_names, config.fault_sensors)
         except (OSError, ValueError) as error:
             raise SystemExit(f"hordewatch reproduce: {error}")
+        print(f"faults go into the {group['label']}: {', '.join(group['names'])} ({group['how']})",
+              file=sys.stderr, flush=True)
     results = run_all(config, out_dir, args.data, args.workers, criterion=args.select, normalisation=args.normalisation)
     stream = load_stream(source(config, args.data, 0))
     findings = write_report(results, stream, out_dir)

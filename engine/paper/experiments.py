@@ -1,4 +1,4 @@
-"""The paper's four experiments on the simulated MPL session (or a recorded CSV).
+"""The paper's four experiments on the simulated MPL session (or a recorded CSV: a real robot).
 
 ``hordewatch reproduce [--tiny | --quick | --full] [--data FILE.csv] --out DIR`` runs
 
@@ -12,6 +12,9 @@
    step-size distributions of the elbow GVFs against the other 104;
 3. the same four broken (``N(0, 10)``): step sizes, and RMSE on the 104 working sensors
    for TD and TIDBD;
+
+(on a recording, "the elbow" is its fault group, :func:`engine.paper.streams.fault_group`: a
+UR arm's joint J2, its current, speed and temperature; "the other 104" are its other sensors)
 4. sensitivity: accumulated RMSE against the initial step size for TD and for TIDBD with
    ``theta`` in {0.005, 0.01, 0.02, 0.04, 0.08, 0.16};
 
@@ -24,7 +27,8 @@ comes from :mod:`engine.paper.streams`, and the command line is :mod:`engine.pap
 
 Protocol
 --------
-Cumulants are the raw readings (108 GVFs, gamma 0.9, lambda 0). The Kanerva coder sees
+Cumulants are the raw readings (108 GVFs on the MPL, one per sensor of a recording; gamma 0.9 per
+reading, lambda 0: a horizon of 10 readings, 2.65 s on the MPL and 10 s on a 1 Hz recording). The Kanerva coder sees
 the readings min-max normalised with fixed ranges, each sensor's minimum and maximum over
 the healthy session of the same seed, faulty readings outside them clipped and counted
 (``--normalisation healthy-range``, the default: as a deployed system normalises); with
@@ -66,7 +70,10 @@ import numpy as np
 
 from engine.mpl import STEP_SECONDS
 from engine.paper.runs import Scheduler
-from engine.paper.streams import NORMALISATIONS, clipped_counts, elbow_indices, load_stream
+from engine.datasets import read_csv
+from engine.paper.runs import GAMMA
+from engine.paper.streams import (NORMALISATIONS, clipped_counts, fault_group, load_stream, recording_gaps,
+                                  snapshot_labels)
 from engine.paper.verdicts import block_means
 
 __all__ = ["Config", "TINY", "QUICK", "FULL", "CONFIGS", "run_all", "source", "other_normalisation"]
@@ -98,6 +105,12 @@ class Config:
         Experiment 4's initial step sizes ``k / (n eta)`` and meta step sizes.
     workers
         Processes.
+    recording_step_s
+        With ``--data``: the readings are thinned to at least this step in device time
+        (``--tiny``: its coarse 2.65 s step, as the simulated session's); None: every reading.
+    fault_sensors
+        With ``--data``: the sensors the faults go into (``--fault-sensors``); None: the
+        recording's fault group (:func:`engine.paper.streams.fault_group`).
     """
 
     name: str
@@ -112,6 +125,8 @@ class Config:
     thetas: tuple[float, ...] = PAPER_THETAS
     workers: int = 2
     variant_trials: int | None = None
+    recording_step_s: float | None = None
+    fault_sensors: tuple[str, ...] | None = None
 
     @property
     def n_variant_trials(self) -> int:
@@ -123,7 +138,7 @@ class Config:
 
 
 TINY = Config("tiny", 1800.0, 10 * STEP_SECONDS, (200, 400), (0.05,), (0.016, 0.128, 1.024), 2, 1,
-              (0.016, 0.256), (0.01, 0.16), workers=1)
+              (0.016, 0.256), (0.01, 0.16), workers=1, recording_step_s=10 * STEP_SECONDS)
 QUICK = Config("quick", 1800.0, STEP_SECONDS, (2500, 5000, 10000, 20000), (0.008, 0.032), PAPER_ALPHA_FACTORS, 5, 3,
                PAPER_ALPHA_FACTORS[::2])
 FULL = Config("full", 1800.0, STEP_SECONDS, (10000, 20000, 30000, 40000), (0.001, 0.002, 0.004, 0.008, 0.016, 0.032),
@@ -138,11 +153,23 @@ def source(config: Config, data: str | None, trial: int, fault: str | None = Non
 
     Only a faulty stream normalised otherwise than per stream carries ``"normalisation"`` (a
     healthy stream's ranges are its own under both), so the cache keys of the runs of before
-    the option stay valid.
+    the option stay valid. A recording's source says ``"gaps": "episodes"`` (its runs start a
+    new episode at each gap and cut the returns there: not the runs of before, which learned
+    across), its thinning (``min_step_s``, :attr:`Config.recording_step_s`) and, if named,
+    ``fault_sensors`` (:attr:`Config.fault_sensors`).
     """
+    fault_sensors = config.fault_sensors
     if data:
-        described = {"kind": "csv", "path": str(Path(data).resolve()), "seed": trial, "fault": fault}
+        described = {"kind": "csv", "path": str(Path(data).resolve()), "seed": trial, "fault": fault,
+                     "gaps": "episodes"}
+        if config.recording_step_s:
+            described["min_step_s"] = float(config.recording_step_s)
+        if fault_sensors:
+            described["fault_sensors"] = list(fault_sensors)
     else:
+        if fault_sensors:
+            raise ValueError("--fault-sensors is for a recording (--data); the simulated session's faults go into "
+                             "the elbow, as the paper's")
         described = {"kind": "mpl", "duration_s": config.duration_s, "step_s": config.step_s, "seed": trial,
                      "fault": fault}
     if normalisation not in NORMALISATIONS:
@@ -243,6 +270,7 @@ def summarise_trials(tasks: list[dict], results: list[list[dict]]) -> dict:
                     for name, value in errors[f"{kind}_per_period"].items():
                         learner[subset][f"{kind}_per_period"].setdefault(name, []).append(value)
             learner["seconds_per_step"].append(result["seconds_per_step"])
+            learner["episodes_at_gaps"].append(int(result.get("episodes_at_gaps", 0)))
             for kind in ("paper", "normalised"):
                 learner["per_step"].setdefault(kind, []).append(result["blocks"][0]["all"][f"{kind}_per_step"])
             if result["snapshots"]:
@@ -263,7 +291,8 @@ def summarise_trials(tasks: list[dict], results: list[list[dict]]) -> dict:
 
 def _empty_learner() -> dict:
     errors = lambda: {"paper_mean": [], "normalised_mean": [], "paper_per_period": {}, "normalised_per_period": {}}  # noqa: E731
-    return {"all": errors(), "working": errors(), "seconds_per_step": [], "snapshots": [], "per_step": {}}
+    return {"all": errors(), "working": errors(), "seconds_per_step": [], "snapshots": [], "per_step": {},
+            "episodes_at_gaps": []}
 
 
 def sensitivity_tasks(config: Config, data, sweep: dict) -> list[dict]:
@@ -291,7 +320,7 @@ def summarise_sensitivity(config: Config, tasks, results) -> dict:
 def _normalisation_summary(config: Config, data, normalisation: str, other: str) -> dict:
     """Which normalisation, and how many faulty readings each clips (trial 0, elbow sensors, all steps)."""
     stream = load_stream(source(config, data, 0))
-    elbow = elbow_indices(stream.sensor_names)
+    elbow = fault_group(stream.sensor_names, config.fault_sensors)["indices"]
     clipped = {fault: {name: [int(clipped_counts(source(config, data, 0, fault, name))[i]) for i in elbow]
                        for name in (normalisation, other)}
                for fault in ("stuck", "broken", "stuck-relative")}
@@ -299,7 +328,38 @@ def _normalisation_summary(config: Config, data, normalisation: str, other: str)
             "elbow_names": [stream.sensor_names[i] for i in elbow],
             "healthy_low": [float(stream.values[:, i].min()) for i in elbow],
             "healthy_high": [float(stream.values[:, i].max()) for i in elbow],
+            "units": [stream.units[i] if stream.units else "" for i in elbow],
             "clipped": clipped}
+
+
+def _recording_summary(config: Config, data: str | None, stream, described: dict) -> dict:
+    """What a run's stream is, in device time: readings, sample period, gaps (each a new episode), missing values,
+    the fault group and how it was chosen, the discount's horizon in seconds."""
+    group = fault_group(stream.sensor_names, config.fault_sensors)
+    period = float(stream.sample_period_s) if stream.n_steps > 1 else float(config.step_s)
+    gaps = recording_gaps(described, stream)
+    summary = {
+        "kind": described["kind"], "n_steps": stream.n_steps, "n_sensors": stream.n_sensors,
+        "sample_period_s": period,
+        "device_seconds": float(stream.times[-1] - stream.times[0]) if stream.n_steps else 0.0,
+        "learned_seconds": float(period * stream.n_steps),
+        "gaps": [{"index": g.index, "seconds": g.seconds, "t_before": g.t_before - float(stream.times[0])}
+                 for g in gaps],
+        "gap_limit_s": float(10 * period) if described["kind"] == "csv" else None,
+        "fault_group": {"label": group["label"], "names": group["names"], "indices": group["indices"],
+                        "how": group["how"]},
+        "units": list(stream.units) if stream.units else None,
+        "gamma": GAMMA, "horizon_readings": 1.0 / (1.0 - GAMMA), "horizon_seconds": period / (1.0 - GAMMA),
+        "snapshot_labels": list(snapshot_labels(stream)),
+        "min_step_s": described.get("min_step_s"),
+    }
+    if described["kind"] == "csv":
+        raw = read_csv(described["path"])
+        missing = raw.missing_counts()
+        summary.update(raw_readings=raw.n_steps, missing_by_sensor=raw.missing_by_sensor(),
+                       missing_values=int(missing.sum()),
+                       readings_with_none=int(np.isnan(raw.values).all(axis=1).sum()) if raw.n_steps else 0)
+    return summary
 
 
 def run_all(config: Config, out_dir: Path, data: str | None = None, workers: int | None = None, log=sys.stderr,
@@ -313,7 +373,11 @@ def run_all(config: Config, out_dir: Path, data: str | None = None, workers: int
     other = other_normalisation(normalisation)
     started = time.perf_counter()
     config = replace(config, workers=workers or config.workers)
-    stream = load_stream(source(config, data, 0))
+    if data is None:
+        config = replace(config, recording_step_s=None)  # thinning is for a recording; the session has its step_s
+    described = source(config, data, 0)
+    stream = load_stream(described)
+    recording = _recording_summary(config, data, stream, described)
     scheduler = Scheduler(out_dir, config.workers, stream.n_steps, log)
     tasks = sweep_tasks(config, data)
     sweep = summarise_sweep(config, tasks, scheduler.run("sweep", tasks), criterion)
@@ -331,10 +395,12 @@ def run_all(config: Config, out_dir: Path, data: str | None = None, workers: int
     scheduler.run("trials, faults, sensitivity", everything)  # one pool for all, then collect per phase
     results = {name: scheduler.run(name, tasks) for name, tasks in phases.items()}
     return {
-        "config": dict(asdict(config), n_steps=stream.n_steps, data=data or "simulated MPL session"),
+        "config": dict(asdict(config), n_steps=stream.n_steps, data=data or "simulated MPL session",
+                       **({"step_s": recording["sample_period_s"]} if data else {})),
+        "recording": recording,
         "periods": [asdict(p) for p in stream.periods],
         "sensor_names": list(stream.sensor_names),
-        "elbow": elbow_indices(stream.sensor_names),
+        "elbow": recording["fault_group"]["indices"],
         "sweep": sweep,
         "experiment1": summarise_trials(phases["experiment1"], results["experiment1"]),
         "experiment2": summarise_trials(phases["experiment2"], results["experiment2"]),

@@ -51,17 +51,33 @@ def _group_unit(stream, indices) -> str:
     return units.pop() if len(units) == 1 else "raw units"
 
 
+def _recording_groups(stream) -> list[tuple[str, tuple[int, ...]]]:
+    """A recording's sensors by unit (a UR arm: currents, speeds, temperatures), or all in one panel."""
+    if not stream.units:
+        return [("sensors", tuple(range(stream.n_sensors)))]
+    names = {"A": "currents", "rad/s": "speeds", "°C": "temperatures"}
+    order = list(dict.fromkeys(stream.units))
+    return [(names.get(unit, unit), tuple(i for i, u in enumerate(stream.units) if u == unit)) for unit in order]
+
+
 def _stream_figure(stream, go, make_subplots):
     groups = list(STREAM_GROUPS) if tuple(stream.sensor_names) == SENSOR_NAMES else []
-    layout = [(g, SENSOR_GROUPS[g]) for g in groups] or [("sensors", tuple(range(stream.n_sensors)))]
+    layout = [(g, SENSOR_GROUPS[g]) for g in groups] or _recording_groups(stream)
     figure = make_subplots(rows=len(layout), cols=1, shared_xaxes=True, vertical_spacing=0.03,
                            subplot_titles=[f"{g} ({_group_unit(stream, i)})" for g, i in layout])
     stride = max(1, stream.n_steps // 1200)
     minutes = stream.times[::stride] / 60
+    values = stream.values[::stride]
+    if minutes.size > 2:  # a gap in the recording is drawn as a break in the lines, not joined across
+        steps = np.diff(minutes)
+        cuts = np.flatnonzero(steps > 10 * np.median(steps)) + 1
+        minutes = np.insert(minutes, cuts, np.nan)
+        values = np.insert(values, cuts, np.nan, axis=0)
     for row, (group, indices) in enumerate(layout, 1):
         for i in indices:
-            figure.add_trace(go.Scatter(x=minutes, y=stream.values[::stride, i], name=stream.sensor_names[i],
-                                        mode="lines", line={"width": 1}, showlegend=False), row=row, col=1)
+            figure.add_trace(go.Scatter(x=minutes, y=values[:, i], name=stream.sensor_names[i],
+                                        mode="lines", line={"width": 1}, showlegend=False, connectgaps=False),
+                             row=row, col=1)
         figure.update_yaxes(title_text=_group_unit(stream, indices), row=row, col=1)
     for period in stream.periods:
         if period.name.startswith("movement"):
@@ -128,7 +144,8 @@ def _snapshot_figure(results, go, make_subplots):
     normal = results["experiment1"]["tidbd"]
     if not normal["snapshots"]:
         return None
-    labels = [f"{label} (step {step})" for label, step in zip(SNAPSHOT_LABELS, normal["snapshot_steps"])]
+    names = (results.get("recording") or {}).get("snapshot_labels") or SNAPSHOT_LABELS
+    labels = [f"{label} (step {step})" for label, step in zip(names, normal["snapshot_steps"])]
     figure = make_subplots(rows=1, cols=len(normal["snapshots"][0]), subplot_titles=labels, shared_yaxes=True)
     for col, snapshot in enumerate(normal["snapshots"][0], 1):
         figure.add_trace(_histogram_bars(go, snapshot["all"]["hist_updated"], normal["bins"], "updated features", _TD,
@@ -165,7 +182,8 @@ def _fault_figure(results, go, make_subplots):
     if not normal["snapshots"] or not faults:
         return None
     n_elbow = len(results["elbow"])
-    groups = (("elbow", f"elbow GVFs ({n_elbow})"), ("other", f"other GVFs ({len(results['sensor_names']) - n_elbow})"))
+    label = (results.get("recording") or {}).get("fault_group", {}).get("label", "elbow")
+    groups = (("elbow", f"{label} GVFs ({n_elbow})"), ("other", f"other GVFs ({len(results['sensor_names']) - n_elbow})"))
     titles = [f"{label}: {title}" for label, _ in faults for _, title in groups]
     figure = make_subplots(rows=len(faults), cols=2, subplot_titles=titles, shared_xaxes="all", shared_yaxes="all",
                            vertical_spacing=0.3 / len(faults))

@@ -66,6 +66,8 @@ def _final(learner: dict, group: str, key: str) -> np.ndarray:
 def format_value(value) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "nan"
+    if abs(value) >= 1e9:  # e.g. the paper's RMSE where returns are nearly 0 (a real arm at rest): 4.86e+29
+        return f"{value:.3g}"
     return f"{value:.3g}" if abs(value) < 1e4 else f"{value:,.0f}"
 
 
@@ -95,17 +97,34 @@ def _paired(*arrays) -> list[np.ndarray]:
     return [np.asarray(a, dtype=np.float64)[:n] for a in arrays]
 
 
+#: Appended to a trial basis on a recording: its trials share the readings (see :func:`_trial_claim`).
+_ONE_RECORDING = " of one recording (coder and fault seeds vary, the readings do not)"
+#: Set by :func:`findings` for the claims it builds: whether the data is a recording.
+_CONTEXT = {"recording": False}
+
+
 def _trial_claim(claim, paper, ours, statistic_name, samples, statistic, lower=-math.inf, upper=math.inf) -> dict:
-    """A claim decided on ``statistic(*samples)`` (per-trial arrays, resampled together)."""
+    """A claim decided on ``statistic(*samples)`` (per-trial arrays, resampled together).
+
+    On a recording every trial learns the same readings (only the coder's prototypes and the
+    faults' noise are seeded by the trial), so the interval is over coders and fault draws, not
+    over sessions of the robot: the basis says so.
+    """
     samples = _paired(*samples)
     estimate = statistic(*samples)
     n = len(samples[0])
+    note = _ONE_RECORDING if _CONTEXT["recording"] else ""
     if n < 2:  # one trial has no interval over trials
         return _finding(claim, paper, ours, statistic_name, estimate, None, _region_text(lower, upper),
-                        f"{n} trial: no interval", "inconclusive")
+                        f"{n} trial{note}: no interval", "inconclusive")
     interval = bootstrap(samples, statistic)
     return _finding(claim, paper, ours, statistic_name, estimate, interval, _region_text(lower, upper),
-                    f"{n} trials", verdict(interval, lower, upper))
+                    f"{n} trials{note}", verdict(interval, lower, upper))
+
+
+def _untestable(claim, paper, ours, why) -> dict:
+    """A claim this data cannot test: inconclusive, and why (in its basis)."""
+    return _finding(claim, paper, ours, "", None, None, "", f"not testable on this recording: {why}", "inconclusive")
 
 
 def _fraction_claim(claim, paper, ours, statistic_name, blocks: np.ndarray, is_true) -> dict:
@@ -214,6 +233,17 @@ def _period_findings(results: dict) -> list[dict]:
                                  "TIDBD / TD", [tidbd_mean, td_mean], lambda a, b: _mean(a) / _mean(b), 0.8, 1.25))
         td, tidbd = e1["td"]["all"][f"{kind}_per_period"], e1["tidbd"]["all"][f"{kind}_per_period"]
         if not {"rest 1", "rest 2", "rest 3", "movement 1", "movement 2", "movement 3"} <= set(td):
+            why = ("it has no rest/movement schedule of the paper's (its periods: " + ", ".join(td) + "); the "
+                   "paper's periods are 5-minute rests and the same movement pattern played three times")
+            periods = "; ".join(f"{n}: TD {format_value(_mean(td[n]))}, TIDBD {format_value(_mean(tidbd[n]))}" for n in td)
+            rows += [_untestable(f"The highest error is in rest 1, for both learners ({label})",
+                                 "rest 1: TD 1,532, TIDBD 1,223", periods, why),
+                     _untestable(f"The error rises again in rest 3 over rest 2 (the drifting load sensor) ({label})",
+                                 "TD 984 -> 1,023; TIDBD 1,009 -> 1,047", "no rest 3, no drifting load sensor",
+                                 why + "; the rise is the MPL session's drifting load sensor"),
+                     _untestable(f"The error falls steadily over movements 1, 2, 3 ({label})",
+                                 "TD 1,105 > 1,086 > 1,003; TIDBD 1,324 > 1,184 > 1,072", "no repeated movement",
+                                 why)]
             continue
         names = list(td)
         both = [td[n] for n in names] + [tidbd[n] for n in names]
@@ -273,46 +303,50 @@ def _normal_step_size_findings(results: dict) -> list[dict]:
 
 
 # --------------------------------------------------------------------------- experiments 2 and 3
-def _fault_findings(normal: dict, stuck: dict | None, broken: dict | None, tag: str = "") -> list[dict]:
-    """The stuck and broken claims of one fault set against the normal run (``tag`` names the set)."""
+def _fault_findings(normal: dict, stuck: dict | None, broken: dict | None, tag: str = "", n_other: int = 104,
+                    group: str = "elbow") -> list[dict]:
+    """The stuck and broken claims of one fault set against the normal run (``tag`` names the set;
+    ``n_other``: the GVFs outside the fault group, 104 on the MPL; ``group``: the fault group's name)."""
     rows = []
     if not normal["snapshots"]:
         return rows
     suffix = f" [{tag}]" if tag else ""
+    other = f"the other {n_other}"
     n_max = _final(normal, "all", "max")
     if stuck and stuck["snapshots"]:
         s_max = _final(stuck, "all", "max")
-        rows.append(_trial_claim(f"Stuck elbow: the maximal step size is about twice the normal maximum (>= 1.5x){suffix}",
+        rows.append(_trial_claim(f"Stuck {group}: the maximal step size is about twice the normal maximum (>= 1.5x){suffix}",
                                  "0.005 vs 0.00255", f"{format_value(_mean(s_max))} vs {format_value(_mean(n_max))}",
                                  "stuck max / normal max", [s_max, n_max], lambda a, b: _mean(a) / _mean(b), lower=1.5))
         samples = [_final(stuck, "elbow", "mean"), _final(normal, "elbow", "mean"), _final(stuck, "other", "mean"),
                    _final(normal, "other", "mean")]
         means = [_mean(v) for v in _paired(*samples)]
-        rows.append(_trial_claim(f"Stuck elbow: step sizes rise both for the stuck sensors' GVFs and for the other 104{suffix}",
+        rows.append(_trial_claim(f"Stuck {group}: step sizes rise both for the stuck sensors' GVFs and for {other}{suffix}",
                                  "both rise", f"mean elbow {format_value(means[1])} -> {format_value(means[0])}; "
                                  f"other {format_value(means[3])} -> {format_value(means[2])}",
                                  "min(elbow, other) of stuck mean / normal mean", samples,
                                  lambda se, ne, so, no: min(_mean(se) / _mean(ne), _mean(so) / _mean(no)), lower=_UP))
     if broken and broken["snapshots"]:
         ratio = lambda a, b: _mean(a) / _mean(b)  # noqa: E731
-        for claim, paper, group, key, against, region in (
-                ("Broken elbow: the broken sensors' mean step size falls", "0.00037 vs 0.00065 normally",
+        broken_group = f"Broken {group}"
+        for claim, paper, part, key, against, region in (
+                (f"{broken_group}: the broken sensors' mean step size falls", "0.00037 vs 0.00065 normally",
                  "elbow", "mean", ("elbow", "mean"), {"upper": _DOWN}),
-                ("Broken elbow: the broken sensors' maximal step size stays below the normal maximum",
+                (f"{broken_group}: the broken sensors' maximal step size stays below the normal maximum",
                  "0.0017 vs 0.00255", "elbow", "max", ("all", "max"), {"upper": _DOWN}),
-                ("Broken elbow: the other 104 GVFs' mean step size falls", "0.0006 vs 0.00077",
+                (f"{broken_group}: {other} GVFs' mean step size falls", "0.0006 vs 0.00077",
                  "other", "mean", ("other", "mean"), {"upper": _DOWN}),
-                ("Broken elbow: the other 104 GVFs' maximum is almost unchanged (within 25 %)", "0.0028 vs 0.0025",
+                (f"{broken_group}: {other} GVFs' maximum is almost unchanged (within 25 %)", "0.0028 vs 0.0025",
                  "other", "max", ("other", "max"), {"lower": 0.8, "upper": 1.25})):
-            a, b = _paired(_final(broken, group, key), _final(normal, *against))
+            a, b = _paired(_final(broken, part, key), _final(normal, *against))
             rows.append(_trial_claim(claim + suffix, paper, f"{format_value(_mean(a))} vs {format_value(_mean(b))}",
-                                     f"broken {group} {key} / normal {against[0]} {key}", [a, b], ratio, **region))
+                                     f"broken {part} {key} / normal {against[0]} {key}", [a, b], ratio, **region))
         for kind, paper in (("paper", "TD 1,315,850 vs TIDBD 509,221 (2.6x lower)"), ("normalised", "(not in the paper)")):
             td_learner = broken.get("_td")
             if td_learner is None or "working" not in td_learner or "working" not in broken:
                 continue
             td, tidbd = td_learner["working"][f"{kind}_mean"], broken["working"][f"{kind}_mean"]
-            rows.append(_trial_claim(f"Broken elbow: on the 104 working sensors TIDBD's error is lower than TD's "
+            rows.append(_trial_claim(f"Broken {group}: on the {n_other} working sensors TIDBD's error is lower than TD's "
                                      f"({'paper' if kind == 'paper' else 'normalised'} RMSE){suffix}", paper,
                                      f"TD {format_value(_mean(td))} vs TIDBD {format_value(_mean(tidbd))}",
                                      "TD / TIDBD", [td, tidbd], lambda a, b: _mean(a) / _mean(b), lower=_UP))
@@ -409,25 +443,52 @@ def _magnitude_findings(results: dict) -> list[dict]:
 
 
 # --------------------------------------------------------------------------- the tables
+def _group(results: dict) -> dict:
+    """The fault group's name and the number of GVFs outside it (the MPL's: elbow, 104)."""
+    recording = results.get("recording") or {}
+    label = (recording.get("fault_group") or {}).get("label", "elbow")
+    return {"group": label, "n_other": len(results["sensor_names"]) - len(results["elbow"])}
+
+
+class _Context:
+    """Within: the claims' bases say whether the trials are of one recording (:func:`_trial_claim`)."""
+
+    def __init__(self, results: dict):
+        self.recording = (results.get("recording") or {}).get("kind") == "csv"
+
+    def __enter__(self):
+        self.saved = dict(_CONTEXT)
+        _CONTEXT["recording"] = self.recording
+
+    def __exit__(self, *exc):
+        _CONTEXT.update(self.saved)
+
+
 def findings(results: dict) -> list[dict]:
     """Each claim of the paper under the run's normalisation, with its interval and verdict."""
-    normal = results["experiment1"]["tidbd"]
-    faults = _fault_findings(normal, results["experiment2"]["tidbd"], _with_td(results["experiment3"]))
-    return (_sweep_findings(results) + _period_findings(results) + _normal_step_size_findings(results) + faults
-            + _sensitivity_findings(results) + _cost_findings(results) + _magnitude_findings(results))
+    with _Context(results):
+        normal = results["experiment1"]["tidbd"]
+        faults = _fault_findings(normal, results["experiment2"]["tidbd"], _with_td(results["experiment3"]),
+                                 **_group(results))
+        rows = (_sweep_findings(results) + _period_findings(results) + _normal_step_size_findings(results) + faults
+                + _sensitivity_findings(results) + _cost_findings(results) + _magnitude_findings(results))
+    return rows
 
 
 def variant_findings(results: dict) -> list[dict]:
     """The fault claims under the other normalisation, and with the stuck elbow relative to the range."""
-    normal = results["experiment1"]["tidbd"]
-    rows = []
-    comparison = results.get("comparison")
-    if comparison:
-        tag = f"{comparison['normalisation']} normalisation"
-        rows += _fault_findings(normal, comparison["experiment2"]["tidbd"], _with_td(comparison["experiment3"]), tag)
-    if "experiment2_relative" in results:
-        rows += _fault_findings(normal, results["experiment2_relative"]["tidbd"], None,
-                                f"stuck relative to the range, {results['normalisation']['name']} normalisation")
+    with _Context(results):
+        normal = results["experiment1"]["tidbd"]
+        rows = []
+        comparison = results.get("comparison")
+        if comparison:
+            tag = f"{comparison['normalisation']} normalisation"
+            rows += _fault_findings(normal, comparison["experiment2"]["tidbd"], _with_td(comparison["experiment3"]),
+                                    tag, **_group(results))
+        if "experiment2_relative" in results:
+            rows += _fault_findings(normal, results["experiment2_relative"]["tidbd"], None,
+                                    f"stuck relative to the range, {results['normalisation']['name']} normalisation",
+                                    **_group(results))
     return rows
 
 

@@ -75,7 +75,7 @@ def _normalisation_markdown(results: dict) -> str:
         f"The stuck variant relative to the range reads the middle of each sensor's healthy range (level "
         f"{RELATIVE_STUCK_LEVEL:g}) with noise 0.5 % of it: nearly constant, inside the range, never clipped.",
         "",
-        f"| elbow sensor | unit | healthy range (trial 0) | declared range | N(1, 0.5) inside the healthy range | "
+        f"| {_group_label(results)} sensor | unit | healthy range (trial 0) | declared range | N(1, 0.5) inside the healthy range | "
         f"N(0, 10) inside | clipped of {n:,} readings (trial 0): stuck {main} / {other} | broken {main} / {other} | "
         f"stuck relative, {main} |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -83,9 +83,10 @@ def _normalisation_markdown(results: dict) -> str:
     clipped = summary["clipped"]
     for i, name in enumerate(summary["elbow_names"]):
         low, high = summary["healthy_low"][i], summary["healthy_high"][i]
-        spec = specs.get(name)
-        declared = f"[{spec.low:g}, {spec.high:g}]" if spec else "n/a"
-        lines.append(f"| {name} | {spec.unit if spec else ''} | [{low:.3g}, {high:.3g}] | {declared} | "
+        spec = specs.get(name) if results.get("recording", {}).get("kind", "mpl") == "mpl" else None
+        declared = f"[{spec.low:g}, {spec.high:g}]" if spec else "none (a recording)"
+        unit = spec.unit if spec else (summary.get("units") or [""] * len(summary["elbow_names"]))[i]
+        lines.append(f"| {name} | {unit} | [{low:.3g}, {high:.3g}] | {declared} | "
                      f"{_inside(1.0, 0.5, low, high):.1%} | {_inside(0.0, 10.0, low, high):.1%} | "
                      f"{clipped['stuck'][main][i]:,} / {clipped['stuck'][other][i]:,} | "
                      f"{clipped['broken'][main][i]:,} / {clipped['broken'][other][i]:,} | "
@@ -96,16 +97,68 @@ def _normalisation_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def _group_label(results: dict) -> str:
+    return (results.get("recording") or {}).get("fault_group", {}).get("label", "elbow")
+
+
+def _data_title(results: dict) -> str:
+    recording = results.get("recording") or {}
+    return "the MPL session" if recording.get("kind", "mpl") == "mpl" else f"a recording ({Path(results['config']['data']).name})"
+
+
+def _hours(seconds: float) -> str:
+    minutes = int(round(seconds / 60.0))
+    return f"{minutes // 60} h {minutes % 60:02d} min"
+
+
+def _recording_markdown(results: dict) -> str:
+    """What the recording is in device time, where the faults went, how its gaps and missing values were handled."""
+    r = results["recording"]
+    group = r["fault_group"]
+    n_other = r["n_sensors"] - len(group["names"])
+    lines = [
+        f"{r['n_steps']:,} readings of {r['n_sensors']} sensors learned"
+        + (f" (of {r['raw_readings']:,} in the file: {r['readings_with_none']} with no sensor reported are skipped"
+           + (f"; thinned to at least {r['min_step_s']:g} s apart, the --tiny step" if r.get("min_step_s") else "")
+           + ")" if "raw_readings" in r else "")
+        + f", sample period {r['sample_period_s']:.4g} s (median step), {_hours(r['learned_seconds'])} of device time "
+        f"learned over {_hours(r['device_seconds'])} from first to last reading.",
+        f"**Faults injected into the {group['label']}**: {', '.join(group['names'])} ({group['how']}). The paper's "
+        f"stuck N(1, 0.5) and broken N(0, 10) replace these sensors' readings from the first reading on, in their "
+        f"raw units, as the paper does into the MPL's elbow; the other {n_other} sensors stay healthy.",
+        f"**Gaps**: {len(r['gaps'])} time step(s) over 10 sample periods ({r['gap_limit_s']:.3g} s): "
+        + (", ".join(f"{g['seconds']:,.0f} s before reading {g['index']:,} (at {_hours(g['t_before'])})" for g in r["gaps"])
+           if r["gaps"] else "none")
+        + ". Every run starts a new episode at each (no transition or trace crosses it: the pipeline's `max_gap_s`, "
+        "invariant 6 of engine.pipeline), the true returns are cut there (the last reading before a gap has return "
+        "0, as the stream's last does), and nothing is filled in: the gap's hours are not learned as a robot holding "
+        "still. Missing values are held at the sensor's last value within a stretch (engine.datasets.MissingValueHold)"
+        + (f": {r['missing_values']:,} in the file, " + ", ".join(f"{k} {v}" for k, v in r["missing_by_sensor"].items())
+           if r.get("missing_values") else "") + ".",
+        f"**Time**: gamma = {r['gamma']:g} per reading (the paper's), so a GVF's horizon is "
+        f"{r['horizon_readings']:.0f} readings = {r['horizon_seconds']:.3g} s of device time here (2.65 s on the "
+        "MPL). The periods are the recording's stretches between gaps, not the MPL's 5-minute rest/movement "
+        "schedule, so the paper's per-period claims are inconclusive here (not testable); the step-size snapshots "
+        f"are at {', '.join(r['snapshot_labels'])}.",
+        "**Trials** learn the same readings: trial k changes the coder's prototypes and the faults' noise (seed k), "
+        "not the robot's session, so an interval over trials is over coders and fault draws only.",
+    ]
+    return "\n\n".join(lines)
+
+
 def _markdown(results: dict, rows: list[dict], variants: list[dict]) -> str:
     config = results["config"]
     smoke = config["name"] == "tiny"
     sweep = results["sweep"]
     e1, e3, e4 = results["experiment1"], results["experiment3"], results["experiment4"]
+    recorded = (results.get("recording") or {}).get("kind") == "csv"
+    group = _group_label(results)
+    n_other = len(results["sensor_names"]) - len(results["elbow"])
     parts = [
-        "# hordewatch reproduce: TIDBD on the MPL session",
+        f"# hordewatch reproduce: TIDBD on {_data_title(results)}",
         *(["**SMOKE TEST (`--tiny`)**: a two-setting grid, 1-2 trials and a coarse stream, to exercise the code. "
            "Its verdicts are not counted and say nothing about the paper."] if smoke else []),
-        f"Mode `--{config['name']}` on {config['data']}: {config['n_steps']} steps of {config['step_s']:g} s; grid "
+        f"Mode `--{config['name']}` on {config['data']}: {config['n_steps']} steps of {config['step_s']:.4g} s; grid "
         f"n in {list(config['prototypes'])}, eta in {list(config['etas'])}, {len(config['alpha_factors'])} TD step "
         f"sizes k/(n eta), k in {list(config['alpha_factors'])}; {config['n_trials']} trials (experiment 1), "
         f"{config['fault_trials']} (experiments 2, 3); sensitivity k in {list(config['sensitivity_factors'])}, "
@@ -117,6 +170,7 @@ def _markdown(results: dict, rows: list[dict], variants: list[dict]) -> str:
         + (" (the paper used its own RMSE; on the simulated session that one makes TD pick the smallest step size, "
            "because a prediction near 0 scores a relative error near 1 everywhere, better than any learned "
            "prediction where |G_t| is small; `--select paper` ranks by it)." if results['sweep']['criterion'] != "paper" else "."),
+        *(["## The recording", _recording_markdown(results)] if recorded else []),
         "## Findings", findings_summary(rows, smoke), findings_markdown(rows),
         "## The fault claims under the other normalisation, and with the stuck elbow relative to the range",
         findings_markdown(variants),
@@ -137,7 +191,7 @@ def _markdown(results: dict, rows: list[dict], variants: list[dict]) -> str:
     ]
     parts += _step_size_tables(results)
     if "working" in e3["td"]:
-        parts += ["## Experiment 3: RMSE on the 104 working sensors, broken elbow (mean ± std over trials)",
+        parts += [f"## Experiment 3: RMSE on the {n_other} working sensors, broken {group} (mean ± std over trials)",
                   _table(["learner", "paper RMSE", "normalised RMSE"],
                          [[l, _spread(e3[l]["working"]["paper_mean"]), _spread(e3[l]["working"]["normalised_mean"])]
                           for l in ("td", "tidbd")])]
@@ -160,7 +214,8 @@ def _step_size_tables(results: dict) -> list[str]:
     if not normal["snapshots"]:
         return []
     rows = []
-    for label, experiment in (("normal", "experiment1"), ("stuck elbow", "experiment2"), ("broken elbow", "experiment3")):
+    group = _group_label(results)
+    for label, experiment in (("normal", "experiment1"), (f"stuck {group}", "experiment2"), (f"broken {group}", "experiment3")):
         learner = results[experiment]["tidbd"]
         if learner["snapshots"]:
             for group in ("elbow", "other", "all"):
@@ -222,8 +277,9 @@ def _html(results: dict, stream, rows: list[dict], variants: list[dict]) -> str:
 td,th{{border:1px solid #ccc;padding:4px 8px}} td.does-not-hold{{background:#fdd}} td.holds{{background:#dfd}}
 td.inconclusive{{background:#ffd}} p.smoke{{background:#fe9;padding:8px;font-weight:bold}}</style>
 </head><body>
-<h1>TIDBD on the MPL session: the paper's four experiments (--{config['name']})</h1>
+<h1>TIDBD on {_data_title(results)}: the paper's four experiments (--{config['name']})</h1>
 {banner}
+{_markdown_to_html(_recording_markdown(results)) if (results.get("recording") or {}).get("kind") == "csv" else ""}
 <p>{config['data']}, {config['n_steps']} steps; grid n in {list(config['prototypes'])}, eta in
 {list(config['etas'])}; {config['n_trials']} trials; faulty streams normalised
 <b>{results.get('normalisation', {}).get('name', 'per-stream')}</b>; {results['wall_seconds']:.0f} s.

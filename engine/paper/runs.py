@@ -78,9 +78,10 @@ import numpy as np
 
 from engine.coding import SelectiveKanervaCoder
 from engine.datasets import SensorStream
-from engine.evaluation import discounted_returns, normalised_errors, per_period, relative_errors, rms_per_step
+from engine.evaluation import normalised_errors, per_period, relative_errors, rms_per_step
 from engine.horde import Horde
-from engine.paper.streams import elbow_indices, load_stream, snapshot_steps, stream_ranges
+from engine.paper.streams import (fault_indices, gap_limit_s, load_stream, recording_gaps, segment_returns,
+                                  snapshot_steps, stream_ranges)
 from engine.pipeline import HordePipeline
 from engine.profile import EngineProfile
 
@@ -105,10 +106,15 @@ def task_profile(coder: dict) -> EngineProfile:
                          theta=THETA, tau=TAU, dtype="float64", seed=coder["seed"])
 
 
-def task_pipeline(ranges, coder: dict, sensor_names=None, horde: Horde | None = None) -> HordePipeline:
-    """A pipeline over the task's ranges ``(low, high)`` and coder (see the module); no snapshots of its own."""
+def task_pipeline(ranges, coder: dict, sensor_names=None, horde: Horde | None = None,
+                  max_gap_s: float | None = None) -> HordePipeline:
+    """A pipeline over the task's ranges ``(low, high)`` and coder (see the module); no snapshots of its own.
+
+    ``max_gap_s``: a recording's gap limit (:func:`engine.paper.streams.gap_limit_s`): a reading more than
+    that after the previous one starts a new episode; None (the simulated session): never.
+    """
     return HordePipeline(ranges[0], ranges[1], task_profile(coder), sensor_names, snapshot_every=_NO_SNAPSHOTS,
-                         horde=horde)
+                         horde=horde, max_gap_s=max_gap_s)
 
 
 def run_horde(profile: EngineProfile, n_features: int, run: dict, n_sensors: int) -> Horde:
@@ -124,12 +130,12 @@ def run_horde(profile: EngineProfile, n_features: int, run: dict, n_sensors: int
                  alpha=alpha, theta=run.get("theta", THETA), tau=profile.tau, dtype=np.dtype(profile.dtype))
 
 
-def run_pipeline(ranges, coder: dict, run: dict, sensor_names) -> HordePipeline:
+def run_pipeline(ranges, coder: dict, run: dict, sensor_names, max_gap_s: float | None = None) -> HordePipeline:
     """The pipeline one run learns through: the task's coder, the run's Horde (:func:`run_horde`)."""
     profile = task_profile(coder)
     n_features = SelectiveKanervaCoder(n_dims=len(ranges[0]), n_prototypes=profile.prototypes,
                                        n_active=profile.n_active, seed=profile.seed).n_features
-    return task_pipeline(ranges, coder, sensor_names, run_horde(profile, n_features, run, len(ranges[0])))
+    return task_pipeline(ranges, coder, sensor_names, run_horde(profile, n_features, run, len(ranges[0])), max_gap_s)
 
 
 def learn_stream(pipeline: HordePipeline, stream: SensorStream, cumulants: np.ndarray, snapshot_at: set, summarise):
@@ -193,15 +199,19 @@ def _errors(returns: np.ndarray, predictions: np.ndarray, periods) -> dict:
 
 def _execute_run(task: dict, run: dict, stream: SensorStream, ranges, returns: np.ndarray) -> dict:
     n_sensors = stream.n_sensors
-    pipeline = run_pipeline(ranges, task["coder"], run, stream.sensor_names)
+    pipeline = run_pipeline(ranges, task["coder"], run, stream.sensor_names, gap_limit_s(task["source"], stream))
     n_blocks = pipeline.horde.n_gvfs // n_sensors
     alphas = np.asarray(run["alpha_factors"], dtype=np.float64) / pipeline.profile.n_active
-    elbow = elbow_indices(stream.sensor_names)
+    elbow = fault_indices(task["source"], stream.sensor_names)
     snapshots = set(snapshot_steps(stream)) if run.get("snapshots") else set()
     bins = np.logspace(math.log10(alphas.min()) - 3, math.log10(alphas.max()) + 1.5, HISTOGRAM_BINS + 1)
     summarise = lambda h: _step_size_summary(h.step_sizes(), h.updated_features(), elbow, bins)  # noqa: E731
     cumulants = np.tile(stream.values, (1, n_blocks)) if n_blocks > 1 else stream.values
     predictions, taken, seconds_per_step = learn_stream(pipeline, stream, cumulants, snapshots, summarise)
+    gaps = recording_gaps(task["source"], stream)
+    if pipeline.gaps != len(gaps):  # the returns are cut at exactly these gaps: the episodes must be the same
+        raise RuntimeError(f"the pipeline started {pipeline.gaps} episode(s) at gaps, the returns are cut at "
+                           f"{len(gaps)} gap(s)")
     working = [i for i in range(n_sensors) if i not in set(elbow)]
     blocks = []
     for b in range(n_blocks):
@@ -211,14 +221,15 @@ def _execute_run(task: dict, run: dict, stream: SensorStream, ranges, returns: n
             block["working"] = _errors(returns[:, working], block_predictions[:, working], stream.periods)
         blocks.append(block)
     return {"blocks": blocks, "snapshots": taken, "snapshot_steps": sorted(snapshots),
-            "bins": bins.tolist(), "seconds_per_step": seconds_per_step, "n_active": pipeline.profile.n_active}
+            "bins": bins.tolist(), "seconds_per_step": seconds_per_step, "n_active": pipeline.profile.n_active,
+            "episodes_at_gaps": int(pipeline.gaps), "gap_steps": [gap.index for gap in gaps]}
 
 
 def execute_task(task: dict, runs_dir: str) -> list[str]:
     """Worker: build the stream and its ranges once, then do every missing run of the task."""
     stream = load_stream(task["source"])
     ranges = stream_ranges(task["source"], stream)
-    returns = discounted_returns(stream.values, GAMMA)
+    returns = segment_returns(task["source"], stream, GAMMA)  # never across a gap
     done = []
     for run in task["runs"]:
         key = run_key(task, run)
