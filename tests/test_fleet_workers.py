@@ -38,6 +38,9 @@ from conftest import ADMIN_TOKEN, REPO, SMALL_ENGINE, reference_run, run
 FLEET = {"HORDEWATCH_LEASE_SECONDS": "3", "HORDEWATCH_WORKER_POLL_SECONDS": "0.5",
          "HORDEWATCH_WORKER_STOP_SECONDS": "4"}
 N_DEVICES = 4
+#: A worker compiles the engine's kernels before it heartbeats: the first one after an engine
+#: change, on a loaded machine, has taken over 60 s (numba's cache makes the next ones quick).
+START_S = 180
 N_FRAMES = 450
 FRAMES_PER_SECOND = 30.0  # per device: 120 readings/s in all, 15 s of streaming
 BATCH = 5
@@ -196,7 +199,7 @@ def test_sigkill_fails_over_within_15_s_and_sigterm_hands_over_within_5_s_all_bi
     measured = {}
     try:
         # Balanced: two devices each (one may take all at first and hand two back).
-        wait_until(lambda: {first.pid, second.pid} <= set(fleet.worker_ids()), 60, "both workers to start")
+        wait_until(lambda: {first.pid, second.pid} <= set(fleet.worker_ids()), START_S, "both workers to start")
         ids_of = fleet.worker_ids()
         wait_until(lambda: len(held_by(fleet, ids_of[first.pid])) == len(held_by(fleet, ids_of[second.pid])) == 2,
                    30, f"2 devices per worker: {fleet.owners()}")
@@ -234,7 +237,7 @@ def test_sigkill_fails_over_within_15_s_and_sigterm_hands_over_within_5_s_all_bi
 
         # A worker joins: the survivor hands two devices back (final checkpoint, release).
         third.start()
-        wait_until(lambda: third.pid in fleet.worker_ids(), 60, "the third worker to start")
+        wait_until(lambda: third.pid in fleet.worker_ids(), START_S, "the third worker to start")
         ids_of = fleet.worker_ids()
         wait_until(lambda: len(held_by(fleet, ids_of[third.pid])) == 2, 30, f"rebalance: {fleet.owners()}")
         held_by_second = held_by(fleet, ids_of[second.pid])
@@ -277,9 +280,11 @@ def test_sigkill_fails_over_within_15_s_and_sigterm_hands_over_within_5_s_all_bi
 
 
 def test_a_paused_worker_whose_lease_was_taken_has_every_write_refused(server, fleet, mpl_session, tmp_path):
-    with server.http() as http:  # the first test's devices go (their leases with them)
-        for device_id in list(fleet.owners()):
-            assert http.delete(f"/api/devices/{device_id}").status_code == 204
+    with server.http() as http:  # every other device goes (with its lease): one device, no rebalancing
+        listed = http.get("/api/devices")
+        assert listed.status_code == 200, listed.text
+        for listed_device in listed.json():
+            assert http.delete(f"/api/devices/{listed_device['id']}").status_code == 204
     device, token = server.create_device()
     device_id = device["id"]
     frames = mpl_session.frames(0, 400)
@@ -287,7 +292,7 @@ def test_a_paused_worker_whose_lease_was_taken_has_every_write_refused(server, f
     other = WorkerProcess(server.database_url, tmp_path, "other")
     measured = {}
     try:
-        wait_until(lambda: paused.pid in fleet.worker_ids(), 60, "the worker to start")
+        wait_until(lambda: paused.pid in fleet.worker_ids(), START_S, "the worker to start")
         paused_id = fleet.worker_ids()[paused.pid]
         wait_until(lambda: fleet.owners().get(device_id, (None, 0))[0] == paused_id, 30, "the worker to claim")
         first_epoch = fleet.owners()[device_id][1]
