@@ -8,24 +8,32 @@ times ``alert_resolve_seconds``). A small engine (500 prototypes, a snapshot eve
 warm-up and baseline span 1,000 readings each, pending 10 s, resolve 30 s) keeps it under a minute
 per database.
 
-What holds: the excursion raises alerts on the elbow's sensors and they fire (REST /api/alerts).
-What does not (issue 12, "Alerts resolve"): once the elbow is healthy again the alerts stay
-``firing`` to the end of the stream. The detector's windowed change falls back to healthy (device
+The excursion raises alerts on the elbow's sensors and they fire (REST /api/alerts); once the
+elbow is healthy again every alert must reach ``resolved`` (in device time, after the repair and
+before the stream ends) and none may be open at the end (issue 12, "Alerts resolve").
+
+Found with this test (engine/detection.py at bed8956): the alerts stayed ``firing`` to the end of
+the stream. The detector's windowed change falls back to healthy (device
 statistic about 1 against a threshold of 7.96) within a window, but each implicated sensor is
 *latched* by ``engine.detection.StepSizeDivergence`` until its relative step-size level comes
 back within half a threshold of where it was before the change, and TIDBD's step sizes do not
 come back after a repair: the latched displacement stays at its peak (about 24 baseline units
 here, 22 after only 13 s stuck), so the detector keeps reporting the condition and
 ``engine.alerting`` (correctly, given the condition) never resolves it. The test of that is
-``xfail(strict=True)``: it turns into a failure, to be unmarked, once the latch releases.
+``xfail(strict=True)`` while the detector has no bound on its latch; once ``StepSizeDivergence``
+takes a ``hold`` (a latch released that many snapshots after the windowed statistic last
+implicated the sensor: in progress in engine/detection.py as this is written) it is a plain test,
+and with that change it passes on both databases.
 """
 
 from __future__ import annotations
 
+import inspect
 import time
 
 import pytest
 
+from engine.detection import StepSizeDivergence
 from engine.faults import Stuck
 from engine.mpl import MPL_SENSORS, SENSOR_GROUPS, MPLSession
 from tests.conftest import SMALL_ENGINE, ServerProcess, frames_from_stream, stream_frames
@@ -101,7 +109,13 @@ def test_the_excursion_fires_an_alert_on_the_elbow_and_nothing_before_it(server,
     assert onset_t <= first["started_t"] <= repair_t + PENDING_S + 60, first  # while stuck, or right after
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+#: Whether the detector bounds its latch (``StepSizeDivergence(hold=...)``: a latch released ``hold``
+#: snapshots after the windowed statistic last implicated the sensor). Without it the test below is
+#: a known failure (strict: it fails loudly the day it passes); with it, a plain assertion.
+LATCH_BOUNDED = "hold" in inspect.signature(StepSizeDivergence.__init__).parameters
+
+
+@pytest.mark.xfail(not LATCH_BOUNDED, strict=True, raises=AssertionError, reason=(
     "engine.detection.StepSizeDivergence latches an implicated sensor until its relative step-size level returns "
     "within release_fraction x threshold of where it was, and TIDBD's step sizes do not return after a repair: "
     "the detector keeps reporting the condition, so the alert never resolves (issue 12). Not fixable in "
@@ -114,3 +128,6 @@ def test_once_the_elbow_is_healthy_again_every_alert_resolves(server, streamed):
                                       for a in still_open["items"]]
     resolved = alerts(server, device_id=device["id"], state="resolved")["items"]
     assert any(set(alert["sensors"]) & ELBOW and alert["fired_at"] is not None for alert in resolved)
+    for alert in resolved:  # each ended after the repair, in device time, at least resolve_seconds after its evidence
+        assert repair_t <= alert["resolved_t"] <= end_t, alert
+        assert alert["resolved_t"] - alert["last_seen_t"] >= RESOLVE_S, alert
