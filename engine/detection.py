@@ -164,11 +164,17 @@ class StepSizeDivergence:
     sensor group perturbs the shared features and so, more weakly, every GVF.
 
     A windowed change fades once the step sizes have settled at their new level, while the
-    fault is still there. So an implicated sensor stays *latched*: it stays implicated
+    fault may still be there. So an implicated sensor stays *latched*: it stays implicated
     while its relative level is still ``release_fraction`` thresholds (in its own baseline
     units) beyond where it was when the change began; its statistic is then that
     displacement. While latched it is never implicated with the other sign (the step sizes
     of a repaired sensor coming back is recovery, not a new fault).
+
+    A latch is held at most ``hold`` snapshots after the windowed statistic last implicated
+    the sensor, then released (its level then is its new normal). TIDBD's step sizes need
+    not come back after a repair: a stuck sensor repaired and one still stuck look alike
+    once the change is over, and without the bound a transient excursion, or a healthy
+    one, would stay implicated, its alert firing, for ever.
 
     Parameters
     ----------
@@ -182,6 +188,9 @@ class StepSizeDivergence:
         Floor of a GVF's scale, as a fraction of the median scale over GVFs.
     release_fraction
         A latched sensor is released once its displacement is below this many thresholds.
+    hold
+        Snapshots a latch outlasts the windowed statistic's last implication (default:
+        ``window``).
     tail
         The calibration, for p-values (optional).
 
@@ -198,19 +207,25 @@ class StepSizeDivergence:
     >>> score.falling, score.rising
     ([3], [])
 
-    The change has settled, but the level is still far from where it was: still implicated.
+    The change has settled, but the level is still far from where it was: still implicated,
+    for ``hold`` (here 2) snapshots after the change left the window, then released.
 
-    >>> for _ in range(3):
+    >>> for _ in range(2):
     ...     score = detector.update(np.array([-5.0, -5.0, -5.0, -5.6]))
     >>> score.falling, detector.latched
     ([3], {3: -1})
+    >>> score = detector.update(np.array([-5.0, -5.0, -5.0, -5.6]))
+    >>> score.falling, detector.latched
+    ([], {})
     """
 
     def __init__(self, window: int = 10, threshold: float = 12.0, attribution_ratio: float = 0.5,
                  min_scale_fraction: float = 0.5, tail: TailCalibration | None = None,
-                 release_fraction: float = 0.5):
+                 release_fraction: float = 0.5, hold: int | None = None):
         if window < 1:
             raise ValueError("window must be >= 1")
+        if hold is not None and hold < 0:
+            raise ValueError(f"hold must be >= 0 snapshots, got {hold}")
         if not 0 < attribution_ratio <= 1:
             raise ValueError("attribution_ratio must be in (0, 1]")
         self.window = int(window)
@@ -219,9 +234,11 @@ class StepSizeDivergence:
         self.min_scale_fraction = float(min_scale_fraction)
         self.tail = tail
         self.release_fraction = float(release_fraction)
+        self.hold = self.window if hold is None else int(hold)
         self.baseline: DivergenceBaseline | None = None
-        # Latched sensors: index -> (sign, relative level where the change began).
-        self._latched: dict[int, tuple[int, float]] = {}
+        # Latched sensors: index -> (sign, relative level where the change began, snapshots
+        # since the windowed statistic last implicated it).
+        self._latched: dict[int, tuple[int, float, int]] = {}
         # Released sensors whose recovery is still inside the window: index -> (sign it was
         # latched with, snapshots left); not implicated with the other sign meanwhile.
         self._recovering: dict[int, tuple[int, int]] = {}
@@ -273,18 +290,21 @@ class StepSizeDivergence:
         for sign, indices in implicated.items():
             for index in indices:
                 if index not in self._latched:
-                    self._latched[index] = (sign, float(window_start[index]))
+                    self._latched[index] = (sign, float(window_start[index]), 0)
         release = self.release_fraction * self.threshold
-        for index, (sign, anchor) in list(self._latched.items()):
+        for index, (sign, anchor, quiet) in list(self._latched.items()):
             displacement = sign * (levels[index] - anchor) / self.baseline.scales[index]
             if index in implicated[-sign]:
                 implicated[-sign].remove(index)
             if index in implicated[sign]:
+                self._latched[index] = (sign, anchor, 0)
                 continue
-            if displacement < release:
+            quiet += 1
+            if displacement < release or quiet > self.hold:
                 del self._latched[index]
                 self._recovering[index] = (sign, self.window)
                 continue
+            self._latched[index] = (sign, anchor, quiet)
             implicated[sign].append(index)
             statistics[index] = sign * max(displacement, sign * statistics[index])
         for sign, indices in implicated.items():  # strongest first, whatever made them implicated
@@ -306,7 +326,7 @@ class StepSizeDivergence:
     @property
     def latched(self) -> dict[int, int]:
         """Latched sensors and the sign they are latched with."""
-        return {index: sign for index, (sign, _) in self._latched.items()}
+        return {index: sign for index, (sign, _, _) in self._latched.items()}
 
     # ------------------------------------------------------------------ the baseline
     def fit_baseline(self, healthy_log_means: np.ndarray | None = None) -> DivergenceBaseline:
@@ -350,7 +370,8 @@ class StepSizeDivergence:
         return {
             "window": self.window, "threshold": self.threshold, "attribution_ratio": self.attribution_ratio,
             "min_scale_fraction": self.min_scale_fraction, "release_fraction": self.release_fraction,
-            "latched": [[index, sign, anchor] for index, (sign, anchor) in sorted(self._latched.items())],
+            "hold": self.hold,
+            "latched": [[index, sign, anchor, quiet] for index, (sign, anchor, quiet) in sorted(self._latched.items())],
             "recovering": [[index, sign, left] for index, (sign, left) in sorted(self._recovering.items())],
             "tail": None if self.tail is None else self.tail.state_dict(),
             "baseline": None if self.baseline is None else self.baseline.state_dict(),
@@ -364,7 +385,7 @@ class StepSizeDivergence:
     def from_state_dict(cls, state: dict) -> "StepSizeDivergence":
         tail = TailCalibration(**state["tail"]) if state["tail"] is not None else None
         detector = cls(state["window"], state["threshold"], state["attribution_ratio"],
-                       state["min_scale_fraction"], tail, state["release_fraction"])
+                       state["min_scale_fraction"], tail, state["release_fraction"], state.get("hold"))
         detector.load_memory(state)
         return detector
 
@@ -377,7 +398,9 @@ class StepSizeDivergence:
                          if state["baseline"] is not None else None)
         self._levels = [np.asarray(levels, dtype=np.float64) for levels in state["levels"]]
         self._healthy = [np.asarray(levels, dtype=np.float64) for levels in state["healthy"]]
-        self._latched = {int(index): (int(sign), float(anchor)) for index, sign, anchor in state["latched"]}
+        # a latch saved before ``hold`` existed ([index, sign, anchor]) counts as just implicated
+        self._latched = {int(entry[0]): (int(entry[1]), float(entry[2]), int(entry[3]) if len(entry) > 3 else 0)
+                         for entry in state["latched"]}
         self._recovering = {int(index): (int(sign), int(left)) for index, sign, left in state["recovering"]}
         self.features = None
         if state["features"] is not None:

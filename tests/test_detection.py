@@ -69,7 +69,7 @@ def test_attribution_keeps_only_sensors_near_the_strongest():
 
 def test_a_settled_fault_stays_latched_and_recovery_is_not_a_new_fault():
     stream = healthy_stream(FIT + 8, seed=4)
-    detector = fitted_detector(stream)
+    detector = fitted_detector(stream, hold=10)
     stream = list(stream[FIT:])
     fallen = stream[-1].copy()
     fallen[5] -= 0.6
@@ -82,6 +82,42 @@ def test_a_settled_fault_stays_latched_and_recovery_is_not_a_new_fault():
     # Coming back up is a large rise over the window, but the sensor is latched falling.
     assert all(5 not in score.rising for score in after)
     assert after[-1].falling == [] and detector.latched == {}
+
+
+def test_a_latch_is_released_a_hold_after_the_change_ended():
+    # TIDBD's step sizes need not come back after a repair: a sensor that fell and stays
+    # down is implicated while the change is in the window and for ``hold`` snapshots more,
+    # then released (its new level is its normal), and does not come back on its own.
+    stream = healthy_stream(FIT + 8, seed=4)
+    detector = fitted_detector(stream, hold=3)
+    stream = list(stream[FIT:])
+    fallen = stream[-1].copy()
+    fallen[5] -= 0.6
+    scores = [detector.update(log_means) for log_means in stream + [fallen] * 20]
+    implicated = [score is not None and 5 in score.falling for score in scores]
+    fall = len(stream)  # the windowed change sees the fall for `window` snapshots, then the hold
+    assert not any(implicated[:fall])
+    assert all(implicated[fall:fall + detector.window + 3])
+    assert not any(implicated[fall + detector.window + 3:]) and detector.latched == {}
+    # a new change of the same sensor is implicated again
+    again = fallen.copy()
+    again[5] -= 0.6
+    assert any(5 in detector.update(again).falling for _ in range(6))
+
+
+def test_an_old_latch_without_its_hold_count_is_restored():
+    stream = healthy_stream(FIT + 15, seed=5)
+    detector = fitted_detector(stream)
+    stream = stream[FIT:]
+    stream[5:, 2] -= 0.5
+    for log_means in stream[:8]:
+        detector.update(log_means)
+    state = json.loads(json.dumps(detector.state_dict()))
+    assert state["latched"] and all(len(entry) == 4 for entry in state["latched"])
+    del state["hold"]
+    state["latched"] = [entry[:3] for entry in state["latched"]]  # as saved before the hold existed
+    restored = StepSizeDivergence.from_state_dict(state)
+    assert restored.latched == detector.latched and restored.hold == restored.window
 
 
 def test_the_state_round_trips_through_json_and_continues_bit_for_bit():
