@@ -19,21 +19,17 @@ statistic about 1 against a threshold of 7.96) within a window, but each implica
 back within half a threshold of where it was before the change, and TIDBD's step sizes do not
 come back after a repair: the latched displacement stays at its peak (about 24 baseline units
 here, 22 after only 13 s stuck), so the detector keeps reporting the condition and
-``engine.alerting`` (correctly, given the condition) never resolves it. The test of that is
-``xfail(strict=True)`` while the detector has no bound on its latch; once ``StepSizeDivergence``
-takes a ``hold`` (a latch released that many snapshots after the windowed statistic last
-implicated the sensor: in progress in engine/detection.py as this is written) it is a plain test,
-and with that change it passes on both databases.
+``engine.alerting`` (correctly, given the condition) never resolves it. Since 989c573 a latch is
+held at most ``hold`` snapshots (one window) after the windowed statistic last implicated the
+sensor, and the test passes on both databases.
 """
 
 from __future__ import annotations
 
-import inspect
 import time
 
 import pytest
 
-from engine.detection import StepSizeDivergence
 from engine.faults import Stuck
 from engine.mpl import MPL_SENSORS, SENSOR_GROUPS, MPLSession
 from tests.conftest import SMALL_ENGINE, ServerProcess, frames_from_stream, stream_frames
@@ -109,17 +105,6 @@ def test_the_excursion_fires_an_alert_on_the_elbow_and_nothing_before_it(server,
     assert onset_t <= first["started_t"] <= repair_t + PENDING_S + 60, first  # while stuck, or right after
 
 
-#: Whether the detector bounds its latch (``StepSizeDivergence(hold=...)``: a latch released ``hold``
-#: snapshots after the windowed statistic last implicated the sensor). Without it the test below is
-#: a known failure (strict: it fails loudly the day it passes); with it, a plain assertion.
-LATCH_BOUNDED = "hold" in inspect.signature(StepSizeDivergence.__init__).parameters
-
-
-@pytest.mark.xfail(not LATCH_BOUNDED, strict=True, raises=AssertionError, reason=(
-    "engine.detection.StepSizeDivergence latches an implicated sensor until its relative step-size level returns "
-    "within release_fraction x threshold of where it was, and TIDBD's step sizes do not return after a repair: "
-    "the detector keeps reporting the condition, so the alert never resolves (issue 12). Not fixable in "
-    "engine/alerting.py, which resolves as soon as the condition is absent for resolve_seconds."))
 def test_once_the_elbow_is_healthy_again_every_alert_resolves(server, streamed):
     device, _, repair_t, end_t = streamed
     assert end_t - repair_t > 10 * RESOLVE_S
