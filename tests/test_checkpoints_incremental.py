@@ -43,14 +43,13 @@ def new_pipeline(lam: float = 0.0) -> HordePipeline:
 
 def learn_with_checkpoints(pipeline, times, values, full_every: int):
     """Learn, and at every CHECKPOINT_EVERY steps encode a checkpoint as the learner does
-    (choose_kind, encode, mark_saved). Returns [(index, encoded, base position)]."""
+    (encode_next, mark_saved). Returns [(index, encoded, base position)]."""
     written, base = [], None
     for index, (t, reading) in enumerate(zip(times, values)):
         pipeline.learn(t, reading)
         if pipeline.steps and pipeline.steps % CHECKPOINT_EVERY == 0:
-            kind, rows = checkpoints.choose_kind(pipeline, base, full_every)
-            encoded = (checkpoints.encode_delta(pipeline, index, rows) if kind == checkpoints.DELTA
-                       else checkpoints.encode_full(pipeline, index))
+            encoded = checkpoints.encode_next(pipeline, base, full_every, index)
+            kind = encoded.kind
             assert encoded.digest == pipeline.digest()
             pipeline.mark_saved()
             base = ChainPosition(len(written), 0 if kind == checkpoints.FULL else base.deltas_since_full + 1)
@@ -207,9 +206,8 @@ def store_run(session_factory, device_id, pipeline, times, values, full_every: i
     for index, (t, reading) in enumerate(zip(times, values)):
         pipeline.learn(t, reading)
         if pipeline.steps and pipeline.steps % CHECKPOINT_EVERY == 0:
-            kind, rows = checkpoints.choose_kind(pipeline, base, full_every)
-            encoded = (checkpoints.encode_delta(pipeline, index, rows) if kind == checkpoints.DELTA
-                       else checkpoints.encode_full(pipeline, index))
+            encoded = checkpoints.encode_next(pipeline, base, full_every, index)
+            kind = encoded.kind
             info = checkpoints.save_checkpoint(session_factory, device_id, index, pipeline.steps, encoded,
                                                base.checkpoint_id if kind == checkpoints.DELTA else None,
                                                {"step": pipeline.steps}, kept)

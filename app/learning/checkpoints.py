@@ -198,6 +198,15 @@ def choose_kind(pipeline: HordePipeline, base: ChainPosition | None,
     return DELTA, rows
 
 
+def encode_next(pipeline: HordePipeline, base: ChainPosition | None, full_every: int,
+                learned_seq: int | None) -> EncodedCheckpoint:
+    """The next checkpoint of a chain: a delta on ``base`` or a full one (:func:`choose_kind`)."""
+    kind, rows = choose_kind(pipeline, base, full_every)
+    if kind == DELTA:
+        return encode_delta(pipeline, learned_seq, rows)
+    return encode_full(pipeline, learned_seq)
+
+
 # ------------------------------------------------------------------ pure: decoding
 def decode_checkpoint(blob: bytes) -> dict[str, np.ndarray]:
     with np.load(io.BytesIO(blob), allow_pickle=False) as saved:

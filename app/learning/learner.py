@@ -411,11 +411,8 @@ class DeviceLearner:
         # mark_saved below: the rows counted from there are those changed after this checkpoint.
         pipeline, base = self.monitor.pipeline, self._checkpoint_base
         with self.model_lock:
-            kind, rows = checkpoints.choose_kind(pipeline, base, self.settings.checkpoint_full_every)
-            if kind == checkpoints.DELTA:
-                encoded = checkpoints.encode_delta(pipeline, self.learned_seq, rows)
-            else:
-                encoded = checkpoints.encode_full(pipeline, self.learned_seq)
+            encoded = checkpoints.encode_next(pipeline, base, self.settings.checkpoint_full_every, self.learned_seq)
+            kind = encoded.kind
             detector_state = self.monitor.policy.state_dict()
             seq = -1 if self.learned_seq is None else self.learned_seq
             steps = pipeline.steps
