@@ -96,12 +96,7 @@ async def run_level(server, workers, engine, devices, seconds: float, rate_hz: f
     wall = time.perf_counter() - wall_before
     cpu = [(ingest.cpu_seconds(pid) - before) / wall for pid, before in zip(pids, cpu_before)]
     lag = await asyncio.to_thread(learner_lag, engine, [d.device_id for d in devices])
-    deadline = time.perf_counter() + 10
-    for device in devices:
-        while device.client.unacked_frames() and time.perf_counter() < deadline:
-            await asyncio.sleep(0.05)
-    latencies = [s for d in devices for s in d.client.stats.ack_latencies_s]
-    acked = sum(d.client.stats.frames_acked for d in devices)
+    latencies, acked = await ingest.settled_acks(devices)
     return {"sustained": acked / seconds, "p50": statistics.median(latencies) if latencies else float("nan"),
             "p99": float(np.percentile(latencies, 99)) if latencies else float("nan"),
             "lost": sum(sent) - acked, "errors": sum(len(d.client.stats.errors) for d in devices),

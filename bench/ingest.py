@@ -93,6 +93,17 @@ class SimulatedDevice:
             sent += 1
 
 
+
+async def settled_acks(devices, wait_s: float = 10.0) -> tuple[list[float], int]:
+    """Wait (at most ``wait_s``) for the devices' last acknowledgements; their ack latencies
+    in seconds and how many frames were acknowledged."""
+    deadline = time.perf_counter() + wait_s
+    for device in devices:
+        while device.client.unacked_frames() and time.perf_counter() < deadline:
+            await asyncio.sleep(0.05)
+    latencies = [s for d in devices for s in d.client.stats.ack_latencies_s]
+    return latencies, sum(d.client.stats.frames_acked for d in devices)
+
 async def run_level(server: ServerProcess, devices: list[SimulatedDevice], seconds: float, rate_hz: float) -> dict:
     for device in devices:
         device.client.stats.ack_latencies_s.clear()
@@ -105,12 +116,7 @@ async def run_level(server: ServerProcess, devices: list[SimulatedDevice], secon
     cpu = (cpu_seconds(server.process.pid) - cpu_before) / (time.perf_counter() - wall_before)
     async with httpx.AsyncClient(base_url=server.base_url, headers=server.admin, timeout=60) as http:
         models = [(await http.get(f"/api/devices/{d.device_id}/model")).json() for d in devices]
-    deadline = time.perf_counter() + 10
-    for device in devices:
-        while device.client.unacked_frames() and time.perf_counter() < deadline:
-            await asyncio.sleep(0.05)
-    latencies = [s for d in devices for s in d.client.stats.ack_latencies_s]
-    acked = sum(d.client.stats.frames_acked for d in devices)
+    latencies, acked = await settled_acks(devices)
     backlog = [(m["last_stored_seq"] or 0) - (m["learned_seq"] or 0) for m in models]
     return {
         "devices": len(devices), "offered": len(devices) * rate_hz, "sent": sum(sent), "acked": acked,
