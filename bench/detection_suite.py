@@ -45,6 +45,15 @@ Protocol (per dataset)
   ``[warmup_steps, baseline_step)`` and frozen, then its two thresholds (windowed mean, log spread) are set
   on rows ``[baseline_step, split)`` for half the target rate each. Kinds: a moved mean or a fallen spread
   is scored as ``rising`` (stuck-like), a risen spread as ``falling`` (noise-like).
+* **horde_frozen** (:class:`HordeFrozenDetector`): the same service Horde, whose weights are copied and
+  frozen at ``baseline_step`` (the end of the healthy span); every later learned reading gives each GVF's TD
+  error under the frozen copy, :class:`engine.residuals.FrozenModelResidualMonitor` (the same windows,
+  components, kinds and alert mapping as horde_td). Its healthy level and scale, and its common-mode groups
+  (:func:`engine.residuals.drift_groups`: sensors whose frozen residual drifts together beyond
+  ``frozen_drift_rate`` healthy standard deviations per hour), are fitted on the first
+  ``frozen_fit_fraction`` of rows ``[baseline_step, split)``, its two thresholds on the rest.
+  Every firing alert of horde_td and horde_frozen also records its residual kind (biased, noisy, flat),
+  scored as ``residual_kind_accuracy`` against :data:`EXPECTED_RESIDUAL_KIND`.
 * **Alerts**: every method's conditions are evaluated once per snapshot interval (the Horde's
   ``histogram_every_steps``) and go through :class:`engine.alerting.AlertBook` with the service's
   pending and resolve times (60 s, 120 s).
@@ -137,8 +146,14 @@ UNITS = {name: cls.unit if isinstance(cls.unit, str) and cls.unit else "x noise 
 #: classes without one are not scored for kind.
 EXPECTED_KIND = {"StuckAtLast": "rising", "StuckAtLevel": "rising", "Dropouts": "rising",
                  "BrokenNoise": "falling", "AddedNoise": "falling", "Spikes": "falling"}
-METHODS = ("horde", "horde_td", "rolling", "pca", "adwin", "kswin")
-KINDED = {"horde", "horde_td", "rolling"}
+METHODS = ("horde", "horde_td", "horde_frozen", "rolling", "pca", "adwin", "kswin")
+KINDED = {"horde", "horde_td", "horde_frozen", "rolling"}
+#: The residual monitors' own kinds (``engine.residuals.RESIDUAL_KINDS``) each class should give; scored as
+#: ``residual_kind_accuracy`` for the methods that have them.
+EXPECTED_RESIDUAL_KIND = {"StuckAtLast": "flat", "StuckAtLevel": "flat", "Dropouts": "flat",
+                          "BrokenNoise": "noisy", "AddedNoise": "noisy", "Spikes": "noisy",
+                          "BiasStep": "biased", "SlowDrift": "biased"}
+RESIDUAL_KINDED = {"horde_td", "horde_frozen"}
 #: horde_td's residual kinds as alert kinds: a moved mean (bias, drift, stuck level) and a spread that
 #: fell are scored as stuck-like ("rising"), a spread that rose as noise-like ("falling").
 TD_ALERT_KINDS = {"biased": "rising", "flat": "rising", "noisy": "falling"}
@@ -171,7 +186,11 @@ class SuiteConfig:
     # calibrate_threshold's confidence: 0.95 (its default) multiplies the tail's scale by up to 20 when
     # the calibration stretch has one or two excursions (the UR3's 0.4 h); 0.5 takes the point estimates.
     calibration_confidence: float = 0.5
-    td_window_s: float = 60.0  # horde_td: the TD-error window, seconds of device time
+    td_window_s: float = 60.0  # horde_td, horde_frozen: the TD-error window, seconds of device time
+    # horde_frozen: the share of the post-freeze calibration rows its healthy level and scale (and groups)
+    # are fitted on (the rest sets its thresholds), and drift_groups' rate (None: the median GVF only).
+    frozen_fit_fraction: float = 0.5
+    frozen_drift_rate: float | None = 50.0
     seed: int = 0
 
     def magnitudes(self, name: str) -> tuple[float, ...]:
@@ -420,10 +439,110 @@ class HordeTDDetector(HordeDetector):
         score = self.residuals.score()
         if score is None:
             return None
+        return self._residual_conditions(float(t), score)
+
+    def _residual_conditions(self, t: float, score) -> list[Condition]:
+        """The implicated sensors' conditions; each one's residual kind is kept in ``kind_at``
+        (``(t, sensor) -> kind``) for the residual-kind accuracy."""
         component = {"biased": 0, "noisy": 1, "flat": 1}
-        return [Condition(TD_ALERT_KINDS[score.kinds[i]], (self.names[i],), "warning",
-                          float(abs(score.statistics[i])), float(score.thresholds[component[score.kinds[i]]]))
-                for i in score.implicated]
+        kind_at = self.__dict__.setdefault("kind_at", {})
+        out = []
+        for i in score.implicated:
+            kind_at[(t, self.names[i])] = score.kinds[i]
+            out.append(Condition(TD_ALERT_KINDS[score.kinds[i]], (self.names[i],), "warning",
+                                 float(abs(score.statistics[i])), float(score.thresholds[component[score.kinds[i]]])))
+        return out
+
+
+class HordeFrozenDetector(HordeDetector):
+    """Residuals of a frozen copy of the service's Horde (:class:`engine.residuals.FrozenModelResidualMonitor`).
+
+    The same ``monitor_for`` pipeline as ``horde`` learns every reading (the live Horde adapts to faults as it
+    always does); at ``baseline_step`` (the end of the healthy span) a copy of its weights is frozen, and every
+    later learned reading gives each GVF's TD error under that copy (the reading's active features and its
+    normalised, held values as cumulants, taken from the pipeline: ``last_active`` and ``hold.held``, since
+    ``LearnedReading`` does not carry them). Calibration stretch only: window statistics of every reading in
+    the first ``frozen_fit_fraction`` of rows ``[baseline_step, split)`` propose the common-mode groups
+    (:func:`engine.residuals.drift_groups`, ``frozen_drift_rate``) and fit the healthy level and scale; each
+    component's threshold is set on the remaining rows, per snapshot, for half the target rate.
+    """
+
+    name = "horde_frozen"
+
+    def __init__(self, config: SuiteConfig, dataset: Dataset, steps: DetectorSteps):
+        from engine.residuals import FrozenModelResidualMonitor
+
+        super().__init__(config, dataset, steps)
+        self.residuals = FrozenModelResidualMonitor(len(self.names), gamma=self.monitor.pipeline.horde.gamma,
+                                                    window_s=config.td_window_s,
+                                                    attribution_ratio=config.attribution_ratio,
+                                                    sensor_names=self.names)
+
+    def _observe(self, t: float, reading: np.ndarray):
+        learned = self.monitor.learn(float(t), reading).learned
+        if self.residuals.frozen and not learned.skipped:
+            pipeline = self.monitor.pipeline
+            self.residuals.learn(learned, pipeline.last_active, pipeline.normalise(pipeline.hold.held))
+        return learned
+
+    def calibrate(self, times: np.ndarray, values: np.ndarray, false_alarms_per_hour: float) -> dict:
+        from engine.residuals import COMPONENTS, drift_groups
+
+        freeze_row = self.steps.baseline_step
+        if not freeze_row < len(values) - 2:
+            raise ValueError("the calibration stretch ends before the frozen model could be calibrated")
+        fit_end = freeze_row + int(self.config.frozen_fit_fraction * (len(values) - freeze_row))
+        fit_times, fit_statistics, statistics, rates = [], [], [], None
+        for row, (t, reading) in enumerate(zip(times, values)):
+            if row == freeze_row:
+                pipeline = self.monitor.pipeline
+                self.residuals.freeze(pipeline.horde.weights, pipeline.last_active)
+            learned = self._observe(t, reading)
+            if freeze_row <= row < fit_end:
+                window = self.residuals.window_statistics()
+                if window is not None:
+                    fit_times.append(float(t))
+                    fit_statistics.append(window)
+            elif row >= fit_end:
+                if not self.residuals.fitted:
+                    if len(fit_statistics) < 3:
+                        raise ValueError("the frozen-model monitor had too few healthy windows to fit")
+                    if self.config.frozen_drift_rate is not None:
+                        groups, rates = drift_groups(fit_times, fit_statistics, self.config.frozen_drift_rate)
+                        self.residuals.groups = groups
+                    self.residuals.fit(self.residuals.relative(np.asarray(fit_statistics)))
+                if learned.snapshot is not None:
+                    score = self.residuals.score()
+                    if score is not None:
+                        statistics.append(score.component_statistics)
+        if not statistics:
+            raise ValueError("no frozen-model residual statistic in the calibration span")
+        statistics = np.asarray(statistics)
+        hours = len(statistics) * self.steps.snapshot_every * self._period(times) / 3600.0
+        tails = [calibrate_threshold([statistics[:, c]], hours=hours, false_alarms_per_hour=false_alarms_per_hour / 2,
+                                     confidence=self.config.calibration_confidence) for c in range(len(COMPONENTS))]
+        self.residuals.thresholds = [tail.threshold for tail in tails]
+        groups = self.residuals.groups
+        self.info = {"threshold": {c: tail.threshold for c, tail in zip(COMPONENTS, tails)},
+                     "tail": {c: {"level": tail.level, "scale": tail.scale, "excursions_per_hour": tail.excursions_per_hour}
+                              for c, tail in zip(COMPONENTS, tails)},
+                     "healthy_maximum": dict(zip(COMPONENTS, statistics.max(axis=0).tolist())),
+                     "window_s": self.residuals.window_s, "frozen_at_row": int(freeze_row),
+                     "fitted_on_rows": [int(freeze_row), int(fit_end)], "fit_windows": len(fit_statistics),
+                     "groups": None if groups is None else [[self.names[i] for i in g] for g in groups],
+                     "drift_rates_per_hour": None if rates is None else dict(zip(self.names, np.round(rates, 2).tolist())),
+                     "drift_rate_limit": self.config.frozen_drift_rate,
+                     "calibrated_on_rows": [int(fit_end), len(values)], "hours": hours}
+        return self.info
+
+    def step(self, t: float, reading: np.ndarray):
+        learned = self._observe(t, reading)
+        if learned.snapshot is None:
+            return None
+        score = self.residuals.score()
+        if score is None:
+            return None
+        return HordeTDDetector._residual_conditions(self, float(t), score)
 
 
 class ReadingDetector:
@@ -499,6 +618,8 @@ def make_detector(name: str, config: SuiteConfig, dataset: Dataset, steps: Detec
         return HordeDetector(config, dataset, steps)
     if name == "horde_td":
         return HordeTDDetector(config, dataset, steps)
+    if name == "horde_frozen":
+        return HordeFrozenDetector(config, dataset, steps)
     if name == "rolling":
         return ReadingDetector(name, RollingRule(), names, steps.snapshot_every, config.attribution_ratio, "threshold",
                                config.calibration_confidence)
@@ -601,7 +722,10 @@ def run_method(detector, dataset: Dataset, runs: list[FaultRun], profile: Sensor
                 conditions = branch.step(times[row], faulty[k])
                 if conditions is not None:
                     branch_book.observe(conditions, DETECTOR_KINDS, float(times[row]))
-            fired = [{"kind": tr.kind, "sensors": list(tr.sensors), "t": tr.device_t - float(times[onset])}
+            kind_at = getattr(branch, "kind_at", None)
+            fired = [{"kind": tr.kind, "sensors": list(tr.sensors), "t": tr.device_t - float(times[onset]),
+                      **({} if kind_at is None or len(tr.sensors) != 1 else
+                         {"residual_kind": kind_at.get((float(tr.device_t), tr.sensors[0]))})}
                      for tr in branch_book.transitions[before:] if tr.new_state == "firing"]
             results.append({**asdict(run), "fired": fired})
     return {"healthy_fired": len(healthy_firing), "runs": results}
@@ -651,9 +775,12 @@ def judge_run(run: dict, names, detect_within_s: float) -> dict:
     naming = [a for a in run["fired"] if target in a["sensors"]]
     in_time = [a["t"] for a in naming if 0.0 <= a["t"] <= detect_within_s]
     expected = EXPECTED_KIND.get(run["fault_class"])
+    residual = EXPECTED_RESIDUAL_KIND.get(run["fault_class"])
     return {"detected": bool(in_time), "delay_s": min(in_time) if in_time else None,
             "alerts": len(run["fired"]), "correct": len(naming), "named": bool(naming),
-            "kind_right": sum(a["kind"] == expected for a in naming) if expected else None}
+            "kind_right": sum(a["kind"] == expected for a in naming) if expected else None,
+            "residual_kind_right": sum(a.get("residual_kind") == residual for a in naming) if residual else None,
+            "residual_kinds": [a.get("residual_kind") for a in naming]}
 
 
 def score(method_results: dict, dataset: Dataset, config: SuiteConfig, method: str, hours: float) -> dict:
@@ -667,9 +794,16 @@ def score(method_results: dict, dataset: Dataset, config: SuiteConfig, method: s
         grid = config.magnitudes(name)
         curve = [float(np.mean([v["detected"] for r, v in zip(runs, verdicts) if r["magnitude"] == m]))
                  for m in grid]
-        kind = None
+        kind = residual_kind = None
         if method in KINDED and name in EXPECTED_KIND and correct:
             kind = sum(v["kind_right"] for v in verdicts) / correct
+        if method in RESIDUAL_KINDED and name in EXPECTED_RESIDUAL_KIND and correct:
+            residual_kind = sum(v["residual_kind_right"] for v in verdicts) / correct
+        residual_kinds = {}
+        for v in verdicts:
+            for k in v["residual_kinds"]:
+                if k is not None:
+                    residual_kinds[k] = residual_kinds.get(k, 0) + 1
         by_state = {state: [v["detected"] for r, v in zip(runs, verdicts) if r["state"] == state]
                     for state in ("moving", "resting")}
         out["classes"][name] = {
@@ -679,7 +813,9 @@ def score(method_results: dict, dataset: Dataset, config: SuiteConfig, method: s
             "delay_p90_s": float(np.percentile(delays, 90)) if delays else None,
             "attribution_precision": correct / alerts if alerts else None,
             "attribution_recall": float(np.mean([v["named"] for v in verdicts])) if runs else None,
-            "kind_accuracy": kind, "magnitudes": list(grid), "curve": curve,
+            "kind_accuracy": kind, "residual_kind_accuracy": residual_kind,
+            "residual_kinds": residual_kinds if method in RESIDUAL_KINDED else None,
+            "magnitudes": list(grid), "curve": curve,
             "magnitude_90": magnitude_at(grid, curve),
         }
     return out
@@ -749,6 +885,15 @@ def markdown(results: list[dict], config: SuiteConfig) -> str:
                              f"{_f(c['delay_p90_s'], '{:.0f}')} | {_f(c['attribution_precision'])} | "
                              f"{_f(c['attribution_recall'])} | {_f(c['kind_accuracy'])} | {curve} | "
                              f"{_f(c['magnitude_90'], '{:.3g}', 'not reached')} |")
+        residual = [(name, method, m["classes"][name]) for name in config.classes for method, m in r["methods"].items()
+                    if method in RESIDUAL_KINDED and m["classes"][name].get("residual_kinds")]
+        if residual:
+            lines += ["", "Residual kinds of the alerts naming the faulty sensor (expected: "
+                      + ", ".join(f"{k} {v}" for k, v in EXPECTED_RESIDUAL_KIND.items() if k in config.classes) + "):",
+                      "", "| class | method | residual kind acc. | kinds (alerts) |", "|---|---|---|---|"]
+            for name, method, c in residual:
+                kinds = ", ".join(f"{k} {n}" for k, n in sorted(c["residual_kinds"].items()))
+                lines.append(f"| {name} | {method} | {_f(c.get('residual_kind_accuracy'))} | {kinds} |")
         lines.append("")
     lines += ["Magnitude units: " + "; ".join(f"{k}: {UNITS[k]}" for k in config.classes), ""]
     return "\n".join(lines)
@@ -780,6 +925,8 @@ def main(argv=None) -> int:
     parser.add_argument("--classes", nargs="+", choices=list(FAULT_SUITE))
     parser.add_argument("--false-alarms-per-24h", type=float)
     parser.add_argument("--kswin-period", type=float, help="seconds of device time between KSWIN updates")
+    parser.add_argument("--frozen-drift-rate", help="horde_frozen: drift_groups' rate in healthy standard deviations "
+                        "per hour (default 50; 'none': every sensor relative to the median GVF)")
     parser.add_argument("--jobs", type=int, default=1, help="datasets learned in parallel processes")
     parser.add_argument("--out", type=Path, default=Path("bench-results/detection-suite"),
                         help="writes DIR/results.json and DIR/results.md")
@@ -790,6 +937,11 @@ def main(argv=None) -> int:
                  "methods": args.methods and tuple(args.methods), "classes": args.classes and tuple(args.classes),
                  "false_alarms_per_24h": args.false_alarms_per_24h, "kswin_period_s": args.kswin_period}
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    if args.frozen_drift_rate is not None:
+        rate = None if args.frozen_drift_rate.lower() == "none" else float(args.frozen_drift_rate)
+        if rate is not None and not rate > 0:
+            parser.error("--frozen-drift-rate must be positive or 'none'")
+        config = replace(config, frozen_drift_rate=rate)
     seeds = args.mpl_seeds if args.mpl_seeds is not None else ([1] if args.quick else [1, 2, 3])
     cal_h = args.mpl_calibration_hours or (0.75 if args.quick else 4.0)
     eval_h = args.mpl_evaluation_hours or (0.4 if args.quick else 8.0)

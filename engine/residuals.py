@@ -14,6 +14,12 @@ residuals fade; a baseline that kept adapting would fade with them.
 (:attr:`engine.pipeline.LearnedReading.td_errors`, ``None`` when no step was taken) and keeps a
 window of the last ``window_s`` seconds of device time (the sample period is not assumed: the
 readings' own times are used).
+
+:class:`FrozenModelResidualMonitor` computes the TD errors itself, under a copy of the Horde's
+weights frozen at the end of the healthy span, from each learned reading's active features and
+cumulants: the live Horde adapts to a persistent fault (a bias step is learned within tens of
+seconds, a slow drift is tracked all along) and its TD errors return to zero, the frozen copy's do
+not. :func:`drift_groups` proposes common-mode groups for healthy drift (joints warming together).
 """
 
 from __future__ import annotations
@@ -25,7 +31,8 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["TDResidualMonitor", "ResidualScore", "RESIDUAL_KINDS", "COMPONENTS"]
+__all__ = ["TDResidualMonitor", "FrozenModelResidualMonitor", "drift_groups", "ResidualScore", "RESIDUAL_KINDS",
+           "COMPONENTS"]
 
 #: The window statistics, one row each of :meth:`TDResidualMonitor.features`.
 COMPONENTS = ("mean", "spread")
@@ -61,12 +68,14 @@ class ResidualScore:
     covered_s: float = 0.0
     samples: int = 0
     sensor_names: tuple[str, ...] = ()
+    #: How :meth:`evidence` names the residual's mean and its spread.
+    residual: tuple[str, str] = ("prediction error", "prediction-error spread")
 
     def evidence(self, sensor: int) -> str:
         """A sentence for an operator: what moved, by how much, over how long."""
         z = float(self.statistics[sensor])
         name = self.sensor_names[sensor] if self.sensor_names else f"sensor {sensor}"
-        what = "prediction error" if self.kinds[sensor] == "biased" else "prediction-error spread"
+        what = self.residual[0] if self.kinds[sensor] == "biased" else self.residual[1]
         side = "above" if z >= 0 else "below"
         return (f"{name}: {what} {abs(z):.1f} healthy standard deviations {side} its level "
                 f"for {self.covered_s:.0f} s ({RESIDUAL_KINDS[self.kinds[sensor]]})")
@@ -168,6 +177,9 @@ class TDResidualMonitor:
     Prentice Hall (changes in the mean and in the variance of residuals).
     """
 
+    #: How evidence strings name the residual (its mean, its spread).
+    EVIDENCE = ("prediction error", "prediction-error spread")
+
     def __init__(self, n_sensors: int, window_s: float = 60.0, min_coverage: float = 0.5, min_samples: int = 5,
                  spread_floor: float = 1e-4, min_relative_scale: float = 0.1, attribution_ratio: float = 0.5,
                  sensor_names: Sequence[str] | None = None):
@@ -261,15 +273,24 @@ class TDResidualMonitor:
         """Whether the window is full enough to be scored."""
         return self.samples >= self.min_samples and self.covered_s >= self.min_coverage * self.window_s
 
-    def features(self) -> np.ndarray | None:
-        """The window's statistics, ``(2, n)`` (rows :data:`COMPONENTS`), relative to the median
-        GVF; None while the window is not :meth:`ready`."""
+    def window_statistics(self) -> np.ndarray | None:
+        """The window's absolute statistics, ``(2, n)``: each GVF's mean TD error and the log of
+        its standard deviation (plus ``spread_floor``); None while the window is not :meth:`ready`."""
         if not self.ready():
             return None
         errors = np.array(self._errors)
-        mean = errors.mean(axis=0)
-        spread = np.log(errors.std(axis=0) + self.spread_floor)
-        return np.vstack([mean - np.median(mean), spread - np.median(spread)])
+        return np.vstack([errors.mean(axis=0), np.log(errors.std(axis=0) + self.spread_floor)])
+
+    def relative(self, statistics) -> np.ndarray:
+        """Window statistics (``(2, n)`` or ``(k, 2, n)``) minus the median GVF's (common mode)."""
+        statistics = np.asarray(statistics, dtype=np.float64)
+        return statistics - np.median(statistics, axis=-1, keepdims=True)
+
+    def features(self) -> np.ndarray | None:
+        """The window's statistics, ``(2, n)`` (rows :data:`COMPONENTS`), relative to the median
+        GVF; None while the window is not :meth:`ready`."""
+        statistics = self.window_statistics()
+        return None if statistics is None else self.relative(statistics)
 
     # ------------------------------------------------------------------ healthy statistics
     def fit(self, healthy_features) -> "TDResidualMonitor":
@@ -311,7 +332,8 @@ class TDResidualMonitor:
         strength = units[component, sensors]
         implicated = [int(i) for i in chosen[np.argsort(-strength[chosen], kind="stable")]]
         return ResidualScore(self._times[-1], z, statistics, kinds, float(magnitude.max()), per_component,
-                             thresholds.copy(), implicated, self.covered_s, self.samples, self.sensor_names)
+                             thresholds.copy(), implicated, self.covered_s, self.samples, self.sensor_names,
+                             self.EVIDENCE)
 
     # ------------------------------------------------------------------ saving
     PARAMETERS = ("n_sensors", "window_s", "min_coverage", "min_samples", "spread_floor", "min_relative_scale",
@@ -352,3 +374,292 @@ class TDResidualMonitor:
     def __repr__(self) -> str:
         return (f"TDResidualMonitor(n_sensors={self.n_sensors}, window_s={self.window_s:g}, "
                 f"fitted={self.fitted}, thresholds={self.thresholds.tolist()}, samples={self.samples})")
+
+
+# ---------------------------------------------------------------------------- a model that does not adapt
+def drift_groups(times, statistics, rate_per_hour: float = 50.0, min_size: int = 3):
+    """Common-mode groups for healthy drift, proposed from window statistics of a healthy stretch.
+
+    A frozen model's residuals drift where the healthy robot itself drifts away from the state it was
+    frozen in (a warming joint's temperature: its prediction is the old temperature's). Sensors that
+    drift the same way together (every joint warms) cancel each other's drift when each is taken
+    relative to its group's median instead of the median GVF's. Per sensor, the rate is the slope over
+    ``times`` (seconds) of its windowed mean residual relative to the median GVF, in units of that
+    statistic's standard deviation about its trend line, per hour. Sensors beyond ``+rate_per_hour``
+    form one group, beyond ``-rate_per_hour`` another, each if it has at least ``min_size`` members; every
+    other sensor is in the remaining group.
+
+    Parameters
+    ----------
+    times
+        ``(k,)``: the device time of each window statistic, increasing.
+    statistics
+        ``(k, 2, n)``: absolute window statistics
+        (:meth:`TDResidualMonitor.window_statistics`; only the mean row is used).
+    rate_per_hour
+        The drift rate, in healthy standard deviations per hour, beyond which a sensor drifts
+        (default 50: on the UR3's calibration stretch the joint temperatures' frozen residuals drift
+        at 97-152, every other sensor's within 27).
+    min_size
+        Fewest members of a group (a median of fewer cancels nothing), at least 3.
+
+    Returns
+    -------
+    (groups, rates)
+        ``groups``: a list of sorted index lists partitioning the sensors (drifting groups first), or
+        None when no drifting group forms or the rest would be too small (one group: the median GVF);
+        ``rates``: ``(n,)``, each sensor's rate.
+
+    Examples
+    --------
+    >>> t = np.arange(0.0, 1800.0, 10.0)
+    >>> mean = np.random.default_rng(1).normal(0.0, 0.005, (t.size, 7))
+    >>> mean[:, [1, 3, 5]] += 0.01 * t[:, None] / 60   # three sensors warm up together
+    >>> groups, rates = drift_groups(t, np.stack([mean, np.zeros_like(mean)], axis=1))
+    >>> groups
+    [[1, 3, 5], [0, 2, 4, 6]]
+    """
+    times = np.asarray(times, dtype=np.float64).reshape(-1)
+    statistics = np.asarray(statistics, dtype=np.float64)
+    if statistics.ndim != 3 or statistics.shape[1] != len(COMPONENTS) or statistics.shape[0] != times.size:
+        raise ValueError(f"expected ({times.size}, {len(COMPONENTS)}, n) window statistics for {times.size} times, "
+                         f"got shape {statistics.shape}")
+    if times.size < 3 or not times[-1] > times[0] or not np.all(np.isfinite(statistics)):
+        raise ValueError("drift_groups needs at least 3 finite window statistics over a positive time span")
+    _positive("rate_per_hour", rate_per_hour)
+    if int(min_size) != min_size or min_size < 3:
+        raise ValueError(f"min_size must be an integer >= 3, got {min_size!r}")
+    mean = statistics[:, 0, :]
+    relative = mean - np.median(mean, axis=1, keepdims=True)
+    hours = (times - times[0]) / 3600.0
+    slope, intercept = np.polyfit(hours, relative, 1)
+    # The scale about the trend line: a drift's own excursion is not counted as healthy spread.
+    scale = (relative - (slope * hours[:, None] + intercept)).std(axis=0)
+    scale = np.maximum(scale, max(0.1 * float(np.median(scale)), 1e-12))
+    rates = slope / scale
+    n = mean.shape[1]
+    drifting = [sorted(np.flatnonzero(side).tolist()) for side in (rates > rate_per_hour, rates < -rate_per_hour)]
+    groups = [g for g in drifting if len(g) >= min_size]
+    grouped = {i for g in groups for i in g}
+    rest = [i for i in range(n) if i not in grouped]
+    if not groups or len(rest) < min_size:
+        return None, rates
+    return groups + [rest], rates
+
+
+class FrozenModelResidualMonitor(TDResidualMonitor):
+    """TD errors of a frozen copy of the Horde: residuals of a healthy model that does not adapt to the fault.
+
+    The live Horde learns every reading, faulty ones too: after a bias step its weights (and TIDBD's step
+    sizes) learn the new level within tens of seconds and its TD errors return to zero; a slow drift is
+    tracked all along. This monitor keeps a copy ``W0`` (``n_features x n_gvfs``) of the Horde's weights,
+    taken once at :meth:`freeze` (the end of the healthy span) and never updated, and computes, for every
+    learned reading, each GVF's TD error under it:
+    ``delta0_i = c_i(t+1) + gamma_i W0[x(t+1)]_i - W0[x(t)]_i`` (``x``: the reading's active features,
+    ``c``: its cumulants, the normalised reading as the service's GVFs use). A fault that persists keeps
+    its residual for as long as it persists.
+
+    Everything else is :class:`TDResidualMonitor`'s: windows of ``window_s`` seconds of device time
+    (emptied at a new episode and when time goes backwards), the windowed mean and log spread of each
+    GVF's residual relative to the common mode, standardised by healthy level and scale fitted once
+    (:meth:`fit`) on window statistics taken *after* the freeze, two thresholds, kinds and attribution.
+
+    The common mode is the median GVF's, or with ``groups`` the median of each sensor's group: a frozen
+    model's residuals drift where the healthy robot drifts from the state it was frozen in (joints warming
+    up), and sensors that drift together cancel their shared drift within their group
+    (:func:`drift_groups` proposes groups from healthy window statistics).
+
+    The sum over ``k`` of ``gamma^k delta0(t+k)`` is the frozen prediction's error against the realised
+    discounted return, so a window's mean TD error is, up to the factor ``1 / (1 - gamma)`` and the
+    horizon's edges, the window's mean return error; the TD error needs no horizon of future readings.
+
+    Parameters
+    ----------
+    n_sensors
+        GVFs (one per sensor), at least 3.
+    gamma
+        The GVFs' discount rate, one for all or one per GVF, in ``[0, 1)`` (the pipeline's profile's).
+    window_s, min_coverage, min_samples, spread_floor, min_relative_scale, attribution_ratio, sensor_names
+        As :class:`TDResidualMonitor`.
+    groups
+        None (the median GVF) or lists of sensor indices, at least 3 each, partitioning the sensors:
+        each sensor's statistics are relative to its group's median. Set before :meth:`fit`.
+
+    Attributes
+    ----------
+    weights
+        ``W0``, ``(n_features, n_sensors)`` float64; None before :meth:`freeze`.
+    thresholds, level, scale
+        As :class:`TDResidualMonitor`.
+
+    Examples
+    --------
+    Four GVFs over 8 binary features, 4 active in each of two states; the frozen model's value is 2.0
+    everywhere, so a healthy cumulant of 0.2 gives TD errors of 0 (plus the readings' noise).
+
+    >>> rng = np.random.default_rng(0)
+    >>> states = [np.arange(4), np.arange(4, 8)]
+    >>> monitor = FrozenModelResidualMonitor(4, gamma=0.9, window_s=10.0)
+    >>> monitor.freeze(np.full((8, 4), 0.5))
+    >>> healthy = []
+    >>> for k in range(600):   # 0.5 s readings, 5 min
+    ...     delta = monitor.observe(0.5 * k, states[k % 2], 0.2 + rng.normal(0.0, 0.01, 4))
+    ...     if monitor.features() is not None:
+    ...         healthy.append(monitor.features())
+    >>> monitor = monitor.fit(healthy)
+    >>> monitor.thresholds = [6.0, 6.0]
+    >>> for k in range(600, 640):   # sensor 2 reads 0.02 high: its residual stays 0.02 high
+    ...     delta = monitor.observe(0.5 * k, states[k % 2], 0.2 + rng.normal(0.0, 0.01, 4) + [0, 0, 0.02, 0])
+    >>> score = monitor.score()
+    >>> score.implicated, score.kinds[2]
+    ([2], 'biased')
+    >>> score.evidence(2)
+    'sensor 2: prediction error against the healthy model 8.4 healthy standard deviations above its level for 10 s (drifting/biased)'
+    >>> again = FrozenModelResidualMonitor.from_state_dict(monitor.state_dict())
+    >>> bool(np.array_equal(again.observe(320.0, states[0], np.full(4, 0.2)), monitor.observe(320.0, states[0], np.full(4, 0.2))))
+    True
+
+    References
+    ----------
+    Sutton, Modayil, Delp, Degris, Pilarski, White & Precup (2011). Horde: a scalable real-time
+    architecture for learning knowledge from unsupervised sensorimotor interaction. AAMAS.
+    Isermann (2006). Fault-Diagnosis Systems. Springer (residual generation with a fixed process model:
+    parity equations and observers are fitted on healthy data and not adapted while monitoring).
+    Sutton & Barto (2018). Reinforcement Learning: An Introduction, 2nd ed., sections 6.1 and 12.1
+    (the TD error and the sum of discounted TD errors as the error against the return).
+    """
+
+    EVIDENCE = ("prediction error against the healthy model",
+                "spread of the prediction error against the healthy model")
+    PARAMETERS = TDResidualMonitor.PARAMETERS + ("gamma", "groups")
+
+    def __init__(self, n_sensors: int, gamma=0.9, window_s: float = 60.0, min_coverage: float = 0.5,
+                 min_samples: int = 5, spread_floor: float = 1e-4, min_relative_scale: float = 0.1,
+                 attribution_ratio: float = 0.5, groups: Sequence[Sequence[int]] | None = None,
+                 sensor_names: Sequence[str] | None = None):
+        super().__init__(n_sensors, window_s, min_coverage, min_samples, spread_floor, min_relative_scale,
+                         attribution_ratio, sensor_names)
+        gamma_array = np.array(gamma, dtype=np.float64).reshape(-1)
+        if gamma_array.size == 1:
+            gamma_array = np.full(self.n_sensors, gamma_array[0])
+        if gamma_array.shape != (self.n_sensors,) or not np.all((gamma_array >= 0) & (gamma_array < 1)):
+            raise ValueError(f"gamma must be one number or {self.n_sensors} numbers in [0, 1), got {gamma!r}")
+        self.gamma = gamma_array
+        self._groups: list[list[int]] | None = None
+        self.groups = groups
+        self.weights: np.ndarray | None = None
+        self._previous: np.ndarray | None = None
+        self._previous_t: float | None = None
+
+    # ------------------------------------------------------------------ the model
+    @property
+    def groups(self) -> list[list[int]] | None:
+        return None if self._groups is None else [list(g) for g in self._groups]
+
+    @groups.setter
+    def groups(self, value) -> None:
+        if self.fitted:
+            raise ValueError("groups change the statistics the healthy level was fitted on: set them before fit()")
+        if value is None:
+            self._groups = None
+            return
+        groups = [sorted(int(i) for i in group) for group in value]
+        members = sorted(i for group in groups for i in group)
+        if members != list(range(self.n_sensors)) or any(len(group) < 3 for group in groups):
+            raise ValueError(f"groups must partition the {self.n_sensors} sensors into groups of at least 3, "
+                             f"got {value!r}")
+        self._groups = groups
+
+    @property
+    def frozen(self) -> bool:
+        return self.weights is not None
+
+    def freeze(self, weights, active=None) -> None:
+        """Keep a copy of the Horde's weights (``n_features x n_sensors``) as the healthy model, from now
+        on. ``active``: the features of the last learned reading, so that the next reading gives a TD
+        error at once (None: the next reading only starts). The window is emptied."""
+        weights = np.array(weights, dtype=np.float64)
+        if weights.ndim != 2 or weights.shape[1] != self.n_sensors or weights.shape[0] < 1:
+            raise ValueError(f"weights must be (n_features, {self.n_sensors}), got shape {weights.shape}")
+        if not np.all(np.isfinite(weights)):
+            raise ValueError("weights must be finite")
+        self.weights = weights
+        self._previous = None if active is None else self.value(active)
+        self._previous_t = None
+        self.reset_window()
+
+    def value(self, active) -> np.ndarray:
+        """The frozen model's prediction of every GVF for the state with these active features."""
+        if self.weights is None:
+            raise ValueError("the monitor has no model: call freeze() with the Horde's weights first")
+        active = np.asarray(active).reshape(-1)
+        if active.size and (not np.issubdtype(active.dtype, np.integer) or active.min() < 0
+                            or active.max() >= self.weights.shape[0]):
+            raise ValueError(f"active features must be indices in [0, {self.weights.shape[0]})")
+        return self.weights[active].sum(axis=0)
+
+    def observe(self, t: float, active, cumulants, new_episode: bool = False) -> np.ndarray | None:
+        """One learned reading at device time ``t``: its active features and cumulants. Returns the
+        frozen model's TD errors (None at the first reading of an episode)."""
+        t = float(t)
+        cumulants = np.array(cumulants, dtype=np.float64).reshape(-1)
+        if cumulants.size != self.n_sensors or not np.all(np.isfinite(cumulants)):
+            raise ValueError(f"expected {self.n_sensors} finite cumulants, got {cumulants.size}")
+        value = self.value(active)
+        new_episode = new_episode or (self._previous_t is not None and t < self._previous_t)
+        delta = None
+        if self._previous is not None and not new_episode:
+            delta = cumulants + self.gamma * value - self._previous
+        self.update(t, delta, new_episode=new_episode)
+        self._previous, self._previous_t = value, t
+        return delta
+
+    def learn(self, learned, active=None, cumulants=None) -> np.ndarray | None:
+        """Feed an :class:`engine.pipeline.LearnedReading` with the reading's active features and
+        cumulants (the pipeline does not hand them out: its ``last_active`` and the normalised held
+        reading). A skipped reading (every value missing) changes nothing, as in the pipeline."""
+        if learned.skipped:
+            return None
+        if active is None or cumulants is None:
+            raise ValueError("the frozen model needs each reading's active features and cumulants")
+        return self.observe(learned.t, active, cumulants, new_episode=bool(learned.after_gap))
+
+    def relative(self, statistics) -> np.ndarray:
+        """Window statistics minus the median of each sensor's group (or the median GVF's)."""
+        if self._groups is None:
+            return super().relative(statistics)
+        statistics = np.asarray(statistics, dtype=np.float64)
+        out = np.empty_like(statistics)
+        for group in self._groups:
+            part = statistics[..., group]
+            out[..., group] = part - np.median(part, axis=-1, keepdims=True)
+        return out
+
+    # ------------------------------------------------------------------ saving
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        state.update(gamma=self.gamma.copy(), groups=self.groups,
+                     weights=None if self.weights is None else self.weights.copy(),
+                     previous=None if self._previous is None else self._previous.copy(),
+                     previous_t=self._previous_t)
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> "FrozenModelResidualMonitor":
+        missing = {"weights", "previous", "previous_t"} - set(state)
+        if missing:
+            raise ValueError(f"the state lacks {sorted(missing)}")
+        monitor = super().from_state_dict(state)
+        if state["weights"] is not None:
+            monitor.weights = np.array(state["weights"], dtype=np.float64)
+            if monitor.weights.ndim != 2 or monitor.weights.shape[1] != monitor.n_sensors:
+                raise ValueError(f"weights must be (n_features, {monitor.n_sensors})")
+        if state["previous"] is not None:
+            monitor._previous = np.array(state["previous"], dtype=np.float64).reshape(monitor.n_sensors)
+        monitor._previous_t = None if state["previous_t"] is None else float(state["previous_t"])
+        return monitor
+
+    def __repr__(self) -> str:
+        return (f"FrozenModelResidualMonitor(n_sensors={self.n_sensors}, window_s={self.window_s:g}, "
+                f"frozen={self.frozen}, groups={self.groups}, fitted={self.fitted}, "
+                f"thresholds={self.thresholds.tolist()}, samples={self.samples})")

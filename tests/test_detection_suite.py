@@ -125,6 +125,49 @@ def test_horde_td_runs_on_the_service_horde_s_own_td_errors():
         assert all(alert["kind"] in ("rising", "falling") for alert in raw["fired"])
 
 
+def test_horde_frozen_freezes_the_service_horde_at_the_baseline_and_calibrates_after_it():
+    """horde_frozen: one learner (the service's, which keeps adapting); a copy of its weights frozen at
+    baseline_step gives the residuals; level, scale and groups on the first half of the rest of the
+    calibration stretch, thresholds on the second half; never an evaluation row."""
+    from dataclasses import replace
+
+    from app.monitoring.detection import monitor_for
+
+    dataset = synthetic()
+    config = replace(TINY, methods=("horde_frozen",), td_window_s=30.0, classes=("BiasStep", "StuckAtLast"))
+    steps = suite.detector_steps(config, dataset)
+    detector = suite.make_detector("horde_frozen", config, dataset, steps)
+    info = suite.calibrate_detector(detector, dataset, steps, config)
+    fit_end = steps.baseline_step + (dataset.split - steps.baseline_step) // 2
+    assert info["frozen_at_row"] == steps.baseline_step
+    assert info["fitted_on_rows"] == [steps.baseline_step, fit_end]
+    assert info["calibrated_on_rows"] == [fit_end, dataset.split]
+    residuals, pipeline = detector.residuals, detector.monitor.pipeline
+    assert residuals.fitted and np.all(np.isfinite(residuals.thresholds))
+    assert list(residuals.thresholds) == [info["threshold"]["mean"], info["threshold"]["spread"]]
+    # W0 is the live Horde's weights after learning rows [0, baseline_step), and the live Horde moved on.
+    reference = monitor_for(detector.sensors, suite.settings_for(config, steps), config.profile)
+    for t, row in zip(dataset.stream.times[:steps.baseline_step], dataset.stream.values[:steps.baseline_step]):
+        reference.learn(float(t), row)
+    assert np.array_equal(residuals.weights, reference.pipeline.horde.weights)
+    assert not np.array_equal(residuals.weights, pipeline.horde.weights)
+    # Each residual is the frozen model's TD error on the reading's features and normalised values.
+    previous = residuals.value(pipeline.last_active)
+    row = dataset.split
+    detector.step(dataset.stream.times[row], dataset.stream.values[row])
+    cumulants = pipeline.normalise(dataset.stream.values[row])
+    expected = cumulants + pipeline.horde.gamma * residuals.weights[pipeline.last_active].sum(axis=0) - previous
+    assert np.allclose(residuals._errors[-1], expected, rtol=0, atol=1e-12)
+    # The whole suite on a tiny configuration; firing alerts carry the residual kind.
+    result = suite.run_dataset(dataset, config, log=lambda message: None)
+    scored = result["methods"]["horde_frozen"]
+    assert set(scored["classes"]) == {"BiasStep", "StuckAtLast"}
+    for raw in scored["raw_runs"]:
+        assert all(alert["kind"] in ("rising", "falling") for alert in raw["fired"])
+        assert all(alert.get("residual_kind") in ("biased", "noisy", "flat") for alert in raw["fired"])
+    assert "| BiasStep | horde_frozen |" in suite.markdown([result], config)
+
+
 def test_the_false_alarm_upper_bound():
     zero = suite.false_alarm_rate(0, 10.0)
     assert zero["per_24h"] == 0.0

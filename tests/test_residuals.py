@@ -180,3 +180,179 @@ def test_bad_inputs_raise_naming_the_problem():
     del state["level"]
     with pytest.raises(ValueError, match="level"):
         TDResidualMonitor.from_state_dict(state)
+
+
+# ---------------------------------------------------------------------------- FrozenModelResidualMonitor
+from engine.pipeline import HordePipeline  # noqa: E402
+from engine.profile import EngineProfile  # noqa: E402
+from engine.residuals import FrozenModelResidualMonitor, drift_groups  # noqa: E402
+
+
+def wave(rng, k, n=6, bias=0.0, sensor=2):
+    """A healthy robot: every sensor on a 20 s cycle (its own phase), plus reading noise."""
+    x = 0.5 + 0.3 * np.sin(2 * np.pi * k * PERIOD / 20.0 + np.arange(n)) + rng.normal(0.0, 0.01, n)
+    x[sensor] += bias
+    return x
+
+
+def test_a_biased_gvf_stays_flagged_after_the_live_horde_has_learned_the_bias():
+    """The live Horde's TD errors return to zero within a minute of a bias step; the frozen copy's do not."""
+    rng = np.random.default_rng(0)
+    n = 6
+    pipeline = HordePipeline(np.zeros(n), np.ones(n), EngineProfile(prototypes=150), snapshot_every=50)
+    live = TDResidualMonitor(n, window_s=30.0)
+    frozen = FrozenModelResidualMonitor(n, gamma=pipeline.horde.gamma, window_s=30.0)
+
+    def learn(k, bias=0.0):
+        learned = pipeline.learn(k * PERIOD, wave(rng, k, n, bias))
+        live.learn(learned)
+        frozen.learn(learned, pipeline.last_active, pipeline.normalise(pipeline.hold.held))
+
+    for k in range(1200):  # 10 min of learning, then the healthy model is frozen
+        pipeline.learn(k * PERIOD, wave(rng, k, n))
+    frozen.freeze(pipeline.horde.weights, pipeline.last_active)
+    healthy_live, healthy_frozen = [], []
+    for k in range(1200, 1800):
+        learn(k)
+        if frozen.features() is not None:
+            healthy_live.append(live.features())
+            healthy_frozen.append(frozen.features())
+    live.fit(healthy_live)
+    frozen.fit(healthy_frozen)
+    live.thresholds = frozen.thresholds = [6.0, 6.0]
+    assert frozen.score().implicated == [] and live.score().implicated == []
+    for k in range(1800, 2400):  # 5 min of sensor 2 reading 0.05 high (5 noise stds)
+        learn(k, bias=0.05)
+    score, adapted = frozen.score(), live.score()
+    # The live Horde has learned the new level: its residual is back within its healthy spread ...
+    assert adapted.implicated == [] and abs(np.array(live._errors)[:, 2].mean()) < 0.01
+    # ... while the frozen model's stays at the bias, flagged as a persistent mean shift on that sensor.
+    assert score.implicated == [2] and score.kinds[2] == "biased" and score.statistics[2] > 6.0
+    assert np.array(frozen._errors)[:, 2].mean() == pytest.approx(0.05, abs=0.01)
+    text = score.evidence(2)
+    assert text.startswith("sensor 2: prediction error against the healthy model ")
+    assert text.endswith("healthy standard deviations above its level for 30 s (drifting/biased)")
+
+
+def two_state_monitor(n=7, groups=None, seed=0, readings=600):
+    """The doctest's model: two states of 4 features, every weight 0.5 (value 2), cumulant 0.2: TD error 0."""
+    rng = np.random.default_rng(seed)
+    states = [np.arange(4), np.arange(4, 8)]
+    monitor = FrozenModelResidualMonitor(n, gamma=0.9, window_s=20.0, groups=groups)
+    monitor.freeze(np.full((8, n), 0.5))
+    healthy = []
+    for k in range(readings):
+        monitor.observe(k * PERIOD, states[k % 2], 0.2 + rng.normal(0.0, 0.01, n))
+        if monitor.features() is not None:
+            healthy.append(monitor.features())
+    monitor.fit(healthy)
+    monitor.thresholds = [6.0, 6.0]
+
+    def feed(start, count, offset):
+        for k in range(start, start + count):
+            monitor.observe(k * PERIOD, states[k % 2], 0.2 + rng.normal(0.0, 0.01, n) + offset(k))
+        return monitor.score()
+
+    return monitor, feed, readings
+
+
+def test_common_mode_shifts_are_not_flagged_and_groups_cancel_a_shared_drift():
+    monitor, feed, k = two_state_monitor()
+    common = feed(k, 80, lambda k: 0.05)  # every sensor reads high: the frozen model errs on every GVF alike
+    assert common.implicated == [] and np.abs(common.components[0]).max() < 6.0
+    one = feed(k + 80, 80, lambda k: 0.05 + 0.03 * (np.arange(7) == 4))
+    assert one.implicated == [4] and one.kinds[4] == "biased"
+    # Sensors 0-2 warm up together (0.1 per minute): relative to the median GVF they are all "biased";
+    # relative to their group's median they cancel, and a fault on one of them still shows.
+    warming = np.arange(7) < 3
+    ramp = lambda k: warming * 0.1 * (k - 1000) * PERIOD / 60.0  # noqa: E731
+    flat_monitor, flat_feed, k = two_state_monitor()
+    assert set(flat_feed(1000, 240, ramp).implicated) == {0, 1, 2}
+    grouped, grouped_feed, k = two_state_monitor(groups=[[0, 1, 2], [3, 4, 5, 6]])
+    assert grouped_feed(1000, 240, ramp).implicated == []
+    faulty = grouped_feed(1240, 80, lambda k: ramp(k) + 0.05 * (np.arange(7) == 1))
+    assert faulty.implicated == [1] and faulty.kinds[1] == "biased"
+
+
+def test_drift_groups_finds_the_sensors_that_drift_together():
+    times = np.arange(0.0, 1800.0, 10.0)
+    rng = np.random.default_rng(3)
+    mean = rng.normal(0.0, 0.005, (times.size, 8))
+    mean[:, [0, 2, 4]] += 0.01 * times[:, None] / 60  # warming together
+    mean[:, 6] -= 0.01 * times / 60  # one sensor drifting down alone: no group of its own
+    statistics = np.stack([mean, np.zeros_like(mean)], axis=1)
+    groups, rates = drift_groups(times, statistics)
+    assert groups == [[0, 2, 4], [1, 3, 5, 6, 7]]
+    assert np.all(rates[[0, 2, 4]] > 50) and rates[6] < -50 and np.all(np.abs(rates[[1, 3, 5, 7]]) < 50)
+    assert drift_groups(times, statistics, rate_per_hour=1e6)[0] is None  # nothing drifts that fast
+    with pytest.raises(ValueError, match="min_size"):
+        drift_groups(times, statistics, min_size=2)
+    with pytest.raises(ValueError, match="rate_per_hour"):
+        drift_groups(times, statistics, rate_per_hour=0.0)
+    with pytest.raises(ValueError, match="window statistics"):
+        drift_groups(times[:5], statistics)
+
+
+def test_frozen_windows_reset_at_gaps_and_when_time_goes_back():
+    monitor, feed, k = two_state_monitor()
+    assert monitor.samples > 0 and monitor.observe(k * PERIOD, [0, 1, 2, 3], np.full(7, 0.2)) is not None
+    resets = monitor.resets
+    # A new episode (the pipeline's after_gap): no TD error across the gap, the window starts again.
+    assert monitor.observe(k * PERIOD + 18000.0, [4, 5, 6, 7], np.full(7, 0.2), new_episode=True) is None
+    assert monitor.samples == 0 and monitor.resets == resets + 1 and monitor.score() is None
+    assert monitor.observe(k * PERIOD + 18000.5, [0, 1, 2, 3], np.full(7, 0.2)) is not None
+    # Time going backwards is a new stream too.
+    assert monitor.observe(10.0, [0, 1, 2, 3], np.full(7, 0.2)) is None and monitor.samples == 0
+    # A LearnedReading: after_gap starts an episode, a skipped reading changes nothing.
+    learned = SimpleNamespace(t=11.0, td_errors=None, after_gap=True, skipped=False)
+    assert monitor.learn(learned, [0, 1, 2, 3], np.full(7, 0.2)) is None and monitor.samples == 0
+    before = monitor.state_dict()
+    assert monitor.learn(SimpleNamespace(t=11.5, td_errors=None, after_gap=False, skipped=True)) is None
+    assert monitor.state_dict()["previous_t"] == before["previous_t"] == 11.0
+
+
+def test_frozen_state_round_trip_is_exact():
+    monitor, feed, k = two_state_monitor(groups=[[0, 1, 2], [3, 4, 5, 6]])
+    feed(k, 30, lambda k: 0.0)
+    again = FrozenModelResidualMonitor.from_state_dict(monitor.state_dict())
+    assert again.groups == monitor.groups and np.array_equal(again.weights, monitor.weights)
+    assert np.array_equal(again.gamma, monitor.gamma) and again.thresholds.tolist() == monitor.thresholds.tolist()
+    rng = np.random.default_rng(9)
+    for j in range(50):
+        active, cumulants = [[0, 1, 2, 3], [4, 5, 6, 7]][j % 2], 0.2 + rng.normal(0.0, 0.01, 7)
+        assert np.array_equal(monitor.observe((k + 30 + j) * PERIOD, active, cumulants),
+                              again.observe((k + 30 + j) * PERIOD, active, cumulants))
+    a, b = monitor.score(), again.score()
+    assert np.array_equal(a.components, b.components) and a.implicated == b.implicated
+    # Before any freeze, too.
+    empty = FrozenModelResidualMonitor.from_state_dict(FrozenModelResidualMonitor(3).state_dict())
+    assert not empty.frozen and not empty.fitted and empty.gamma.tolist() == [0.9] * 3
+    state = monitor.state_dict()
+    del state["weights"]
+    with pytest.raises(ValueError, match="weights"):
+        FrozenModelResidualMonitor.from_state_dict(state)
+
+
+def test_frozen_bad_parameters_are_named():
+    for kwargs, word in (({"gamma": 1.0}, "gamma"), ({"gamma": [0.9, 0.9]}, "gamma"), ({"gamma": -0.1}, "gamma"),
+                         ({"groups": [[0, 1], [2, 3, 4]]}, "groups"), ({"groups": [[0, 1, 2]]}, "groups"),
+                         ({"groups": [[0, 1, 2], [2, 3, 4]]}, "groups"), ({"window_s": 0.0}, "window_s"),
+                         ({"attribution_ratio": 0.0}, "attribution_ratio")):
+        with pytest.raises(ValueError, match=word):
+            FrozenModelResidualMonitor(5, **kwargs)
+    monitor = FrozenModelResidualMonitor(5)
+    with pytest.raises(ValueError, match="freeze"):
+        monitor.observe(0.0, [0, 1], np.zeros(5))
+    for weights in (np.zeros((10, 4)), np.zeros(5), np.full((10, 5), np.nan)):
+        with pytest.raises(ValueError, match="weights"):
+            monitor.freeze(weights)
+    monitor.freeze(np.zeros((10, 5)))
+    with pytest.raises(ValueError, match="active features"):
+        monitor.observe(0.0, [0, 10], np.zeros(5))
+    with pytest.raises(ValueError, match="cumulants"):
+        monitor.observe(0.0, [0, 1], np.zeros(4))
+    with pytest.raises(ValueError, match="cumulants"):
+        monitor.learn(SimpleNamespace(t=0.0, after_gap=False, skipped=False), [0, 1], None)
+    fitted, _, _ = two_state_monitor(n=7)
+    with pytest.raises(ValueError, match="before fit"):
+        fitted.groups = [[0, 1, 2], [3, 4, 5, 6]]
