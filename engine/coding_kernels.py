@@ -407,7 +407,7 @@ def _select_rows(acc, scale, half_squared_norms, centring, prototypes, observati
 
 
 if AVAILABLE:
-    _jit = numba.njit(cache=True, nogil=True)
+    _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     _exact_key = _jit(_exact_key)
     _exact_key4 = _jit(_exact_key4)
     _exact_keys_of = _jit(_exact_keys_of)

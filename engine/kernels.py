@@ -29,7 +29,11 @@ magnitude), so for ``theta <= 0.25`` it is a Taylor polynomial (degree 8 up to
 and vectorised; above 0.25, ``math.exp``.
 
 No fast-math: the result is deterministic, bit for bit, for the same inputs. Arithmetic
-is float64 whatever the state's dtype; float32 state is rounded once per store.
+is float64 whatever the state's dtype; float32 state is rounded once per store. Compiled
+with numba's ``error_model="numpy"``: no division here can have a zero divisor (each is
+guarded), so the per-division zero checks of the default model (a branch in every vector
+loop) are dropped; IEEE results are the same bits (about 4 % off the update, A/B in one
+process).
 
 The selective Kanerva coder's compiled search is ``engine.coding_kernels``.
 
@@ -531,7 +535,7 @@ def _tidbd_traced(traced, n_traced, active, next_active, cumulants, traces, trac
 
 
 if AVAILABLE:
-    _jit = numba.njit(cache=True, nogil=True)
+    _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     _prefetch_row = _jit(_prefetch_row)
     _prefetch_state_rows = _jit(_prefetch_state_rows)
     _exp_small = _jit(_exp_small)
