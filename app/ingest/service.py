@@ -15,6 +15,7 @@ from typing import Callable
 
 import numpy as np
 from sqlalchemy import func, insert, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.database import in_range, one_page, utc_now
@@ -128,6 +129,10 @@ class ReadingLogWriter:
             session.commit()
 
 
+class _StoredElsewhere(Exception):
+    """The log refused a seq as already stored (its primary key): another writer stored it."""
+
+
 @dataclass
 class DeviceIngest:
     """What the ingest side knows of one device: its sensors and the top of its log."""
@@ -174,8 +179,12 @@ class IngestHub:
         self.closing: set = set()
 
     async def device(self, device_id: int, sensor_names: list[str], settings=None) -> DeviceIngest:
+        """The device's ingest state, its top of the log read from the database: at a new
+        device's first connection here, and again at each later one (another server on the same
+        database may have stored readings of the device since: a device reconnects anywhere)."""
         async with self._loading:
             state = self._devices.get(device_id)
+            loaded = state is None
             if state is None:
                 last, last_t = await asyncio.to_thread(self._top_of_log, device_id)
                 state = DeviceIngest(device_id, sensor_names, last, last_t)
@@ -185,7 +194,15 @@ class IngestHub:
                                                settings.rate_limit_burst_readings)
                     state.max_queued_readings = settings.max_queued_readings_per_device
                 self._devices[device_id] = state
-            return state
+        if not loaded:
+            # Under the device's lock: not while one of its messages is being stored here.
+            async with state.lock:
+                try:
+                    state.last_stored_seq, state.last_stored_t = await asyncio.to_thread(self._top_of_log,
+                                                                                         device_id)
+                except Exception as error:  # the store refuses a seq stored elsewhere anyway (see store)
+                    log.warning("device %s: the top of its log could not be read again: %s", device_id, error)
+        return state
 
     def check_rate(self, state: DeviceIngest, frames: Frames) -> None:
         """Refuse (error frame ``rate_limited``, nothing stored) a message over the device's rate."""
@@ -257,9 +274,10 @@ class IngestHub:
         return self._devices.get(device_id)
 
     def last_stored_seq(self, session: Session, device_id: int) -> int | None:
-        """The top of the device's log: what this hub stored last, else the database's."""
+        """The top of the device's log: what this hub stored last while the device has a socket
+        open here, else the database's (another server may be the one it streams to now)."""
         state = self._devices.get(device_id)
-        if state is not None:
+        if state is not None and state.connections:
             return state.last_stored_seq
         return _top_of_log(session, device_id)
 
@@ -294,7 +312,25 @@ class IngestHub:
 
         Frames at or below the log's top must be exact resends of stored readings (a device
         resending what it did not see acknowledged); they are not stored or learned again.
+
+        The database decides what is stored: the readings' primary key (device, seq) refuses a
+        seq stored meanwhile by another server (the device's other socket, or one this server's
+        top of the log does not know of yet). Such a refusal reloads the top of the log and
+        sorts the message again, once: its stored frames are then answered as resends.
         """
+        try:
+            return await self._store(state, frames)
+        except _StoredElsewhere:
+            async with state.lock:
+                await self._reload_last_stored_seq(state)
+            try:
+                return await self._store(state, frames)
+            except _StoredElsewhere:
+                raise FrameError(ErrorCode.STORAGE_UNAVAILABLE,
+                                 "the readings could not be stored; nothing was acknowledged, send them again",
+                                 int(frames.seqs[-1])) from None
+
+    async def _store(self, state: DeviceIngest, frames: Frames) -> Accepted:
         async with state.lock:
             if state.deleted:
                 raise FrameError(ErrorCode.STORAGE_UNAVAILABLE, "this device was deleted")
@@ -320,6 +356,8 @@ class IngestHub:
                 ]
                 try:
                     await self.writer.append(state.device_id, rows)
+                except IntegrityError:
+                    raise _StoredElsewhere() from None
                 except Exception:
                     await self._reload_last_stored_seq(state)
                     raise FrameError(ErrorCode.STORAGE_UNAVAILABLE,
