@@ -8,12 +8,19 @@ stored), each hello names the true top of the log, and the worker learns every r
 Postgres only (several servers on one database is what it is for). Never skipped: an
 unreachable Postgres fails the test.
 
+And, on SQLite and Postgres: a server without learners (external) reads the device's model,
+status and baseline status from what the worker stored (``learned_by`` "worker": the newest
+checkpoint's seq, steps and digest, the learned seq, the lag, the lease's holder), and answers
+the requests that need the live learner (a checkpoint now, a baseline capture or reset) with a
+409 that says why.
+
 The measured figures are printed (``pytest -s``)."""
 
 from __future__ import annotations
 
 import asyncio
 import json
+import signal
 import time
 import uuid
 
@@ -26,7 +33,7 @@ from websockets.asyncio.client import connect
 
 from app.ingest.models import Reading
 from app.monitoring.models import Prediction
-from conftest import ServerProcess, _postgres_admin_url, reference_run, run
+from conftest import ServerProcess, _postgres_admin_url, reference_run, run, stream_frames
 from test_fleet_workers import FLEET, START_S, WorkerProcess, wait_until
 
 EXTERNAL = {"HORDEWATCH_LEARNERS": "external", **FLEET}
@@ -216,9 +223,82 @@ def test_a_device_alternating_between_two_servers_is_stored_once_and_learned(rep
                                                   .where(Prediction.device_id == device_id)).all())
         assert predictions == {seq: values.astype("<f8").tobytes()
                                for seq, values in reference_run(device, frames).predictions.items()}
+        # Either server reads the worker's progress from the database: the same answer from both.
+        models = [server.wait_learned(device_id, N_FRAMES - 1, timeout=30) for server in (first, second)]
+        for model in models:
+            assert model["learned_by"] == "worker" and model["learned_seq"] == N_FRAMES - 1, model
+            assert model["last_stored_seq"] == N_FRAMES - 1 and model["lag_readings"] == 0, model
     finally:
         engine.dispose()
     print(f"\nreplicas: {sessions} sessions alternating A/B, {len(client.acks)} acks ({len(whole_resends)} of "
           f"resends only, {len(partial_resends)} of resent and new readings), streamed in {streamed_s:.1f} s, "
           f"learned to the end {learned_s:.1f} s later; on a stale socket: {measured['stale_socket_answer']}")
 
+
+# ------------------------------------------------------------------ a stateless server reads
+@pytest.fixture(scope="module")
+def server_env():
+    return dict(EXTERNAL)
+
+
+def test_a_server_without_learners_reads_the_model_from_what_the_worker_stored(server, mpl_session, tmp_path):
+    device, token = server.create_device()
+    device_id = device["id"]
+    frames = mpl_session.frames(0, 300)
+    with server.http() as http:
+        def model() -> dict:
+            response = http.get(f"/api/devices/{device_id}/model")
+            assert response.status_code == 200, response.text
+            return response.json()
+
+        def status() -> dict:
+            response = http.get(f"/api/devices/{device_id}")
+            assert response.status_code == 200, response.text
+            return response.json()["status"]
+
+        # No worker yet: nothing learned, nobody holds the lease.
+        before = model()
+        assert (before["learned_by"], before["learned_seq"], before["learner_state"], before["state_sha256"],
+                before["checkpoint"], before["worker_id"], before["lag_readings"]) == \
+            ("worker", None, "unassigned", None, None, None, 0), before
+        stream_frames(server, device_id, token, frames)
+        waiting = model()
+        assert waiting["last_stored_seq"] == 299 and waiting["lag_readings"] == 300, waiting
+        assert waiting["lag_seconds"] > 0, waiting
+        assert status()["learned_by"] == "worker" and status()["lag_readings"] == 300
+
+        worker = WorkerProcess(server.database_url, tmp_path, "reads").start()
+        try:
+            wait_until(lambda: model()["learned_seq"] == 299 and model()["worker_id"] is not None, START_S,
+                       "the worker to learn every reading")
+            learning = model()
+            assert learning["learner_state"] == "learning" and learning["lag_readings"] == 0, learning
+            assert learning["lag_seconds"] == 0 and learning["lease_epoch"] >= 1, learning
+            assert f"-{worker.pid}-" in learning["worker_id"], learning  # ids: <host>-<pid>-<random>
+            newest = http.get(f"/api/devices/{device_id}/checkpoints").json()[0]
+            assert learning["checkpoint"] == newest, (learning, newest)
+            assert (learning["state_seq"], learning["steps"], learning["state_sha256"]) == \
+                (newest["seq"], newest["steps"], newest["state_sha256"])
+            device_status = status()
+            assert (device_status["learned_by"], device_status["learned_seq"], device_status["learner_state"],
+                    device_status["worker_id"]) == ("worker", 299, "learning", learning["worker_id"]), device_status
+
+            # Writes that need the live learner: 409, naming why and what can still be read.
+            for method, path in (("POST", "checkpoints"), ("POST", "baseline"), ("DELETE", "baseline")):
+                refused = http.request(method, f"/api/devices/{device_id}/{path}")
+                assert refused.status_code == 409, (method, path, refused.text)
+                assert "hordewatch worker" in refused.json()["detail"], refused.text
+            baseline = http.get(f"/api/devices/{device_id}/baseline-status")
+            assert baseline.status_code == 200, baseline.text
+            assert baseline.json()["state"] in ("warming up", "active") and baseline.json()["steps"] == newest["steps"]
+
+            # SIGTERM: the final checkpoint covers every reading; its digest is the uninterrupted run's.
+            worker.signal(signal.SIGTERM)
+            worker.process.wait(20)
+        finally:
+            worker.stop()
+        after = model()
+        assert (after["learner_state"], after["worker_id"], after["learned_seq"], after["state_seq"]) == \
+            ("unassigned", None, 299, 299), after
+        assert after["state_sha256"] == reference_run(device, frames).digest()
+        assert status()["learner_state"] == "unassigned"

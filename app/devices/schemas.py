@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 
@@ -118,10 +118,17 @@ class DeviceCreate(BaseModel):
 class DeviceStatus(BaseModel):
     connections: int = Field(description="Open ingest WebSockets of this device.")
     last_stored_seq: int | None = Field(description="Highest seq in the readings log.")
-    learned_seq: int | None = Field(description="Highest seq the Horde has learned from.")
-    steps: int = Field(description="Learning steps (transitions) so far.")
-    learner_state: str = Field(description="starting, replaying, learning, stopped or failed.")
+    learned_seq: int | None = Field(description="Highest seq the Horde has learned from (worker: the highest seq "
+                                    "the workers' stored checkpoints, predictions and snapshots cover).")
+    steps: int = Field(description="Learning steps (transitions) so far (worker: at the newest checkpoint).")
+    learner_state: str = Field(description="server: starting, replaying, learning, stopped, fenced or failed. "
+                               "worker: learning (a live worker holds the lease) or unassigned.")
     learner_error: str | None = None
+    learned_by: Literal["server", "worker"] = Field(
+        "server", description="Who learns the device: this server's learner, or a `hordewatch worker` "
+        "(HORDEWATCH_LEARNERS=external; learned_seq, steps and learner_state are then read from what it stored).")
+    worker_id: str | None = Field(None, description="worker: the worker holding the device's lease, if any.")
+    lag_readings: int | None = Field(None, description="worker: readings stored and not yet learned.")
 
 
 class DeviceRead(BaseModel):

@@ -36,7 +36,9 @@ class IngestHubView(Protocol):
 
 
 class LearnerPoolView(Protocol):
-    """What device status reads from the learner pool (``app.learning.pool.LearnerPool``)."""
+    """What device status reads from the learner pool (``app.learning.pool.LearnerPool``); its
+    ``settings.learners``, when it has them, says whether workers learn instead (external): the
+    status is then read from what they stored (``app.learning.service.stored_learning``)."""
 
     def get(self, device_id: int) -> Any:
         """The device's learner (``.learned_seq``, ``.steps``, ``.state``, ``.error``), or None."""
@@ -52,6 +54,16 @@ def get_device(session: Session, device_id: int) -> Device:
 def device_status(session: Session, device_id: int, hub: IngestHubView, learners: LearnerPoolView) -> DeviceStatus:
     ingest = hub.peek(device_id)
     learner = learners.get(device_id)
+    if learner is None and getattr(getattr(learners, "settings", None), "learners", None) == "external":
+        # `hordewatch worker` processes learn: what they stored says how far (read here, not asked).
+        from app.learning.service import stored_learning
+
+        stored = stored_learning(session, device_id)
+        return DeviceStatus(
+            connections=len(ingest.connections) if ingest is not None else 0,
+            last_stored_seq=hub.last_stored_seq(session, device_id), learned_seq=stored.learned_seq,
+            steps=stored.steps, learner_state=stored.learner_state, learner_error=None, learned_by="worker",
+            worker_id=stored.worker_id, lag_readings=stored.lag_readings)
     return DeviceStatus(
         connections=len(ingest.connections) if ingest is not None else 0,
         last_stored_seq=hub.last_stored_seq(session, device_id),
