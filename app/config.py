@@ -151,7 +151,8 @@ class Settings(EngineSettings):
     learners: Literal["in-process", "external"] = Field(
         "in-process", description="Who learns: 'in-process', the server's own learner threads (one per device; "
         "run one server per database); 'external', `hordewatch worker` processes holding leases in the "
-        "database (the server then only stores and serves; its model and baseline requests answer 409).")
+        "database (the server then only stores and serves: its model, status and baseline-status reads come from "
+        "what the workers stored; checkpoint and baseline capture/reset requests answer 409).")
     lease_seconds: float = Field(
         10.0, gt=0, description="A worker's lease on a device (and its heartbeat) lasts this long unless "
         "renewed: a worker that died is replaced after at most this plus worker_poll_seconds.")
