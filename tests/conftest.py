@@ -3,6 +3,7 @@ real server (``hordewatch serve`` in a subprocess) that tests talk to over HTTP 
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 # The same BLAS threading as the server (app/cli.py), before numpy loads.
@@ -60,8 +61,16 @@ def database_url(request, tmp_path_factory):
     if request.param == "sqlite":
         yield f"sqlite:///{tmp_path_factory.mktemp('sqlite') / 'hordewatch.db'}"
         return
+    with fresh_postgres_database(request.module.__name__.split('.')[-1]) as url:
+        yield url
+
+
+@contextlib.contextmanager
+def fresh_postgres_database(label: str):
+    """The URL of a new, empty Postgres database named after ``label``, dropped on exit;
+    raises (never skips) if Postgres cannot be reached."""
     admin_url = make_url(_postgres_admin_url())
-    name = f"hw_{request.module.__name__.split('.')[-1]}_{uuid.uuid4().hex[:8]}".lower()
+    name = f"hw_{label}_{uuid.uuid4().hex[:8]}".lower()
     libpq = admin_url.set(drivername="postgresql").render_as_string(hide_password=False)
     with psycopg.connect(libpq, autocommit=True, connect_timeout=10) as connection:
         connection.execute(f'CREATE DATABASE "{name}"')

@@ -22,18 +22,15 @@ import asyncio
 import json
 import signal
 import time
-import uuid
 
 import numpy as np
-import psycopg
 import pytest
 from sqlalchemy import create_engine, func, select
-from sqlalchemy.engine import make_url
 from websockets.asyncio.client import connect
 
 from app.ingest.models import Reading
 from app.monitoring.models import Prediction
-from conftest import ServerProcess, _postgres_admin_url, reference_run, run, stream_frames
+from conftest import ServerProcess, fresh_postgres_database, reference_run, run, stream_frames
 from test_fleet_workers import FLEET, START_S, WorkerProcess, wait_until
 
 EXTERNAL = {"HORDEWATCH_LEARNERS": "external", **FLEET}
@@ -42,18 +39,10 @@ BATCH = 5
 
 
 @pytest.fixture(scope="module")
-def postgres_url(request):
+def postgres_url():
     """A fresh Postgres database for this module (dropped afterwards); fails if Postgres is away."""
-    admin_url = make_url(_postgres_admin_url())
-    name = f"hw_fleet_replicas_{uuid.uuid4().hex[:8]}"
-    libpq = admin_url.set(drivername="postgresql").render_as_string(hide_password=False)
-    with psycopg.connect(libpq, autocommit=True, connect_timeout=10) as connection:
-        connection.execute(f'CREATE DATABASE "{name}"')
-    try:
-        yield admin_url.set(database=name).render_as_string(hide_password=False)
-    finally:
-        with psycopg.connect(libpq, autocommit=True, connect_timeout=10) as connection:
-            connection.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    with fresh_postgres_database("fleet_replicas") as url:
+        yield url
 
 
 @pytest.fixture(scope="module")
