@@ -290,8 +290,14 @@ class Horde:
         """Boolean mask of the features that have been active, so learned, at least once."""
         return self.visited.copy()
 
-    def state_dict(self) -> dict[str, Any]:
-        """The whole state: numpy arrays, plain numbers and the learner's name."""
+    def state_dict(self, copy: bool = True) -> dict[str, Any]:
+        """The whole state: numpy arrays, plain numbers and the learner's name.
+
+        ``copy=False`` gives the live arrays themselves, for a caller that only reads them
+        before the next update (a checkpoint's encoding, a digest, under the caller's lock):
+        no copy of the whole state (104 MB at the paper's size) per checkpoint.
+        """
+        own = (lambda array: array.copy()) if copy else (lambda array: array)
         state: dict[str, Any] = {
             "learner": self.learner,
             "n_gvfs": self.n_gvfs,
@@ -303,19 +309,19 @@ class Horde:
             "dtype": self.dtype.name,
             "backend": self.backend,
             "steps": self.steps,
-            "gamma": self.gamma.copy(),
-            "weights": self.weights.copy(),
-            "visited": self.visited.copy(),
+            "gamma": own(self.gamma),
+            "weights": own(self.weights),
+            "visited": own(self.visited),
         }
         if self.traces is not None:
-            state["traces"] = self.traces.copy()
+            state["traces"] = own(self.traces)
         if self.learner == "tidbd":
-            state["relative_step_sizes"] = self.relative_step_sizes.copy()
-            state["log_step_size_scale"] = self.log_step_size_scale.copy()
-            state["update_traces"] = self.update_traces.copy()
-            state["normalisers"] = self.normalisers.copy()
+            state["relative_step_sizes"] = own(self.relative_step_sizes)
+            state["log_step_size_scale"] = own(self.log_step_size_scale)
+            state["update_traces"] = own(self.update_traces)
+            state["normalisers"] = own(self.normalisers)
         else:
-            state["step_size"] = self.step_size.copy()
+            state["step_size"] = own(self.step_size)
         return state
 
     def __repr__(self) -> str:

@@ -117,7 +117,8 @@ def state_digest(horde_state: dict, last_active: np.ndarray | None, stream: dict
     for key in sorted(entries):
         array = np.ascontiguousarray(np.asarray(entries[key]))
         digest.update(f"{key}|{array.dtype.str}|{array.shape}|".encode())
-        digest.update(array.tobytes())
+        # the array's own buffer where it has one (no copy of a 100 MB state); the same bytes
+        digest.update(memoryview(array).cast("B") if array.ndim and array.dtype.kind in "biuf" else array.tobytes())
     return digest.hexdigest()
 
 
@@ -483,7 +484,7 @@ class HordePipeline:
         self._rows_changed = changed
 
     def digest(self) -> str:
-        return state_digest(self.horde.state_dict(), self.last_active, self.stream_state())
+        return state_digest(self.horde.state_dict(copy=False), self.last_active, self.stream_state())
 
     def __repr__(self) -> str:
         p = self.profile

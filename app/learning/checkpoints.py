@@ -144,7 +144,7 @@ def _savez(arrays: dict[str, np.ndarray]) -> bytes:
 
 def encode_full(pipeline: HordePipeline, learned_seq: int | None) -> EncodedCheckpoint:
     """The whole learning state after ``learned_seq``, and its digest."""
-    state = pipeline.horde.state_dict()
+    state = pipeline.horde.state_dict(copy=False)  # read only, under the learner's model lock
     arrays = {key: np.asarray(value) for key, value in state.items()}
     arrays.update(_common_entries(pipeline, learned_seq))
     digest = state_digest(state, pipeline.last_active, pipeline.stream_state())
@@ -159,7 +159,7 @@ def encode_delta(pipeline: HordePipeline, learned_seq: int | None, rows: np.ndar
     :meth:`~engine.pipeline.HordePipeline.changed_rows`); raises ValueError where the state
     has no unambiguous row arrays (:func:`row_array_keys`).
     """
-    state = pipeline.horde.state_dict()
+    state = pipeline.horde.state_dict(copy=False)  # read only, under the learner's model lock
     row_keys = row_array_keys(state)
     if row_keys is None:
         raise ValueError("this Horde's state has no unambiguous row arrays (as many GVFs as features)")
