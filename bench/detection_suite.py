@@ -365,6 +365,21 @@ class HordeDetector:
     def _period(times):
         return float(np.median(np.diff(times))) if len(times) > 1 else 1.0
 
+    def _set_component_thresholds(self, statistics, times, false_alarms_per_hour: float) -> dict:
+        """A residual monitor's two thresholds (mean and spread), each for half the target
+        rate, from its statistics per snapshot over the calibration span; what was fitted."""
+        from engine.residuals import COMPONENTS
+
+        statistics = np.asarray(statistics)
+        hours = len(statistics) * self.steps.snapshot_every * self._period(times) / 3600.0
+        tails = [calibrate_threshold([statistics[:, c]], hours=hours, false_alarms_per_hour=false_alarms_per_hour / 2,
+                                     confidence=self.config.calibration_confidence) for c in range(len(COMPONENTS))]
+        self.residuals.thresholds = [tail.threshold for tail in tails]
+        return {"threshold": {c: tail.threshold for c, tail in zip(COMPONENTS, tails)},
+                "tail": {c: {"level": tail.level, "scale": tail.scale, "excursions_per_hour": tail.excursions_per_hour}
+                         for c, tail in zip(COMPONENTS, tails)},
+                "healthy_maximum": dict(zip(COMPONENTS, statistics.max(axis=0).tolist())), "hours": hours}
+
     def step(self, t: float, reading: np.ndarray):
         observation = self.monitor.learn(float(t), reading).observation
         if observation is None or observation.score is None:
@@ -414,21 +429,10 @@ class HordeTDDetector(HordeDetector):
                     statistics.append(score.component_statistics)
         if not statistics:
             raise ValueError("no residual statistic in the calibration span")
-        from engine.residuals import COMPONENTS
-
-        statistics = np.asarray(statistics)
-        hours = len(statistics) * self.steps.snapshot_every * self._period(times) / 3600.0
-        tails = [calibrate_threshold([statistics[:, c]], hours=hours, false_alarms_per_hour=false_alarms_per_hour / 2,
-                                     confidence=self.config.calibration_confidence) for c in range(len(COMPONENTS))]
-        self.residuals.thresholds = [tail.threshold for tail in tails]
-        self.info = {"threshold": {c: tail.threshold for c, tail in zip(COMPONENTS, tails)},
-                     "tail": {c: {"level": tail.level, "scale": tail.scale, "excursions_per_hour": tail.excursions_per_hour}
-                              for c, tail in zip(COMPONENTS, tails)},
-                     "healthy_maximum": dict(zip(COMPONENTS, statistics.max(axis=0).tolist())),
+        self.info = {**self._set_component_thresholds(statistics, times, false_alarms_per_hour),
                      "window_s": self.residuals.window_s,
                      "fitted_on_rows": [int(self.steps.warmup_steps), int(self.steps.baseline_step)],
-                     "fit_windows": len(healthy), "calibrated_on_rows": [int(self.steps.baseline_step), len(values)],
-                     "hours": hours}
+                     "fit_windows": len(healthy), "calibrated_on_rows": [int(self.steps.baseline_step), len(values)]}
         return self.info
 
     def step(self, t: float, reading: np.ndarray):
@@ -486,7 +490,7 @@ class HordeFrozenDetector(HordeDetector):
         return learned
 
     def calibrate(self, times: np.ndarray, values: np.ndarray, false_alarms_per_hour: float) -> dict:
-        from engine.residuals import COMPONENTS, drift_groups
+        from engine.residuals import drift_groups
 
         freeze_row = self.steps.baseline_step
         if not freeze_row < len(values) - 2:
@@ -517,22 +521,14 @@ class HordeFrozenDetector(HordeDetector):
                         statistics.append(score.component_statistics)
         if not statistics:
             raise ValueError("no frozen-model residual statistic in the calibration span")
-        statistics = np.asarray(statistics)
-        hours = len(statistics) * self.steps.snapshot_every * self._period(times) / 3600.0
-        tails = [calibrate_threshold([statistics[:, c]], hours=hours, false_alarms_per_hour=false_alarms_per_hour / 2,
-                                     confidence=self.config.calibration_confidence) for c in range(len(COMPONENTS))]
-        self.residuals.thresholds = [tail.threshold for tail in tails]
         groups = self.residuals.groups
-        self.info = {"threshold": {c: tail.threshold for c, tail in zip(COMPONENTS, tails)},
-                     "tail": {c: {"level": tail.level, "scale": tail.scale, "excursions_per_hour": tail.excursions_per_hour}
-                              for c, tail in zip(COMPONENTS, tails)},
-                     "healthy_maximum": dict(zip(COMPONENTS, statistics.max(axis=0).tolist())),
+        self.info = {**self._set_component_thresholds(statistics, times, false_alarms_per_hour),
                      "window_s": self.residuals.window_s, "frozen_at_row": int(freeze_row),
                      "fitted_on_rows": [int(freeze_row), int(fit_end)], "fit_windows": len(fit_statistics),
                      "groups": None if groups is None else [[self.names[i] for i in g] for g in groups],
                      "drift_rates_per_hour": None if rates is None else dict(zip(self.names, np.round(rates, 2).tolist())),
                      "drift_rate_limit": self.config.frozen_drift_rate,
-                     "calibrated_on_rows": [int(fit_end), len(values)], "hours": hours}
+                     "calibrated_on_rows": [int(fit_end), len(values)]}
         return self.info
 
     def step(self, t: float, reading: np.ndarray):
