@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import JSON, CheckConstraint, Double, ForeignKey, Index, Integer, String, text
+from sqlalchemy import JSON, CheckConstraint, Double, ForeignKey, Index, Integer, String, Text, text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.database import Base, UtcDateTime
@@ -72,6 +72,10 @@ class Alert(Base):
     acknowledged_by: Mapped[str | None] = mapped_column(String(100), nullable=True)
     acknowledge_comment: Mapped[str | None] = mapped_column(String(500), nullable=True)
     summary: Mapped[str] = mapped_column(String(500))
+    # What the detector saw, in an operator's words ("reading constant for 3 min", "noise 12x
+    # its healthy level"): the latest evidence while the alert was open; None when the detector
+    # gives none (the step-size kinds before 0007, no_data).
+    evidence: Mapped[str | None] = mapped_column(Text, nullable=True)
 
 
 #: What a silence's matchers may name: the alert's labels (as in its webhook notification).
