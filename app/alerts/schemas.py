@@ -23,8 +23,12 @@ class Alert(BaseModel):
 
     id: int
     device_id: int
-    kind: AlertKind = Field(description="rising: step sizes rising (stuck-like); falling: step sizes falling "
-                                        "(broken or noise-like); no_data: the device went silent.")
+    kind: AlertKind = Field(description="What the detectors saw. Step sizes: rising (stuck-like), falling "
+                                        "(broken or noise-like). Prediction-error residuals: biased (drifting or "
+                                        "biased), noisy (noisy or broken), flat (residuals too quiet: stuck). "
+                                        "Readings: stuck (a reading constant), missing (a sensor not reporting), "
+                                        "out_of_range (readings beyond the registered range). no_data: the device "
+                                        "went silent.")
     severity: AlertSeverity = Field(description="The highest severity seen while the alert was open.")
     state: AlertState
     sensors: list[str] = Field(description="The implicated sensors, sorted; empty for no_data.")
@@ -45,6 +49,9 @@ class Alert(BaseModel):
     acknowledged_by: str | None = Field(None, description="The name of the API token that acknowledged it.")
     acknowledge_comment: str | None = Field(None, description="The comment given when acknowledging.")
     summary: str
+    evidence: str | None = Field(None, description="What the detector saw, in an operator's words (e.g. "
+                                 "'reading constant for 180 s', 'noise 12x its healthy level'): the latest while "
+                                 "the alert was open; null when the detector gives none.")
     silenced: bool = Field(False, description="A silence active now matches the alert.")
     silenced_by: list[int] = Field(default_factory=list, description="The ids of the active silences matching it.")
 

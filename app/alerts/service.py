@@ -41,11 +41,20 @@ from engine.alerting import (SEVERITY_RANK, Condition, OpenAlert, advance, plan_
 
 # Condition, sensors_key and SEVERITY_RANK are defined once, in engine.alerting; re-exported
 # here for the callers that import them with observe_conditions.
-__all__ = ["KINDS", "SEVERITY_RANK", "Condition", "AlertTransition", "sensors_key", "observe_conditions",
-           "raise_no_data", "clear_no_data", "list_alerts", "alert_counts", "get_alert", "acknowledge"]
+__all__ = ["KINDS", "KIND_WORDS", "kind_words", "SEVERITY_RANK", "Condition", "AlertTransition", "sensors_key",
+           "observe_conditions", "raise_no_data", "clear_no_data", "list_alerts", "alert_counts", "get_alert",
+           "acknowledge"]
 
+#: Each kind in an operator's words (summaries, webhook descriptions, the dashboard's kind column).
+#: A kind the engine adds later without words here is shown by its name.
 KIND_WORDS = {"rising": "step sizes rising (stuck-like)", "falling": "step sizes falling (broken or noisy)",
+              "biased": "drifting or biased", "noisy": "noisy or broken", "flat": "flat (stuck)",
+              "stuck": "stuck (reading constant)", "missing": "missing readings", "out_of_range": "out of range",
               "no_data": "no readings"}
+
+
+def kind_words(kind: str) -> str:
+    return KIND_WORDS.get(kind, kind.replace("_", " "))
 #: no_data alerts concern the whole device, not some of its sensors.
 NO_DATA_SEVERITY = "warning"
 #: Ids are 32-bit integer columns: a larger id in a URL names nothing (and must not reach
@@ -75,6 +84,7 @@ class AlertTransition:
     resolved_at: datetime | None
     at: datetime              # wall-clock time of the change
     device_t: float           # device time of the change
+    evidence: str | None = None  # what the detector saw, in an operator's words (the alert's latest)
 
     @property
     def fingerprint(self) -> str:
@@ -87,7 +97,7 @@ def _summary(kind: str, sensors: list[str], device_name: str) -> str:
     if kind == "no_data":
         return f"{device_name}: no readings"
     shown = ", ".join(sensors[:5]) + (f" (+{len(sensors) - 5} more)" if len(sensors) > 5 else "")
-    return f"{device_name}: {KIND_WORDS[kind]} on {shown or 'no named sensor'}"[:500]
+    return f"{device_name}: {kind_words(kind)} on {shown or 'no named sensor'}"[:500]
 
 
 def _transition(alert: Alert, device_name: str, old_state: str | None, at: datetime,
@@ -97,7 +107,7 @@ def _transition(alert: Alert, device_name: str, old_state: str | None, at: datet
         sensors=tuple(alert.sensors), severity=alert.severity, old_state=old_state, new_state=alert.state,
         summary=alert.summary, statistic=alert.statistic, threshold=alert.threshold, p_value=alert.p_value,
         baseline_version=alert.baseline_version, started_at=alert.started_at, fired_at=alert.fired_at,
-        resolved_at=alert.resolved_at, at=at, device_t=device_t,
+        resolved_at=alert.resolved_at, at=at, device_t=device_t, evidence=alert.evidence,
     )
 
 
@@ -150,8 +160,17 @@ def _covered_until(session: Session, device_id: int, kind: str, key: str) -> flo
     )
 
 
+def _evidence(condition: Condition) -> str | None:
+    """The condition's evidence text, None when it gives none."""
+    evidence = getattr(condition, "evidence", "") or ""
+    return evidence.strip() or None
+
+
 def _update_from(alert: Alert, condition: Condition, device_t: float, now: datetime) -> None:
     alert.last_seen_t, alert.last_seen_at = device_t, now
+    evidence = _evidence(condition)
+    if evidence is not None:  # the latest evidence while the alert is open (a repeat without any keeps it)
+        alert.evidence = evidence
     alert.statistic, alert.threshold = float(condition.statistic), float(condition.threshold)
     alert.p_value = None if condition.p_value is None else float(condition.p_value)
     alert.baseline_version = condition.baseline_version
@@ -223,7 +242,7 @@ def observe_conditions(session: Session, device_id: int, conditions: list[Condit
                 p_value=None if condition.p_value is None else float(condition.p_value),
                 baseline_version=condition.baseline_version, started_t=device_t, last_seen_t=device_t,
                 started_at=now, last_seen_at=now, fired_at=now if firing_now else None,
-                summary=_summary(kind, sensors, device_name),
+                summary=_summary(kind, sensors, device_name), evidence=_evidence(condition),
             ))
             if created:
                 transitions.append(_transition(alert, device_name, None, now, device_t))

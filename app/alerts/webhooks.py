@@ -31,7 +31,7 @@ import httpx
 from sqlalchemy import select
 
 from app.alerts.models import Alert
-from app.alerts.service import KIND_WORDS, AlertTransition
+from app.alerts.service import AlertTransition, kind_words
 from app.config import Settings
 from app.database import make_engine, make_session_factory
 from app.devices.models import Device
@@ -59,8 +59,9 @@ def alert_entry(transition: AlertTransition, external_url: str = "") -> dict:
     """One alert of a payload, as Alertmanager sends it."""
     status = "resolved" if transition.new_state == "resolved" else "firing"
     sensors = ",".join(transition.sensors)
-    description = (f"Device {transition.device_name!r} (id {transition.device_id}): {KIND_WORDS[transition.kind]}"
+    description = (f"Device {transition.device_name!r} (id {transition.device_id}): {kind_words(transition.kind)}"
                    + (f" on {', '.join(transition.sensors)}" if transition.sensors else "")
+                   + (f": {transition.evidence}" if transition.evidence else "")
                    + f"; statistic {transition.statistic:.6g}, threshold {transition.threshold:.6g}"
                    + (f", p-value {transition.p_value:.3g}" if transition.p_value is not None else "")
                    + (f", baseline v{transition.baseline_version}" if transition.baseline_version is not None else "")
@@ -82,6 +83,7 @@ def alert_entry(transition: AlertTransition, external_url: str = "") -> dict:
             "threshold": _text(transition.threshold),
             "p_value": _text(transition.p_value),
             "baseline_version": _text(transition.baseline_version),
+            "evidence": _text(transition.evidence),
             "alert_id": str(transition.alert_id),
         },
         "startsAt": _rfc3339(transition.started_at),
@@ -186,7 +188,7 @@ def firing_transition(alert: Alert, device_name: str, at: datetime) -> AlertTran
         sensors=tuple(alert.sensors), severity=alert.severity, old_state="firing", new_state="firing",
         summary=alert.summary, statistic=alert.statistic, threshold=alert.threshold, p_value=alert.p_value,
         baseline_version=alert.baseline_version, started_at=alert.started_at, fired_at=alert.fired_at,
-        resolved_at=None, at=at, device_t=alert.last_seen_t)
+        resolved_at=None, at=at, device_t=alert.last_seen_t, evidence=alert.evidence)
 
 
 class FiringAlerts:
