@@ -249,10 +249,30 @@ const HW = (() => {
     return `/dashboard/devices/${alert.device_id}?${params.toString()}`;
   }
 
-  /** "|z| 28.3 / 7.96": the statistic's strength against the threshold, its sign as the kind
-   *  (falling alerts have a negative statistic: "-28.3 / 8.05" read as below the threshold). */
+  /** Each kind in an operator's words (the kind cell's title; app/alerts/service.py's KIND_WORDS). */
+  const KIND_WORDS = {
+    rising: "step sizes rising (stuck-like)", falling: "step sizes falling (broken or noisy)",
+    biased: "prediction error drifting or biased", noisy: "prediction error noisy (noisy or broken sensor)",
+    flat: "prediction error flat (stuck)", stuck: "reading constant (stuck)", missing: "sensor not reporting",
+    out_of_range: "reading outside its registered range", no_data: "no readings from the device",
+  };
+
+  /** "40 s", "3.2 min", "1.5 h". */
+  function duration(seconds) {
+    if (seconds === null || seconds === undefined || Number.isNaN(seconds)) return "–";
+    if (seconds < 120) return `${number(seconds, 0)} s`;
+    if (seconds < 7200) return `${number(seconds / 60, 1)} min`;
+    return `${number(seconds / 3600, 1)} h`;
+  }
+
+  /** The statistic against its threshold in the kind's terms: "|z| 28.3 / 7.96" for the
+   *  step-size and residual statistics (falling alerts have a negative statistic); how long a
+   *  reading has been constant or missing against its limit; an out-of-range value and the
+   *  bound it crossed; seconds of silence for no_data. */
   function strengthText(alert) {
     if (alert.kind === "no_data") return `${number(alert.statistic, 1)} s / ${number(alert.threshold, 1)} s`;
+    if (alert.kind === "stuck" || alert.kind === "missing") return `${duration(alert.statistic)} / ${duration(alert.threshold)}`;
+    if (alert.kind === "out_of_range") return `${number(alert.statistic)} (bound ${number(alert.threshold)})`;
     return `|z| ${number(Math.abs(alert.statistic), 1)} / ${number(alert.threshold, 2)}`;
   }
 
@@ -313,7 +333,8 @@ const HW = (() => {
     const cells = [
       el("td", {}, el("span", { class: `badge severity-${alert.severity}` }, alert.severity)),
       el("td", {}, el("span", { class: `badge state-${alert.state}` }, alert.state), " ", silencedBadge(alert)),
-      el("td", {}, alert.kind),
+      el("td", { class: "kind", title: KIND_WORDS[alert.kind] || alert.kind, dataset: { testid: "kind" } },
+         el("span", { class: `badge kind-${alert.kind}` }, alert.kind)),
       showDevice ? el("td", {}, el("a", { href: alertLink(alert), class: "device-link", onclick: follow },
                                    deviceNames[alert.device_id] || `device ${alert.device_id}`)) : null,
       el("td", { class: "sensors" }, sensorLinks.length ? sensorLinks : el("span", { class: "muted" }, "whole device")),
@@ -321,7 +342,8 @@ const HW = (() => {
          el("a", { href: alertLink(alert), class: "time-link", onclick: follow }, ago(alert.started_at)),
          alert.started_t != null ? el("span", { class: "muted" }, ` · t = ${number(alert.started_t, 1)} s`) : null),
       el("td", { class: "num", title: `signed statistic ${number(alert.statistic)}`, dataset: { testid: "strength" } }, strengthText(alert)),
-      el("td", { class: "summary" }, alert.summary || ""),
+      el("td", { class: "summary" }, alert.summary || "",
+         alert.evidence ? el("div", { class: "evidence", dataset: { testid: "evidence" } }, alert.evidence) : null),
     ];
     let action;
     if (acknowledged) action = acknowledgedCell(alert);
@@ -336,7 +358,7 @@ const HW = (() => {
 
   function alertHeaderCells(showDevice = true) {
     return ["severity", "state", "kind", showDevice ? "device" : null, "sensors", "started",
-            "|statistic| / threshold", "summary", ""].filter((x) => x !== null);
+            "|statistic| / threshold", "summary · evidence", ""].filter((x) => x !== null);
   }
 
   async function acknowledge(alertId, comment) {
@@ -352,5 +374,5 @@ const HW = (() => {
 
   return { token, role, name, isAdmin, canAct, signIn, toSignIn, requireSignIn, api, apiOptional, ApiError, query,
            LiveFeed, header, el, ago, dateTime, number, showError, alertRow, alertHeaderCells, acknowledge,
-           alertMessage, alertLink, alertSensor, strengthText, SEVERITY_ORDER };
+           alertMessage, alertLink, alertSensor, strengthText, duration, KIND_WORDS, SEVERITY_ORDER };
 })();
