@@ -22,7 +22,12 @@ from typing import Callable, Iterable, Mapping
 __all__ = ["ALERT_KINDS", "SEVERITIES", "SEVERITY_RANK", "Condition", "OpenAlert", "Change", "Transition",
            "AlertBook", "sensors_key", "strongest_conditions", "plan_changes"]
 
-ALERT_KINDS = ("rising", "falling", "no_data")
+#: Every alert kind: the step-size detector's (``rising``: step sizes rising, stuck-like;
+#: ``falling``: noise-like), the TD-error residuals' (``biased``: drifting/biased; ``noisy``:
+#: noisy/broken; ``flat``: flat/stuck prediction error), the reading checks' (``stuck``: a reading
+#: constant for too long; ``missing``: a sensor not reporting; ``out_of_range``: a reading outside
+#: its registered range) and the service's ``no_data`` (no readings at all).
+ALERT_KINDS = ("rising", "falling", "biased", "noisy", "flat", "stuck", "missing", "out_of_range", "no_data")
 SEVERITIES = ("warning", "critical")
 SEVERITY_RANK = {"warning": 1, "critical": 2}
 #: Longest sensors key stored as the plain joined names (longer: "sha256:<hex>" of them).
@@ -33,15 +38,20 @@ AlertKey = tuple[str, str]  # (kind, sensors key)
 
 @dataclass(frozen=True)
 class Condition:
-    """What a detector says holds now, for one (kind, sensors)."""
+    """What a detector says holds now, for one (kind, sensors).
 
-    kind: str                 # "rising" | "falling" | "no_data"
+    ``evidence``: one line an engineer reads without knowing the detector ("Current_J2 constant
+    at 0.412 for 3.2 min (longest while healthy: 40 s)"); empty when a detector gives none.
+    """
+
+    kind: str                 # one of ALERT_KINDS
     sensors: tuple[str, ...]  # sensor names implicated
     severity: str             # "warning" | "critical"
     statistic: float
     threshold: float
     p_value: float | None = None
     baseline_version: int | None = None
+    evidence: str = ""
 
     def __post_init__(self) -> None:
         if self.kind not in ALERT_KINDS:

@@ -18,7 +18,8 @@ restart continues detection exactly where the checkpoint's model is.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,11 +27,19 @@ from engine.alerting import Condition
 from engine.detection import (DivergenceBaseline, DivergenceScore, StepSizeDivergence, TailCalibration,
                               log_step_size_means)
 from engine.pipeline import HordePipeline, LearnedReading, StepSizeSnapshot
+from engine.reading_checks import CHECK_KINDS, ReadingChecks
+from engine.residuals import COMPONENTS, RESIDUAL_KINDS, TDResidualMonitor
 
-__all__ = ["DETECTOR_KINDS", "Observation", "BaselinePolicy", "HordeMonitor", "MonitoredReading"]
+__all__ = ["DETECTOR_KINDS", "RESIDUAL_ALERT_KINDS", "MONITOR_KINDS", "Observation", "BaselinePolicy",
+           "HordeMonitor", "MonitoredReading", "residuals_for", "checks_for"]
 
 #: The alert kinds the step-size detector decides on.
 DETECTOR_KINDS = frozenset({"rising", "falling"})
+#: The alert kinds of the TD-error residuals (a moved mean; a spread that rose; one that fell).
+RESIDUAL_ALERT_KINDS = frozenset(RESIDUAL_KINDS)
+#: Every kind :class:`HordeMonitor` decides on (whichever of its detectors it has): the
+#: step-size detector's, the residuals' and the reading checks'.
+MONITOR_KINDS = DETECTOR_KINDS | RESIDUAL_ALERT_KINDS | CHECK_KINDS
 
 
 @dataclass
@@ -177,36 +186,356 @@ class BaselinePolicy:
 
 @dataclass
 class MonitoredReading:
-    """One reading learned and, at a snapshot, observed."""
+    """One reading learned and, at a snapshot, observed and judged.
+
+    ``conditions``: None when nothing was evaluated at this reading; otherwise (at every step-size
+    snapshot) the complete list of every detector's current conditions, possibly empty: the
+    step-size detector's, then the TD-error residuals', then the reading checks'. A consumer
+    observes it (``observe_conditions`` with :data:`MONITOR_KINDS`) once per reading where it is
+    not None, in order.
+    """
 
     learned: LearnedReading
     observation: Observation | None
+    conditions: list[Condition] | None = None
+
+
+def _jsonable(value):
+    """numpy arrays and numbers as plain lists and floats; NaN as None, infinities as strings."""
+    if isinstance(value, dict):
+        return {key: _jsonable(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(item) for item in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (np.bool_, bool)):
+        return bool(value)
+    if isinstance(value, (np.integer, int)):
+        return int(value)
+    if isinstance(value, (np.floating, float)):
+        value = float(value)
+        if math.isnan(value):
+            return None
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return value
+    return value
+
+
+def _array(value) -> np.ndarray | None:
+    """The inverse of :func:`_jsonable` for a float array (None stays None)."""
+    if value is None:
+        return None
+
+    def number(x):
+        if isinstance(x, list):
+            return [number(item) for item in x]
+        return math.nan if x is None else float(x)
+
+    return np.array(number(list(value) if not isinstance(value, np.ndarray) else value.tolist()), dtype=np.float64)
 
 
 class HordeMonitor:
-    """A pipeline and its detector: the one path from a raw reading to alert conditions.
+    """A pipeline and its detectors: the one path from a raw reading to alert conditions.
 
-    ``learn`` learns the reading; at each snapshot the policy observes the step sizes (and
-    numbers a baseline fitted there: :attr:`BaselinePolicy.versions_issued`).
+    ``learn`` learns the reading; every learned reading also feeds the optional TD-error residual
+    monitor (its ``td_errors``) and the optional reading checks (the raw values and ``t``); at each
+    step-size snapshot the policy observes the step sizes (and numbers a baseline fitted there:
+    :attr:`BaselinePolicy.versions_issued`) and every detector is evaluated
+    (:attr:`MonitoredReading.conditions`).
+
+    The residuals and the checks are calibrated per device from the *same healthy sample as the
+    step-size baseline*: at each snapshot the monitor records the residual window's statistics
+    and the checks' interval summary; when the policy fits its baseline (automatically, after
+    the warm-up), the records of its sample fit the residuals' healthy level and scale and the
+    checks' longest healthy runs; :meth:`capture` fits all three from the last ``span_steps`` of
+    records, :meth:`reset` forgets all three (a new sample starts). The residual thresholds come
+    from that sample too: per component, ``max(residual_floor, residual_margin x the largest
+    healthy |z|)`` (:meth:`engine.residuals.TDResidualMonitor.calibrate_thresholds`). Before they
+    are calibrated, residuals and stuck/missing checks give no condition (out of range does:
+    it needs no calibration); :meth:`detector_status` says why.
+
+    Parameters
+    ----------
+    pipeline, policy
+        The device's pipeline and baseline policy.
+    residuals
+        Optional :class:`engine.residuals.TDResidualMonitor` over the pipeline's GVFs
+        (:func:`residuals_for` builds the default). Its kinds: ``biased``, ``noisy``, ``flat``.
+    checks
+        Optional :class:`engine.reading_checks.ReadingChecks` over the pipeline's sensors
+        (:func:`checks_for`). Its kinds: ``stuck``, ``missing``, ``out_of_range``.
+    residual_margin, residual_floor
+        The residual thresholds' margin on the largest healthy ``|z|`` and their floor.
+
+    Examples
+    --------
+    >>> from engine.detection import StepSizeDivergence
+    >>> from engine.profile import EngineProfile
+    >>> names = ["a", "b", "c", "d"]
+    >>> pipeline = HordePipeline([0.0] * 4, [1.0] * 4, EngineProfile(prototypes=200), names, snapshot_every=20)
+    >>> policy = BaselinePolicy(names, StepSizeDivergence(window=3, threshold=6.0), warmup_steps=200, span_steps=400)
+    >>> monitor = HordeMonitor(pipeline, policy, residuals_for(pipeline, window_s=10.0), checks_for(pipeline))
+    >>> rng = np.random.default_rng(0)
+    >>> for k in range(700):
+    ...     reading = monitor.learn(float(k), 0.5 + 0.1 * np.sin(k / 7 + np.arange(4)) + rng.normal(0, 0.01, 4))
+    >>> {name: status["calibrated"] for name, status in monitor.detector_status().items()}
+    {'step_size': True, 'residuals': True, 'checks': True}
+    >>> judged = []
+    >>> for k in range(700, 1000):   # sensor c sticks
+    ...     values = 0.5 + 0.1 * np.sin(k / 7 + np.arange(4)) + rng.normal(0, 0.01, 4)
+    ...     values[2] = 0.42
+    ...     reading = monitor.learn(float(k), values)
+    ...     if reading.conditions is not None:   # at each snapshot
+    ...         judged.append(reading.conditions)
+    >>> [(c.kind, c.sensors) for c in judged[-1] if c.kind == "stuck"]
+    [('stuck', ('c',))]
+    >>> [c.evidence for c in judged[-1] if c.kind == "stuck"]
+    ['c constant at 0.42 for 4.7 min (longest while healthy: 0 s; limit 3.0 min); step-size statistic +0.6 (threshold 6.00)']
+    >>> again = HordeMonitor(HordePipeline.from_state_dict(pipeline.state_dict()),
+    ...                      BaselinePolicy(names, StepSizeDivergence(window=3, threshold=6.0), 200, 400),
+    ...                      residuals_for(pipeline, window_s=10.0), checks_for(pipeline))
+    >>> again.load_state_dict(monitor.state_dict())
+    >>> for k in range(1000, 1040):
+    ...     a, b = monitor.learn(float(k), np.full(4, 0.42)), again.learn(float(k), np.full(4, 0.42))
+    >>> a.conditions == b.conditions
+    True
     """
 
-    def __init__(self, pipeline: HordePipeline, policy: BaselinePolicy):
+    #: state_dict's format (a policy-only dict, the format before it, loads too).
+    STATE_FORMAT = 2
+
+    def __init__(self, pipeline: HordePipeline, policy: BaselinePolicy, residuals: TDResidualMonitor | None = None,
+                 checks: ReadingChecks | None = None, residual_margin: float = 1.5, residual_floor: float = 5.0):
         if len(policy.sensor_names) != pipeline.horde.n_gvfs:
             raise ValueError(f"the policy names {len(policy.sensor_names)} sensors, "
                              f"the pipeline has {pipeline.horde.n_gvfs} GVFs")
+        if residuals is not None and residuals.n_sensors != pipeline.horde.n_gvfs:
+            raise ValueError(f"the residual monitor has {residuals.n_sensors} sensors, "
+                             f"the pipeline {pipeline.horde.n_gvfs} GVFs")
+        if checks is not None and checks.n_sensors != pipeline.n_sensors:
+            raise ValueError(f"the checks have {checks.n_sensors} sensors, the pipeline {pipeline.n_sensors}")
         self.pipeline = pipeline
         self.policy = policy
+        self.residuals = residuals
+        self.checks = checks
+        self.residual_margin = float(residual_margin)
+        self.residual_floor = float(residual_floor)
+        # Per snapshot (step, t, residual window statistics or None, checks' interval summary or
+        # None), back to the start of the healthy sample and at least span_steps.
+        self._records: list[tuple[int, float, np.ndarray | None, np.ndarray | None]] = []
+        # What the last fit of the residuals and checks gave (for detector_status).
+        self._fits: dict[str, dict | None] = {"residuals": None, "checks": None}
+        # A fit due at this step (a state saved before residuals and checks existed): None if none.
+        self._fit_due_step: int | None = None
 
+    # ------------------------------------------------------------------ learning
     def learn(self, t: float, values) -> MonitoredReading:
-        return self._observed(self.pipeline.learn(t, values))
+        return self._observed(self.pipeline.learn(t, values), values)
 
     def learn_batch(self, times, values) -> list[MonitoredReading]:
-        return [self._observed(learned) for learned in self.pipeline.learn_batch(times, values)]
+        raw = np.asarray(values, dtype=np.float64).reshape(-1, self.pipeline.n_sensors)
+        return [self._observed(learned, row) for learned, row in zip(self.pipeline.learn_batch(times, raw), raw)]
 
-    def _observed(self, learned: LearnedReading) -> MonitoredReading:
+    def _observed(self, learned: LearnedReading, values) -> MonitoredReading:
+        if self.residuals is not None:
+            self.residuals.learn(learned)
+        if self.checks is not None:
+            new_episode = learned.after_gap
+            if learned.skipped and self.checks.t is not None:  # the pipeline tests gaps on learned readings only
+                limit = self.pipeline.gap_limit()
+                new_episode = limit is not None and learned.t - self.checks.t > limit
+            self.checks.update(learned.t, values, new_episode=new_episode)
         if learned.snapshot is None:
             return MonitoredReading(learned, None)
-        return MonitoredReading(learned, self.policy.observe_snapshot(learned.snapshot))
+        observation = self.policy.observe_snapshot(learned.snapshot)
+        self._record(learned.snapshot.step, learned.t)
+        if observation.fitted is not None:
+            self._fit_detectors(self.policy.sample_after_step, "the automatic baseline's healthy sample")
+        elif self._fit_due_step is not None and learned.snapshot.step >= self._fit_due_step:
+            self._fit_detectors(learned.snapshot.step - self.policy.span_steps, "the last span after an upgrade")
+        return MonitoredReading(learned, observation, self.evaluate(observation.score))
+
+    def _record(self, step: int, t: float) -> None:
+        features = self.residuals.features() if self.residuals is not None else None
+        summary = self.checks.end_interval() if self.checks is not None else None
+        self._records.append((int(step), float(t), features, summary))
+        keep_after = step - self.policy.span_steps
+        if self.policy.detector.baseline is None:
+            keep_after = min(keep_after, self.policy.sample_after_step)
+        if self._fit_due_step is not None:
+            keep_after = min(keep_after, self._fit_due_step - self.policy.span_steps)
+        while self._records and self._records[0][0] <= keep_after:
+            self._records.pop(0)
+
+    # ------------------------------------------------------------------ calibration
+    def _fit_detectors(self, after_step: int, sample: str) -> None:
+        """Fit the residuals and checks from the records of snapshots after ``after_step``."""
+        self._fit_due_step = None
+        records = [record for record in self._records if record[0] > after_step]
+        span_s = records[-1][1] - records[0][1] if records else 0.0
+        steps = [int(after_step), records[-1][0] if records else int(after_step)]
+        if self.residuals is not None:
+            features = [record[2] for record in records if record[2] is not None]
+            if len(features) >= 2:
+                self.residuals.fit(features)
+                thresholds = self.residuals.calibrate_thresholds(features, self.residual_margin, self.residual_floor)
+                self._fits["residuals"] = {"calibrated": True, "sample": sample, "steps": steps, "span_s": span_s,
+                                           "windows": len(features),
+                                           "thresholds": dict(zip(COMPONENTS, thresholds.tolist()))}
+            else:
+                self.residuals.unfit()
+                needs = self.residuals.min_coverage * self.residuals.window_s
+                self._fits["residuals"] = {
+                    "calibrated": False, "sample": sample, "steps": steps, "span_s": span_s, "windows": len(features),
+                    "reason": (f"the healthy sample ({span_s:.0f} s, {len(records)} snapshots) had {len(features)} "
+                               f"full residual windows, at least 2 are needed (a window needs {needs:.0f} s of TD "
+                               f"errors without a gap): capture a baseline over a longer healthy span")}
+        if self.checks is not None:
+            if records:
+                self.checks.fit([record[3] for record in records])
+                self._fits["checks"] = {"calibrated": True, "sample": sample, "steps": steps, "span_s": span_s}
+            else:
+                self.checks.forget()
+                self._fits["checks"] = {"calibrated": False, "sample": sample, "steps": steps, "span_s": 0.0,
+                                        "reason": "the healthy sample held no snapshot"}
+
+    def capture(self, healthy_log_means: np.ndarray) -> DivergenceBaseline:
+        """Fit a step-size baseline from the given snapshots (``n x n_gvfs``, the last
+        ``span_steps``' as the service passes them), and the residuals and checks from the same
+        span's records, replacing the current ones. (The caller numbers the baseline.)"""
+        fitted = self.policy.capture(healthy_log_means)
+        self._fit_detectors(self.pipeline.steps - self.policy.span_steps, "a capture on request")
+        return fitted
+
+    def reset(self, step: int) -> None:
+        """Drop the baseline and the residuals' and checks' calibrations; a new healthy sample
+        starts after ``step``."""
+        self.policy.reset(step)
+        self._fit_due_step = None
+        if self.residuals is not None:
+            self.residuals.unfit()
+        if self.checks is not None:
+            self.checks.forget()
+        self._fits = {"residuals": None, "checks": None}
+
+    # ------------------------------------------------------------------ judging
+    def evaluate(self, score: DivergenceScore | None) -> list[Condition]:
+        """Every detector's current conditions (the step-size ones from ``score``)."""
+        version = self.policy.baseline_version
+        step_note = self._step_size_note(score)
+        conditions = [self._with_step_evidence(c, score) for c in self.policy.conditions(score)]
+        if self.residuals is not None and self.residuals.fitted:
+            residual = self.residuals.score()
+            if residual is not None:
+                component = {"biased": 0, "noisy": 1, "flat": 1}
+                for i in residual.implicated:
+                    kind = residual.kinds[i]
+                    statistic = float(residual.statistics[i])
+                    threshold = float(residual.thresholds[component[kind]])
+                    severity = "critical" if abs(statistic) >= self.policy.critical_factor * threshold else "warning"
+                    conditions.append(Condition(kind, (self.policy.sensor_names[i],), severity, statistic, threshold,
+                                                baseline_version=version,
+                                                evidence=residual.evidence(i) + step_note(i)))
+        if self.checks is not None:
+            names = {name: i for i, name in enumerate(self.checks.sensor_names)}
+            for c in self.checks.conditions(version, self.policy.critical_factor):
+                conditions.append(replace(c, evidence=c.evidence + step_note(names[c.sensors[0]])))
+        return conditions
+
+    def _step_size_note(self, score: DivergenceScore | None):
+        if score is None:
+            return lambda i: ""
+        return lambda i: f"; step-size statistic {float(score.statistics[i]):+.1f} (threshold {score.threshold:.2f})"
+
+    def _with_step_evidence(self, condition: Condition, score: DivergenceScore) -> Condition:
+        period = self.pipeline.sample_period_s
+        span = "" if period is None else \
+            f" in {self.policy.detector.window * self.pipeline.snapshot_every * period / 60:.1f} min"
+        direction = "rising (stuck-like)" if condition.kind == "rising" else "falling (noise-like)"
+        held = "" if abs(condition.statistic) >= condition.threshold else "; held: beyond its level before the change"
+        evidence = (f"{condition.sensors[0]}: step sizes {direction} {abs(condition.statistic):.1f} healthy units"
+                    f"{span} (threshold {condition.threshold:.2f}){held}")
+        return replace(condition, evidence=evidence)
+
+    # ------------------------------------------------------------------ status
+    def detector_status(self) -> dict:
+        """JSON-able: for each detector (``step_size``, ``residuals``, ``checks``; None when the
+        monitor has no such detector), whether it is calibrated and, if not, why."""
+        policy = self.policy
+        if policy.detector.baseline is not None:
+            step_size = {"calibrated": True, "baseline_version": policy.baseline_version, "reason": None}
+        elif self.pipeline.steps <= policy.sample_after_step:
+            step_size = {"calibrated": False, "baseline_version": None,
+                         "reason": f"warming up: the healthy sample starts after step {policy.sample_after_step} "
+                                   f"(now {self.pipeline.steps})"}
+        else:
+            step_size = {"calibrated": False, "baseline_version": None,
+                         "reason": f"collecting the healthy sample: the baseline is fitted at step "
+                                   f"{policy.steps_to_baseline} at the earliest (now {self.pipeline.steps})"}
+        status = {"step_size": step_size, "residuals": None, "checks": None}
+        for name, detector in (("residuals", self.residuals), ("checks", self.checks)):
+            if detector is None:
+                continue
+            fit = self._fits[name]
+            if fit is not None:
+                entry = dict(fit)
+                entry.setdefault("reason", None)
+            elif self._fit_due_step is not None:
+                entry = {"calibrated": False, "reason": f"calibrated at step {self._fit_due_step} from the span "
+                                                        f"before it (the detector state predates it)"}
+            else:
+                entry = {"calibrated": False, "reason": "calibrated with the step-size baseline: "
+                                                        + (step_size["reason"] or "not yet")}
+            if name == "checks" and detector.fitted:
+                entry.update({k: v for k, v in detector.status().items() if k != "calibrated"})
+            status[name] = entry
+        return status
+
+    # ------------------------------------------------------------------ saving
+    def state_dict(self) -> dict:
+        """JSON-safe: the policy's state, the residuals' and the checks', and the snapshot records."""
+        return {"format": self.STATE_FORMAT, "policy": self.policy.state_dict(),
+                "residuals": None if self.residuals is None else _jsonable(self.residuals.state_dict()),
+                "checks": None if self.checks is None else self.checks.state_dict(),
+                "records": [[step, t, _jsonable(features), _jsonable(summary)]
+                            for step, t, features, summary in self._records],
+                "fits": _jsonable(self._fits), "fit_due_step": self._fit_due_step}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict`'s state, or from a policy-only one (saved before the
+        residuals and checks): then they start fresh and, if the policy has a baseline, are fitted
+        one span from now on the readings after the restore."""
+        if "policy" not in state:
+            self.policy.load_state_dict(state)
+            self._records, self._fits = [], {"residuals": None, "checks": None}
+            self._fit_due_step = (self.pipeline.steps + self.policy.span_steps
+                                  if self.policy.detector.baseline is not None else None)
+            return
+        self.policy.load_state_dict(state["policy"])
+        if self.residuals is not None:
+            saved = state.get("residuals")
+            if saved is None:
+                self.residuals.unfit()
+            else:
+                arrays = {key: _array(saved[key]) for key in ("thresholds", "level", "scale", "times", "errors")}
+                self.residuals.load_state_dict({**saved, **arrays})
+        if self.checks is not None:
+            saved = state.get("checks")
+            if saved is None:
+                self.checks.forget()
+            else:
+                self.checks.load_state_dict(saved)
+        self._records = [(int(step), float(t), _array(features), _array(summary))
+                         for step, t, features, summary in state.get("records", [])]
+        fits = state.get("fits") or {}
+        self._fits = {"residuals": fits.get("residuals") if self.residuals is not None else None,
+                      "checks": fits.get("checks") if self.checks is not None else None}
+        self._fit_due_step = state.get("fit_due_step")
+        missing = [name for name, detector in (("residuals", self.residuals), ("checks", self.checks))
+                   if detector is not None and state.get(name) is None]
+        if missing and self.policy.detector.baseline is not None and self._fit_due_step is None:
+            self._fit_due_step = self.pipeline.steps + self.policy.span_steps
 
     @property
     def versions_issued(self) -> int:
@@ -219,6 +548,20 @@ class HordeMonitor:
     def issue_version(self) -> int:
         """A new baseline version for a baseline fitted on request."""
         return self.policy.issue_version()
+
+
+def residuals_for(pipeline: HordePipeline, window_s: float = 60.0, attribution_ratio: float = 0.5,
+                  **kwargs) -> TDResidualMonitor:
+    """The default TD-error residual monitor over a pipeline's GVFs (``window_s`` of device time)."""
+    names = pipeline.normaliser.sensor_names or None
+    return TDResidualMonitor(pipeline.horde.n_gvfs, window_s=window_s, attribution_ratio=attribution_ratio,
+                             sensor_names=names, **kwargs)
+
+
+def checks_for(pipeline: HordePipeline, **kwargs) -> ReadingChecks:
+    """The default reading checks over a pipeline's sensors and their registered ranges."""
+    names = pipeline.normaliser.sensor_names or tuple(str(i) for i in range(pipeline.n_sensors))
+    return ReadingChecks(names, pipeline.normaliser.low, pipeline.normaliser.high, **kwargs)
 
 
 def tail_from_values(threshold: float, level: float, scale: float, excursions_per_hour: float,

@@ -70,13 +70,20 @@ class ResidualScore:
     sensor_names: tuple[str, ...] = ()
     #: How :meth:`evidence` names the residual's mean and its spread.
     residual: tuple[str, str] = ("prediction error", "prediction-error spread")
+    #: Per sensor, its spread over its healthy spread (both relative to the common mode): 12.0 is
+    #: "12x its healthy level". None when not computed.
+    spread_ratios: np.ndarray | None = None
 
     def evidence(self, sensor: int) -> str:
         """A sentence for an operator: what moved, by how much, over how long."""
         z = float(self.statistics[sensor])
         name = self.sensor_names[sensor] if self.sensor_names else f"sensor {sensor}"
-        what = self.residual[0] if self.kinds[sensor] == "biased" else self.residual[1]
         side = "above" if z >= 0 else "below"
+        if self.kinds[sensor] != "biased" and self.spread_ratios is not None:
+            ratio = float(self.spread_ratios[sensor])
+            return (f"{name}: {self.residual[1]} {ratio:.2g}x its healthy level ({abs(z):.1f} healthy standard "
+                    f"deviations {side}) for {self.covered_s:.0f} s ({RESIDUAL_KINDS[self.kinds[sensor]]})")
+        what = self.residual[0] if self.kinds[sensor] == "biased" else self.residual[1]
         return (f"{name}: {what} {abs(z):.1f} healthy standard deviations {side} its level "
                 f"for {self.covered_s:.0f} s ({RESIDUAL_KINDS[self.kinds[sensor]]})")
 
@@ -333,7 +340,40 @@ class TDResidualMonitor:
         implicated = [int(i) for i in chosen[np.argsort(-strength[chosen], kind="stable")]]
         return ResidualScore(self._times[-1], z, statistics, kinds, float(magnitude.max()), per_component,
                              thresholds.copy(), implicated, self.covered_s, self.samples, self.sensor_names,
-                             self.EVIDENCE)
+                             self.EVIDENCE, np.exp(features[1] - self.level[1]))
+
+    def calibrate_thresholds(self, healthy_features, margin: float = 1.5, floor: float = 5.0) -> np.ndarray:
+        """Set each component's threshold from the healthy sample itself, per device, and return them:
+        ``max(floor, margin x the largest |z| of that component over the sample's sensors and windows)``.
+
+        ``healthy_features``: ``(k, 2, n)``, the window statistics the monitor was :meth:`fit` on (or
+        others of the same healthy span). The largest in-sample ``|z|`` is what the device's own
+        healthy behaviour reached; ``margin`` covers what a longer healthy span would reach beyond
+        it (the sample's level and scale are fitted on the same windows, so in-sample ``|z|`` is
+        optimistic), ``floor`` a sample too short or too quiet to show its tail."""
+        if not self.fitted:
+            raise ValueError("fit the healthy level and scale first")
+        margin, floor = _positive("margin", margin), _positive("floor", floor)
+        samples = np.asarray(healthy_features, dtype=np.float64)
+        if samples.ndim != 3 or samples.shape[1:] != (2, self.n_sensors) or not len(samples):
+            raise ValueError(f"expected (k, 2, {self.n_sensors}) window statistics, got shape {samples.shape}")
+        largest = np.abs((samples - self.level) / self.scale).max(axis=(0, 2))
+        self.thresholds = np.maximum(floor, margin * largest)
+        return self.thresholds.copy()
+
+    def unfit(self) -> None:
+        """Forget the healthy statistics and thresholds (a reset); the window stays."""
+        self.level = self.scale = None
+        self._thresholds = np.full(len(COMPONENTS), math.inf)
+
+    def load_state_dict(self, state: dict) -> None:
+        """Take the frozen statistics, thresholds and window of a :meth:`state_dict` into this
+        monitor (its parameters stay: a service may have changed them)."""
+        saved = type(self).from_state_dict(state)
+        if saved.n_sensors != self.n_sensors:
+            raise ValueError(f"the saved monitor has {saved.n_sensors} sensors, this one {self.n_sensors}")
+        self.level, self.scale, self._thresholds = saved.level, saved.scale, saved.thresholds.copy()
+        self.resets, self._times, self._errors = saved.resets, saved._times, saved._errors
 
     # ------------------------------------------------------------------ saving
     PARAMETERS = ("n_sensors", "window_s", "min_coverage", "min_samples", "spread_floor", "min_relative_scale",
