@@ -285,3 +285,44 @@ def test_a_device_gone_silent_gets_a_no_data_alert_that_resolves_when_it_streams
     ended = wait_for_hook(hook, "resolved", device["name"])
     assert ended["fingerprint"] == sent["fingerprint"] and ended["endsAt"] != "0001-01-01T00:00:00Z"
     assert get(server, "/api/alerts", device_id=silent_device["id"])["total"] == 0
+
+
+def test_the_new_kinds_carry_their_latest_evidence_and_filter_by_kind(server, db):
+    """A reading-check ('stuck') and a residual ('noisy') condition open alerts with their evidence;
+    a repeat replaces it with the newer text, one without evidence keeps it; REST filters by the new
+    kinds and refuses an unknown one naming the kinds; the webhook entry carries the evidence."""
+    from app.alerts.webhooks import alert_entry
+
+    device, _ = server.create_device(sensors=SENSORS)
+    stuck = lambda seconds, evidence: Condition("stuck", ("bb",), "warning", seconds, 120.0, None, None,
+                                                evidence=evidence)
+    noisy = Condition("noisy", ("cc",), "critical", 14.0, 6.0, None, None,
+                      evidence="cc: prediction-error spread 14.0 healthy standard deviations above its level")
+    [opened_stuck, opened_noisy] = observe(db, device["id"], [stuck(130.0, "bb: reading constant for 130 s"), noisy],
+                                           {"stuck", "noisy"}, 1000.0, 600)
+    assert opened_stuck.evidence == "bb: reading constant for 130 s"
+    observe(db, device["id"], [stuck(160.0, "bb: reading constant for 160 s"), noisy], {"stuck", "noisy"}, 1030.0, 630)
+    fired = {transition.kind: transition
+             for transition in observe(db, device["id"], [stuck(190.0, ""), noisy], {"stuck", "noisy"}, 1060.0, 660)}
+    assert {kind: (t.alert_id, t.new_state) for kind, t in fired.items()} == {
+        "stuck": (opened_stuck.alert_id, "firing"), "noisy": (opened_noisy.alert_id, "firing")}
+    assert fired["stuck"].evidence == "bb: reading constant for 160 s"
+
+    alert = get(server, f"/api/alerts/{opened_stuck.alert_id}")
+    assert (alert["kind"], alert["sensors"], alert["statistic"]) == ("stuck", ["bb"], 190.0)
+    assert alert["evidence"] == "bb: reading constant for 160 s"  # the latest given; an empty one keeps it
+    for kind, expected in (("stuck", [opened_stuck.alert_id]), ("noisy", [opened_noisy.alert_id]),
+                           ("out_of_range", []), ("missing", []), ("flat", []), ("biased", [])):
+        page = get(server, "/api/alerts", device_id=device["id"], kind=kind)
+        assert [item["id"] for item in page["items"]] == expected
+    noisy_alert = get(server, f"/api/alerts/{opened_noisy.alert_id}")
+    assert noisy_alert["state"] == "firing" and noisy_alert["evidence"].startswith("cc: prediction-error spread 14.0")
+    assert "noisy or broken" in noisy_alert["summary"]
+    with server.http() as http:
+        refused = http.get("/api/alerts", params={"kind": "wobbly"})
+    assert refused.status_code == 422
+    assert all(f"'{kind}'" in refused.text for kind in ("stuck", "noisy", "out_of_range", "rising"))
+
+    entry = alert_entry(fired["noisy"])
+    assert entry["annotations"]["evidence"] == noisy.evidence and noisy.evidence in entry["annotations"]["description"]
+    assert alert_entry(opened_stuck)["labels"]["kind"] == "stuck"
