@@ -397,7 +397,7 @@ class Horde:
             overshoot = kernels.tidbd_lambda0(
                 active, next_active, cumulants, self.weights, self.relative_step_sizes,
                 self.update_traces, self.normalisers, self.visited, scale, self.gamma,
-                self.theta, self.tau, support, kind, td_errors,
+                self.theta, self.tau, support, kind, td_errors, kernels.taylor_degree(self.theta),
             )
         else:
             traced, spare = scratch[4], scratch[5]
@@ -415,7 +415,7 @@ class Horde:
                 spare, n_traced, active, next_active, cumulants, self.traces, self.trace_index,
                 self.weights, self.relative_step_sizes, self.update_traces, self.normalisers,
                 self.visited, scale, self.gamma, self.theta, self.tau, support, kind, td_errors,
-                trace_row,
+                trace_row, kernels.taylor_degree(self.theta),
             )
         self._rescale(overshoot)
         return td_errors.astype(self.dtype)

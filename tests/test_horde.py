@@ -374,12 +374,14 @@ def test_the_fused_lambda0_pass_gives_the_bits_of_the_two_pass_step():
         scale = np.full(n_gvfs, 1e-3 if step % 2 else 0.2)  # M = 1 proven, then not
         td_a, td_b = np.empty(n_gvfs), np.empty(n_gvfs)
         m_a = kernels.tidbd_lambda0(active, next_active, cumulants, *fused, np.zeros(n_features, bool), scale, gamma,
-                                    0.02, 100.0, np.empty(60, np.int64), np.empty(60, np.int8), td_a)
+                                    0.02, 100.0, np.empty(60, np.int64), np.empty(60, np.int8), td_a,
+                                    kernels.taylor_degree(0.02))
         traces = np.zeros((n_features, n_gvfs))
         traces[active] = 1.0
         m_b = kernels.tidbd_traced(active, active.size, active, next_active, cumulants, traces, np.arange(n_gvfs),
                                    *two_pass, np.zeros(n_features, bool), scale, gamma, 0.02, 100.0,
-                                   np.empty(60, np.int64), np.empty(60, np.int8), td_b, np.empty(n_gvfs))
+                                   np.empty(60, np.int64), np.empty(60, np.int8), td_b, np.empty(n_gvfs),
+                                   kernels.taylor_degree(0.02))
         assert m_a.tobytes() == m_b.tobytes() and td_a.tobytes() == td_b.tobytes()
         for a, b in zip(fused, two_pass):
             assert a.tobytes() == b.tobytes()
@@ -388,10 +390,10 @@ def test_the_fused_lambda0_pass_gives_the_bits_of_the_two_pass_step():
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("theta", [0.005, 0.1, 0.25, 0.6, -0.1])
+@pytest.mark.parametrize("theta", [0.005, 0.01, 0.03, 0.1, 0.25, 0.6, -0.1])
 def test_every_meta_step_exponential_equals_loop_transcription(theta, backend):
-    # The compiled meta step's exp(-theta m / xi) is a degree-8 polynomial up to
-    # |theta| = 0.05, degree 12 up to 0.25, math.exp above: all to rounding.
+    # The compiled meta step's exp(-theta m / xi) is a degree-6 polynomial up to
+    # |theta| = 0.01, degree 8 up to 0.05, 12 up to 0.25, math.exp above: all to rounding.
     rng = np.random.default_rng(29)
     horde = Horde(3, 24, gamma=0.9, alpha=0.25, theta=theta, tau=100.0, backend=backend)
     loop = LoopHorde(3, 24, "tidbd", 0.9, 0.0, 0.25, theta=theta, tau=100.0)
