@@ -119,7 +119,7 @@ from engine.calibration import calibrate_threshold  # noqa: E402
 from engine.datasets import (  # noqa: E402
     CsvDialect, SensorStream, add_dialect_arguments, dialect_from_args, find_gaps, read_csv)
 from engine.faults import FAULT_SUITE, MotionRule, SensorProfile, draw_onsets  # noqa: E402
-from engine.monitoring import DETECTOR_KINDS  # noqa: E402
+from engine.monitoring import DETECTOR_KINDS, MONITOR_KINDS, HordeMonitor, checks_for, residuals_for  # noqa: E402
 from engine.profile import EngineProfile  # noqa: E402
 
 UR3_PATH = UR3_COBOTOPS
@@ -146,8 +146,14 @@ UNITS = {name: cls.unit if isinstance(cls.unit, str) and cls.unit else "x noise 
 #: classes without one are not scored for kind.
 EXPECTED_KIND = {"StuckAtLast": "rising", "StuckAtLevel": "rising", "Dropouts": "rising",
                  "BrokenNoise": "falling", "AddedNoise": "falling", "Spikes": "falling"}
-METHODS = ("horde", "horde_td", "horde_frozen", "rolling", "pca", "adwin", "kswin")
-KINDED = {"horde", "horde_td", "horde_frozen", "rolling"}
+METHODS = ("horde", "horde_td", "horde_frozen", "hordewatch", "rolling", "pca", "adwin", "kswin")
+KINDED = {"horde", "horde_td", "horde_frozen", "hordewatch", "rolling"}
+#: hordewatch's kinds (``engine.monitoring.MONITOR_KINDS``) that describe each class rightly (stuck/flat,
+#: noisy/broken, drifting/biased, missing); a class absent here is not scored for kind.
+EXPECTED_MONITOR_KINDS = {"StuckAtLast": {"stuck", "flat", "rising"}, "StuckAtLevel": {"stuck", "flat", "rising"},
+                          "BrokenNoise": {"noisy", "falling", "out_of_range"}, "AddedNoise": {"noisy", "falling"},
+                          "Spikes": {"noisy", "falling"}, "BiasStep": {"biased"}, "SlowDrift": {"biased"},
+                          "Dropouts": {"missing"}}
 #: The residual monitors' own kinds (``engine.residuals.RESIDUAL_KINDS``) each class should give; scored as
 #: ``residual_kind_accuracy`` for the methods that have them.
 EXPECTED_RESIDUAL_KIND = {"StuckAtLast": "flat", "StuckAtLevel": "flat", "Dropouts": "flat",
@@ -541,6 +547,73 @@ class HordeFrozenDetector(HordeDetector):
         return HordeTDDetector._residual_conditions(self, float(t), score)
 
 
+class HordewatchDetector(HordeDetector):
+    """The product's detector: a :class:`engine.monitoring.HordeMonitor` with the step-size policy, the
+    TD-error residuals (:func:`engine.monitoring.residuals_for`, ``td_window_s``) and the reading checks
+    (:func:`engine.monitoring.checks_for`, the dataset's ranges as the registered ones), judged by exactly
+    its :attr:`~engine.monitoring.MonitoredReading.conditions` over :data:`engine.monitoring.MONITOR_KINDS`:
+    what the service would alert.
+
+    Calibration stretch only. The residuals and checks calibrate themselves on the step-size baseline's
+    healthy sample (rows ``[warmup_steps, baseline_step)``), thresholds included, as the service does; the
+    suite sets nothing of theirs. The step-size threshold is set as ``horde``'s (what ``hordewatch
+    calibrate`` on a healthy recording gives): on rows ``[baseline_step, split)``. The largest residual
+    ``|z|`` per component on those rows is recorded (``info``) against the self-calibrated thresholds: the
+    margin a device's own sample leaves, measured out of sample but still on calibration rows.
+    """
+
+    name = "hordewatch"
+    kinds = MONITOR_KINDS
+
+    def __init__(self, config: SuiteConfig, dataset: Dataset, steps: DetectorSteps):
+        super().__init__(config, dataset, steps)
+        pipeline = self.monitor.pipeline
+        self.monitor = HordeMonitor(pipeline, self.monitor.policy,
+                                    residuals_for(pipeline, window_s=config.td_window_s,
+                                                  attribution_ratio=config.attribution_ratio),
+                                    checks_for(pipeline))
+
+    def calibrate(self, times: np.ndarray, values: np.ndarray, false_alarms_per_hour: float) -> dict:
+        statistics, residual_maxima, fitted_at, held = [], [], None, []
+        for t, row in zip(times, values):
+            reading = self.monitor.learn(float(t), row)
+            observation = reading.observation
+            if observation is None:
+                continue
+            if observation.fitted is not None:
+                fitted_at = observation.step
+            elif observation.score is not None and fitted_at is not None:
+                statistics.append(observation.score.device_statistic)
+                if self.monitor.residuals.fitted:
+                    score = self.monitor.residuals.score()
+                    if score is not None:
+                        residual_maxima.append(score.component_statistics)
+                held.append(sorted({(c.kind, c.sensors[0]) for c in reading.conditions}))
+        if fitted_at is None or not statistics:
+            raise ValueError("the Horde's baseline was not fitted within the calibration stretch")
+        hours = len(statistics) * self.steps.snapshot_every * self._period(times) / 3600.0
+        tail = calibrate_threshold([np.asarray(statistics)], hours=hours, false_alarms_per_hour=false_alarms_per_hour,
+                                   confidence=self.config.calibration_confidence)
+        policy = policy_from_settings(self.names, settings_for(self.config, self.steps, tail))
+        policy.load_state_dict(self.monitor.policy.state_dict())
+        policy.versions_issued = self.monitor.policy.versions_issued
+        self.monitor.policy = policy
+        conditions_seen: dict[str, int] = {}
+        for snapshot in held:
+            for kind, _ in snapshot:
+                conditions_seen[kind] = conditions_seen.get(kind, 0) + 1
+        self.info = {"threshold": tail.threshold, "baseline_fitted_at_step": int(fitted_at),
+                     "calibrated_on_rows": [int(self.steps.baseline_step), len(values)], "hours": hours,
+                     "status": self.monitor.detector_status(),
+                     "residual_maxima_after_baseline": (np.max(residual_maxima, axis=0).tolist()
+                                                        if residual_maxima else None),
+                     "conditions_after_baseline": conditions_seen}
+        return self.info
+
+    def step(self, t: float, reading: np.ndarray):
+        return self.monitor.learn(float(t), reading).conditions
+
+
 class ReadingDetector:
     """A raw-reading monitor (``fit``/``score``), evaluated once per snapshot interval: an interval alerts
     on the sensors implicated by any of its readings whose device statistic reaches the threshold."""
@@ -616,6 +689,8 @@ def make_detector(name: str, config: SuiteConfig, dataset: Dataset, steps: Detec
         return HordeTDDetector(config, dataset, steps)
     if name == "horde_frozen":
         return HordeFrozenDetector(config, dataset, steps)
+    if name == "hordewatch":
+        return HordewatchDetector(config, dataset, steps)
     if name == "rolling":
         return ReadingDetector(name, RollingRule(), names, steps.snapshot_every, config.attribution_ratio, "threshold",
                                config.calibration_confidence)
@@ -697,6 +772,7 @@ def run_method(detector, dataset: Dataset, runs: list[FaultRun], profile: Sensor
     stream = dataset.stream
     times, values = stream.times, stream.values
     book = AlertBook(config.pending_s, config.resolve_s)
+    kinds = getattr(detector, "kinds", DETECTOR_KINDS)
     by_onset: dict[int, list[FaultRun]] = {}
     for run in runs:
         by_onset.setdefault(run.onset, []).append(run)
@@ -706,7 +782,7 @@ def run_method(detector, dataset: Dataset, runs: list[FaultRun], profile: Sensor
             saved[row] = (copy.deepcopy(detector), copy.deepcopy(book))
         conditions = detector.step(times[row], values[row])
         if conditions is not None:
-            book.observe(conditions, DETECTOR_KINDS, float(times[row]))
+            book.observe(conditions, kinds, float(times[row]))
     healthy_firing = [tr for tr in book.transitions if tr.new_state == "firing"]
     results = []
     for onset, group in by_onset.items():
@@ -717,14 +793,15 @@ def run_method(detector, dataset: Dataset, runs: list[FaultRun], profile: Sensor
             for k, row in enumerate(range(run.onset, run.end)):
                 conditions = branch.step(times[row], faulty[k])
                 if conditions is not None:
-                    branch_book.observe(conditions, DETECTOR_KINDS, float(times[row]))
+                    branch_book.observe(conditions, kinds, float(times[row]))
             kind_at = getattr(branch, "kind_at", None)
             fired = [{"kind": tr.kind, "sensors": list(tr.sensors), "t": tr.device_t - float(times[onset]),
                       **({} if kind_at is None or len(tr.sensors) != 1 else
                          {"residual_kind": kind_at.get((float(tr.device_t), tr.sensors[0]))})}
                      for tr in branch_book.transitions[before:] if tr.new_state == "firing"]
             results.append({**asdict(run), "fired": fired})
-    return {"healthy_fired": len(healthy_firing), "runs": results}
+    return {"healthy_fired": len(healthy_firing), "runs": results,
+            "healthy_alerts": [{"kind": tr.kind, "sensors": list(tr.sensors), "t": tr.device_t} for tr in healthy_firing]}
 
 
 # ---------------------------------------------------------------------------- scoring
@@ -771,32 +848,46 @@ def judge_run(run: dict, names, detect_within_s: float) -> dict:
     naming = [a for a in run["fired"] if target in a["sensors"]]
     in_time = [a["t"] for a in naming if 0.0 <= a["t"] <= detect_within_s]
     expected = EXPECTED_KIND.get(run["fault_class"])
+    if run.get("method") == "hordewatch":
+        monitor_kinds = EXPECTED_MONITOR_KINDS.get(run["fault_class"])
+        return {"detected": bool(in_time), "delay_s": min(in_time) if in_time else None,
+                "alerts": len(run["fired"]), "correct": len(naming), "named": bool(naming),
+                "kind_right": sum(a["kind"] in monitor_kinds for a in naming) if monitor_kinds else None,
+                "residual_kind_right": None, "residual_kinds": [], "kinds": [a["kind"] for a in naming]}
     residual = EXPECTED_RESIDUAL_KIND.get(run["fault_class"])
     return {"detected": bool(in_time), "delay_s": min(in_time) if in_time else None,
             "alerts": len(run["fired"]), "correct": len(naming), "named": bool(naming),
             "kind_right": sum(a["kind"] == expected for a in naming) if expected else None,
             "residual_kind_right": sum(a.get("residual_kind") == residual for a in naming) if residual else None,
-            "residual_kinds": [a.get("residual_kind") for a in naming]}
+            "residual_kinds": [a.get("residual_kind") for a in naming], "kinds": [a["kind"] for a in naming]}
 
 
 def score(method_results: dict, dataset: Dataset, config: SuiteConfig, method: str, hours: float) -> dict:
     names = dataset.stream.sensor_names
     out = {"false_alarms": false_alarm_rate(method_results["healthy_fired"], hours), "classes": {}}
+    by_kind: dict[str, int] = {}
+    for alert in method_results.get("healthy_alerts", []):
+        by_kind[alert["kind"]] = by_kind.get(alert["kind"], 0) + 1
+    out["false_alarms"]["by_kind"] = by_kind
+    out["false_alarms"]["alerts"] = method_results.get("healthy_alerts", [])
     for name in config.classes:
         runs = [r for r in method_results["runs"] if r["fault_class"] == name]
-        verdicts = [judge_run(r, names, config.detect_within_s) for r in runs]
+        verdicts = [judge_run({**r, "method": method}, names, config.detect_within_s) for r in runs]
         delays = [v["delay_s"] for v in verdicts if v["detected"]]
         alerts, correct = sum(v["alerts"] for v in verdicts), sum(v["correct"] for v in verdicts)
         grid = config.magnitudes(name)
         curve = [float(np.mean([v["detected"] for r, v in zip(runs, verdicts) if r["magnitude"] == m]))
                  for m in grid]
         kind = residual_kind = None
-        if method in KINDED and name in EXPECTED_KIND and correct:
+        expected = EXPECTED_MONITOR_KINDS if method == "hordewatch" else EXPECTED_KIND
+        if method in KINDED and name in expected and correct:
             kind = sum(v["kind_right"] for v in verdicts) / correct
         if method in RESIDUAL_KINDED and name in EXPECTED_RESIDUAL_KIND and correct:
             residual_kind = sum(v["residual_kind_right"] for v in verdicts) / correct
-        residual_kinds = {}
+        residual_kinds, alert_kinds = {}, {}
         for v in verdicts:
+            for k in v.get("kinds", []):
+                alert_kinds[k] = alert_kinds.get(k, 0) + 1
             for k in v["residual_kinds"]:
                 if k is not None:
                     residual_kinds[k] = residual_kinds.get(k, 0) + 1
@@ -810,7 +901,7 @@ def score(method_results: dict, dataset: Dataset, config: SuiteConfig, method: s
             "attribution_precision": correct / alerts if alerts else None,
             "attribution_recall": float(np.mean([v["named"] for v in verdicts])) if runs else None,
             "kind_accuracy": kind, "residual_kind_accuracy": residual_kind,
-            "residual_kinds": residual_kinds if method in RESIDUAL_KINDED else None,
+            "residual_kinds": residual_kinds if method in RESIDUAL_KINDED else None, "alert_kinds": alert_kinds,
             "magnitudes": list(grid), "curve": curve,
             "magnitude_90": magnitude_at(grid, curve),
         }
@@ -867,8 +958,9 @@ def markdown(results: list[dict], config: SuiteConfig) -> str:
                   "| method | false alarms | healthy eval h | per 24 h | 95 % upper per 24 h |", "|---|---|---|---|---|"]
         for method, m in r["methods"].items():
             fa = m["false_alarms"]
-            lines.append(f"| {method} | {fa['count']} | {fa['hours']:.2f} | {fa['per_24h']:.1f} | "
-                         f"{fa['upper_95_per_24h']:.1f} |")
+            kinds = ", ".join(f"{k} {n}" for k, n in sorted(fa.get("by_kind", {}).items()))
+            lines.append(f"| {method} | {fa['count']}{f' ({kinds})' if kinds else ''} | {fa['hours']:.2f} | "
+                         f"{fa['per_24h']:.1f} | {fa['upper_95_per_24h']:.1f} |")
         lines += ["", "| class | method | detected ≤ 10 min | moving / resting | delay median s | p90 s | "
                       "attr. precision | attr. recall | kind acc. | curve (magnitude: fraction) | 90 % at |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -265,8 +265,16 @@ class HordeMonitor:
     checks
         Optional :class:`engine.reading_checks.ReadingChecks` over the pipeline's sensors
         (:func:`checks_for`). Its kinds: ``stuck``, ``missing``, ``out_of_range``.
+    settle_s
+        After a time gap (a new episode) the residuals are not judged for this many seconds of
+        device time: the model meets a robot in a state it last saw hours before (cooled, or
+        warmed up) and its TD errors are those of relearning. The reading checks are judged.
     residual_margin, residual_floor
-        The residual thresholds' margin on the largest healthy ``|z|`` and their floor.
+        The residual thresholds' margin on the largest healthy ``|z|`` and their floor (defaults 2
+        and 6, chosen on the UR3 recording's *calibration* session only: its healthy sample of 23
+        snapshots reached a spread ``|z|`` of 3.6 and a mean ``|z|`` of 2.2, the rest of that session
+        after the baseline 12.2 (one 26 s excursion, shorter than the pending time) and 3.3; the
+        spread's in-sample scale underestimates its healthy tails, protective stops included).
 
     Examples
     --------
@@ -306,7 +314,8 @@ class HordeMonitor:
     STATE_FORMAT = 2
 
     def __init__(self, pipeline: HordePipeline, policy: BaselinePolicy, residuals: TDResidualMonitor | None = None,
-                 checks: ReadingChecks | None = None, residual_margin: float = 1.5, residual_floor: float = 5.0):
+                 checks: ReadingChecks | None = None, residual_margin: float = 2.0, residual_floor: float = 6.0,
+                 settle_s: float = 300.0):
         if len(policy.sensor_names) != pipeline.horde.n_gvfs:
             raise ValueError(f"the policy names {len(policy.sensor_names)} sensors, "
                              f"the pipeline has {pipeline.horde.n_gvfs} GVFs")
@@ -321,6 +330,8 @@ class HordeMonitor:
         self.checks = checks
         self.residual_margin = float(residual_margin)
         self.residual_floor = float(residual_floor)
+        self.settle_s = float(settle_s)
+        self._episode_t: float | None = None  # device time of the last episode started at a gap
         # Per snapshot (step, t, residual window statistics or None, checks' interval summary or
         # None), back to the start of the healthy sample and at least span_steps.
         self._records: list[tuple[int, float, np.ndarray | None, np.ndarray | None]] = []
@@ -338,6 +349,8 @@ class HordeMonitor:
         return [self._observed(learned, row) for learned, row in zip(self.pipeline.learn_batch(times, raw), raw)]
 
     def _observed(self, learned: LearnedReading, values) -> MonitoredReading:
+        if learned.after_gap:
+            self._episode_t = learned.t
         if self.residuals is not None:
             self.residuals.learn(learned)
         if self.checks is not None:
@@ -425,7 +438,9 @@ class HordeMonitor:
         version = self.policy.baseline_version
         step_note = self._step_size_note(score)
         conditions = [self._with_step_evidence(c, score) for c in self.policy.conditions(score)]
-        if self.residuals is not None and self.residuals.fitted:
+        settling = (self._episode_t is not None and self.residuals is not None and self.residuals.samples
+                    and self.residuals._times[-1] - self._episode_t < self.settle_s)
+        if self.residuals is not None and self.residuals.fitted and not settling:
             residual = self.residuals.score()
             if residual is not None:
                 component = {"biased": 0, "noisy": 1, "flat": 1}
@@ -500,7 +515,7 @@ class HordeMonitor:
                 "checks": None if self.checks is None else self.checks.state_dict(),
                 "records": [[step, t, _jsonable(features), _jsonable(summary)]
                             for step, t, features, summary in self._records],
-                "fits": _jsonable(self._fits), "fit_due_step": self._fit_due_step}
+                "fits": _jsonable(self._fits), "fit_due_step": self._fit_due_step, "episode_t": self._episode_t}
 
     def load_state_dict(self, state: dict) -> None:
         """Continue from :meth:`state_dict`'s state, or from a policy-only one (saved before the
@@ -532,6 +547,7 @@ class HordeMonitor:
         self._fits = {"residuals": fits.get("residuals") if self.residuals is not None else None,
                       "checks": fits.get("checks") if self.checks is not None else None}
         self._fit_due_step = state.get("fit_due_step")
+        self._episode_t = state.get("episode_t")
         missing = [name for name, detector in (("residuals", self.residuals), ("checks", self.checks))
                    if detector is not None and state.get(name) is None]
         if missing and self.policy.detector.baseline is not None and self._fit_due_step is None:
