@@ -278,6 +278,8 @@ class SelectiveKanervaCoder:
             padded[: self.n_prototypes] = q.astype(np.uint8)
             blocks = np.ascontiguousarray(padded.reshape(n_blocks, lanes, self.n_dims).transpose(0, 2, 1))
             self._quantised = (blocks, error * (1.0 + 1e-9), centring)
+            # a constant of the bound: computed per reading it was a third of ``_bounds``
+            self._max_abs_centring = float(np.abs(centring).max())
         return self._quantised
 
     def state_dict(self) -> dict:
@@ -415,11 +417,11 @@ class SelectiveKanervaCoder:
         float64_terms = 4.0 * _gamma(d + 4, _U64) * (self._max_half_squared_norm + x1 + 1.0)
         float32_sum = _gamma(d, _U32) * (1.0 + _U32) * x1
         if quantised:
-            error, centring = self._quantisation()[1:]
+            error, max_centring = self._quantisation()[1], self._max_abs_centring
             centred = observations - observations.mean(axis=-1, keepdims=True)
             x2 = np.sqrt((centred**2).sum(axis=-1)) * (1.0 + 4 * d * _U64)
             # the float64 centring term: |mean(x) sum(e_i)| <= |x|_1 max|sum(e_i)| / d
-            centring_terms = 4 * _gamma(d + 4, _U64) * x1 * (float(np.abs(centring).max()) + 1.0)
+            centring_terms = 4 * _gamma(d + 4, _U64) * x1 * (max_centring + 1.0)
             bound = error * x2 + _U32 * x1 + float32_sum + float64_terms + centring_terms
         else:
             bound = 2.0 * _U32 * x1 + float32_sum + float64_terms

@@ -403,3 +403,16 @@ def test_every_meta_step_exponential_equals_loop_transcription(theta, backend):
                                    loop.update(list(states[t]), list(states[t + 1]), cumulants[t]),
                                    rtol=1e-9, atol=1e-12)
     assert_same_state(horde, loop)
+
+
+@pytest.mark.parametrize("degree, limit", [(6, 0.01), (8, 0.05), (12, 0.25)])
+def test_the_meta_step_polynomials_are_within_one_ulp_of_exp(degree, limit):
+    # Each polynomial serves |u| <= its limit (kernels.taylor_degree): evaluated as compiled
+    # (Estrin's scheme for degree 6, Horner's above), within 1 ulp of math.exp at every point.
+    from engine import kernels
+
+    assert kernels.taylor_degree(limit) == degree and kernels.taylor_degree(limit * 1.001) != degree
+    u = np.concatenate([np.linspace(-limit, limit, 20_001), np.random.default_rng(7).uniform(-limit, limit, 20_000)])
+    compiled = np.array([kernels._exp_taylor(value, degree) for value in u])
+    exact = np.exp(u)
+    assert np.max(np.abs(compiled - exact) / np.spacing(exact)) <= 1.0
