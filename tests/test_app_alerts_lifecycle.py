@@ -136,8 +136,8 @@ def test_kinds_and_sensors_are_separate_alerts_and_other_kinds_are_untouched(db,
 
 
 def test_condition_validation_names_the_problem(db, device_id):
-    with pytest.raises(ValueError, match="unknown alert kind 'stuck'"):
-        Condition("stuck", ("a",), "warning", 1.0, 1.0, None, None)
+    with pytest.raises(ValueError, match="unknown alert kind 'jammed'"):
+        Condition("jammed", ("a",), "warning", 1.0, 1.0, None, None)
     with pytest.raises(ValueError, match="unknown severity 'major'"):
         Condition("rising", ("a",), "major", 1.0, 1.0, None, None)
     with db() as session, pytest.raises(ValueError, match="kinds is"):
