@@ -75,6 +75,42 @@ DEFAULT_DETECTION_THRESHOLD = 7.96
 DEFAULT_TAIL = {"level": 5.285, "scale": 1.086, "excursions_per_hour": 1.474, "snapshots_per_hour": 135.7}
 
 
+def engine_default(function, parameter: str) -> Any:
+    """The default of ``parameter`` in the engine's ``function`` (a constructor): the residual and
+    reading-check settings take their defaults from the engine's signatures, defined there once."""
+    import inspect
+
+    default = inspect.signature(function).parameters[parameter].default
+    if default is inspect.Parameter.empty:  # pragma: no cover - a programming error
+        raise TypeError(f"{function.__qualname__}({parameter}) has no default")
+    return default
+
+
+def _detector_defaults() -> dict[str, Any]:
+    from engine.monitoring import HordeMonitor, residuals_for
+    from engine.reading_checks import ReadingChecks
+    from engine.residuals import TDResidualMonitor
+
+    residual = {name: engine_default(TDResidualMonitor, name)
+                for name in ("min_coverage", "min_samples", "spread_floor", "min_relative_scale")}
+    return {
+        **{f"residual_{name}": value for name, value in residual.items()},
+        "residual_window_seconds": engine_default(residuals_for, "window_s"),
+        "residual_attribution_ratio": engine_default(residuals_for, "attribution_ratio"),
+        "residual_threshold_margin": engine_default(HordeMonitor, "residual_margin"),
+        "residual_threshold_floor": engine_default(HordeMonitor, "residual_floor"),
+        "residual_settle_seconds": engine_default(HordeMonitor, "settle_s"),
+        "reading_checks_stuck_floor_seconds": engine_default(ReadingChecks, "stuck_floor_s"),
+        "reading_checks_stuck_factor": engine_default(ReadingChecks, "stuck_factor"),
+        "reading_checks_missing_floor_seconds": engine_default(ReadingChecks, "missing_floor_s"),
+        "reading_checks_missing_factor": engine_default(ReadingChecks, "missing_factor"),
+    }
+
+
+#: The residual monitor's and reading checks' defaults, as the engine defines them.
+DETECTOR_DEFAULTS = _detector_defaults()
+
+
 class Settings(EngineSettings):
     """Every setting of the service. The engine block (``engine_*``) is inherited from
     :data:`EngineSettings`, derived from ``engine.profile.PROFILE_FIELDS``."""
@@ -242,6 +278,65 @@ class Settings(EngineSettings):
     detection_tail_snapshots_per_hour: float = Field(
         DEFAULT_TAIL["snapshots_per_hour"], gt=0, description="Calibrated tail: snapshots per hour of "
         "the calibration streams (to turn excursions per hour into a p-value per evaluation).")
+
+    # --- detection: TD-error residuals (engine.residuals.TDResidualMonitor) -------------------
+    # Calibrated per device from the same healthy sample as the step-size baseline (fitted with it,
+    # captured and reset with it): alert kinds biased, noisy, flat.
+    # Off by default: on the simulated MPL with a short healthy sample (1,000 readings, 4.4 min;
+    # tests/test_alerts_transient.py) they open pending noisy/flat alerts on healthy finger
+    # accelerometers (which clear before firing); on the UR3 they are what catches added noise.
+    residual_enabled: bool = Field(
+        False, description="Judge each GVF's windowed TD errors (prediction-error residuals) against the device's "
+        "own healthy sample: alerts of kind biased (mean moved), noisy (spread up), flat (spread down). Off by "
+        "default: with a short healthy sample they open (pending) alerts on healthy sensors of the simulated MPL.")
+    residual_window_seconds: float = Field(
+        DETECTOR_DEFAULTS["residual_window_seconds"], gt=0, allow_inf_nan=False,
+        description="The residual window, in seconds of device time.")
+    residual_min_coverage: float = Field(
+        DETECTOR_DEFAULTS["residual_min_coverage"], gt=0, le=1, description="Fraction of the window it must span "
+        "(without a gap) to be judged.")
+    residual_min_samples: int = Field(
+        DETECTOR_DEFAULTS["residual_min_samples"], ge=2, description="TD-error vectors the window must hold to be "
+        "judged.")
+    residual_spread_floor: float = Field(
+        DETECTOR_DEFAULTS["residual_spread_floor"], gt=0, allow_inf_nan=False, description="Added to each TD-error "
+        "standard deviation before its log (normalised TD errors are of order 0.01-0.1; a flat sensor's are 0).")
+    residual_min_relative_scale: float = Field(
+        DETECTOR_DEFAULTS["residual_min_relative_scale"], ge=0, le=1, description="Each sensor's healthy scale is at "
+        "least this fraction of the median sensor's (a sensor quiet in the healthy sample is not infinitely "
+        "sensitive).")
+    residual_attribution_ratio: float = Field(
+        DETECTOR_DEFAULTS["residual_attribution_ratio"], gt=0, le=1, description="A sensor is implicated when its "
+        "residual statistic is beyond the threshold and at least this fraction of the strongest's.")
+    residual_threshold_margin: float = Field(
+        DETECTOR_DEFAULTS["residual_threshold_margin"], gt=0, allow_inf_nan=False, description="Each residual "
+        "threshold is this many times the largest |z| of the device's own healthy sample (or the floor).")
+    residual_threshold_floor: float = Field(
+        DETECTOR_DEFAULTS["residual_threshold_floor"], gt=0, allow_inf_nan=False, description="The residual "
+        "thresholds' floor, in healthy standard deviations (a short or quiet healthy sample).")
+    residual_settle_seconds: float = Field(
+        DETECTOR_DEFAULTS["residual_settle_seconds"], ge=0, allow_inf_nan=False, description="Seconds of device "
+        "time after a time gap (a new episode) during which the residuals are not judged (the Horde catches up "
+        "with what changed while the device was away, e.g. joints that warmed up).")
+
+    # --- detection: reading checks (engine.reading_checks.ReadingChecks) ---------------------
+    reading_checks_enabled: bool = Field(
+        True, description="Check the raw readings: stuck (exactly constant for too long), missing (a sensor not "
+        "reporting for too long), out_of_range (outside the registered range; needs no calibration).")
+    reading_checks_stuck_floor_seconds: float = Field(
+        DETECTOR_DEFAULTS["reading_checks_stuck_floor_seconds"], gt=0, allow_inf_nan=False,
+        description="A reading is stuck once constant for max(this, stuck factor x its longest constant run in "
+        "the healthy sample) seconds of device time.")
+    reading_checks_stuck_factor: float = Field(
+        DETECTOR_DEFAULTS["reading_checks_stuck_factor"], gt=0, allow_inf_nan=False,
+        description="The stuck limit's factor on the sensor's longest healthy constant run.")
+    reading_checks_missing_floor_seconds: float = Field(
+        DETECTOR_DEFAULTS["reading_checks_missing_floor_seconds"], gt=0, allow_inf_nan=False,
+        description="A sensor is missing once it has not reported for max(this, missing factor x its longest "
+        "healthy missing stretch) seconds of device time.")
+    reading_checks_missing_factor: float = Field(
+        DETECTOR_DEFAULTS["reading_checks_missing_factor"], gt=0, allow_inf_nan=False,
+        description="The missing limit's factor on the sensor's longest healthy missing stretch.")
 
     # --- alerts ------------------------------------------------------------------------
     alert_pending_seconds: float = Field(
