@@ -24,9 +24,12 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
    nothing is checked.
 
 Each learner drives one :class:`engine.monitoring.HordeMonitor` (the engine's
-:class:`~engine.pipeline.HordePipeline` and :class:`~engine.monitoring.BaselinePolicy`),
-one reading at a time; the rows it derives are written through :mod:`app.monitoring.service`
-and the alert conditions judged by :func:`app.alerts.service.observe_conditions`.
+:class:`~engine.pipeline.HordePipeline`, :class:`~engine.monitoring.BaselinePolicy` and, unless
+disabled, the TD-error residuals and the reading checks), one reading at a time; the rows it
+derives are written through :mod:`app.monitoring.service`, and every reading's
+``MonitoredReading.conditions`` (every detector's, at each snapshot) is judged by
+:func:`app.alerts.service.observe_conditions`. The monitor's whole detector state goes into
+every checkpoint.
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ from app.learning.checkpoints import ChainPosition, CheckpointInfo
 from app.monitoring import service as monitoring
 from app.monitoring.detection import monitor_for
 from app.monitoring.histograms import HistogramBins
-from engine.monitoring import DETECTOR_KINDS, BaselinePolicy, HordeMonitor
+from engine.monitoring import MONITOR_KINDS, BaselinePolicy, HordeMonitor
 from engine.pipeline import HordePipeline
 from engine.profile import EngineProfile
 
@@ -168,6 +171,13 @@ class DeviceLearner:
     def steps(self) -> int:
         return self.monitor.pipeline.steps if self.monitor is not None else 0
 
+    def detector_status(self) -> dict | None:
+        """Each detector's calibration (calibrated, or why not): ``HordeMonitor.detector_status``."""
+        if self.monitor is None:
+            return None
+        with self.model_lock:
+            return self.monitor.detector_status()
+
     def snapshot(self) -> ModelSnapshot | None:
         if self.monitor is None:
             return None
@@ -254,7 +264,9 @@ class DeviceLearner:
             if restored is not None:
                 learned_seq = restored.learned_seq
                 if restored.detector_state is not None:
-                    monitor.policy.load_state_dict(restored.detector_state)
+                    # The monitor's whole detector state (a policy-only one, saved before the
+                    # residuals and reading checks, loads too).
+                    monitor.load_state_dict(restored.detector_state)
                 covered = restored.seq
                 # Deltas continue the chain restored from only if it is the newest: after a
                 # fallback past a broken one the next checkpoint starts a clean chain.
@@ -305,27 +317,30 @@ class DeviceLearner:
                 if not reading.learned.skipped and pipeline.steps % every_prediction == 0:
                     predictions.append(monitoring.prediction_row(self.device_id, seq, t,
                                                                  reading.learned.predictions))
-                observation = reading.observation
+                observation, row = reading.observation, None
+                version = monitor.policy.baseline_version
                 if observation is not None:
-                    version = monitor.policy.baseline_version
                     row = monitoring.snapshot_row(self.device_id, seq, reading.learned.snapshot, observation,
                                                   self.bins, version)
                     snapshots.append(row)
-                    judged.append((row, observation, version, monitor.policy.conditions(observation.score)))
+                # reading.conditions: every detector's conditions at this reading (None: nothing was
+                # evaluated; at each snapshot a complete list), judged below in order, in device time.
+                if observation is not None or reading.conditions is not None:
+                    judged.append((float(t), row, observation, version, reading.conditions))
         self.learn_seconds_total += time.perf_counter() - started
         self.steps_learned_total += pipeline.steps - steps_before
         transitions: list[AlertTransition] = []
         with self.session_factory() as session:
             self._check_fence(session)
             monitoring.store_derived(session, predictions, snapshots)
-            for row, observation, version, conditions in judged:  # in snapshot order: alerts run on device time
-                if observation.fitted is not None:
+            for device_t, row, observation, version, conditions in judged:  # in order: alerts run on device time
+                if observation is not None and observation.fitted is not None:
                     step_from, t_from = observation.sample_from
                     monitoring.add_baseline(session, self.device_id, version, "warm-up", observation.fitted,
                                             step_from, t_from, row)
-                if observation.score is not None:
+                if conditions is not None:
                     transitions += observe_conditions(
-                        session, self.device_id, conditions, set(DETECTOR_KINDS), device_t=row["t"], now=utc_now(),
+                        session, self.device_id, conditions, set(MONITOR_KINDS), device_t=device_t, now=utc_now(),
                         pending_seconds=self.settings.alert_pending_seconds,
                         resolve_seconds=self.settings.alert_resolve_seconds)
             session.commit()
@@ -349,7 +364,7 @@ class DeviceLearner:
             log_means = np.array([np.frombuffer(snapshot.log_step_size_means, "<f8") for snapshot in recent])
             self._check_fence(session)  # before the model changes: a refused capture changes nothing
             with self.model_lock:
-                fitted = monitor.policy.capture(log_means)
+                fitted = monitor.capture(log_means)  # the step-size baseline, the residuals and the checks
                 version = monitor.issue_version()
             monitoring.retire_active_baseline(session, self.device_id)
             newest = recent[-1]
@@ -365,16 +380,18 @@ class DeviceLearner:
     def reset_baseline(self) -> None:
         """Retire the baseline; a new one is captured ``baseline_span_steps`` from now.
 
-        The open step-size alerts were judged against the retired baseline: they resolve now
-        (an operator resets after a repair, or to accept a new normal)."""
+        The step-size baseline, the residuals' healthy statistics and the reading checks' healthy
+        runs are forgotten together, and every open detector alert resolves now (an operator resets
+        after a repair, or to accept a new normal); a condition that still holds (a reading still
+        out of range) opens a new alert at the next snapshot."""
         with self.session_factory() as session:
             self._check_fence(session)
             with self.model_lock:
-                self.monitor.policy.reset(self.monitor.pipeline.steps)
+                self.monitor.reset(self.monitor.pipeline.steps)
             monitoring.retire_active_baseline(session, self.device_id)
             newest_t = session.scalar(select(Reading.t).where(Reading.device_id == self.device_id,
                                                               Reading.seq == self.learned_seq))
-            transitions = observe_conditions(session, self.device_id, [], set(DETECTOR_KINDS),
+            transitions = observe_conditions(session, self.device_id, [], set(MONITOR_KINDS),
                                              device_t=newest_t if newest_t is not None else 0.0, now=utc_now(),
                                              pending_seconds=self.settings.alert_pending_seconds,
                                              resolve_seconds=0.0)
@@ -413,7 +430,7 @@ class DeviceLearner:
         with self.model_lock:
             encoded = checkpoints.encode_next(pipeline, base, self.settings.checkpoint_full_every, self.learned_seq)
             kind = encoded.kind
-            detector_state = self.monitor.policy.state_dict()
+            detector_state = self.monitor.state_dict()
             seq = -1 if self.learned_seq is None else self.learned_seq
             steps = pipeline.steps
         kept = self.settings.checkpoints_kept
