@@ -130,8 +130,12 @@ def alert_fingerprint(alert: AlertRead) -> tuple:
 
 def baseline_state(learners: LearnerPool, device: Device) -> BaselineStatus:
     """The detector's baseline status: state (warming up, active, unavailable), version, steps,
-    capture_at_step."""
-    return learning.baseline_status(learners, device.id)
+    capture_at_step, and each detector's calibration (from the device's learner, when it runs here)."""
+    status = learning.baseline_status(learners, device.id)
+    learner = learners.get(device.id)
+    if status.detectors is None and learner is not None and hasattr(learner, "detector_status"):
+        status.detectors = learner.detector_status()
+    return status
 
 
 def new_divergence(session: Session, device: Device, sensor: str | None, after_step: int | None) -> DivergencePage:

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any
 
 from pydantic import BaseModel, Field
 
@@ -85,6 +86,10 @@ class BaselineStatus(BaseModel):
     version: int | None
     steps: int = Field(description="Learning steps so far.")
     capture_at_step: int | None = Field(description="Step at which the next baseline is captured automatically.")
+    detectors: dict[str, Any] | None = Field(
+        None, description="Each detector of the device (step_size, residuals, checks; null: not enabled): "
+        "whether it is calibrated from the device's healthy sample and, if not, why (engine.monitoring."
+        "HordeMonitor.detector_status); null when no learner of this server runs the device.")
 
 
 class DivergenceSeries(BaseModel):

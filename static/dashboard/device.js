@@ -24,6 +24,14 @@
   const { COLOURS, emptySeries, appendPage, inWindow, alertAnnotations, lagOf, duration, binRange, drawTile,
           tileDirection, directionColour } = DeviceCharts;
   const samplePeriod = () => DeviceCharts.samplePeriod(state.series);
+  /** "step sizes ✓ · residuals ✓ · checks –": each detector calibrated (✓), not yet (…, why in
+   *  the title), or not enabled (absent). */
+  const DETECTOR_NAMES = { step_size: "step sizes", residuals: "residuals", checks: "reading checks" };
+  function detectorsText(detectors) {
+    if (!detectors) return "–";
+    return Object.entries(DETECTOR_NAMES).filter(([key]) => detectors[key])
+      .map(([key, name]) => `${name} ${detectors[key].calibrated ? "✓" : "…"}`).join(" · ") || "–";
+  }
   const realisedReturn = (series, sensor) => DeviceCharts.realisedReturn(series, sensor, gamma());
   const OVERLAY_COLOURS = ["#1b8a4b", "#8e44ad", "#c0392b", "#16a085", "#7f8c8d", "#d35400", "#2c3e50", "#b7950b"];
 
@@ -358,6 +366,7 @@
                                    : f.baseline.state === "warming up" && f.baseline.capture_at_step != null
                                      ? `warming up (${Math.max(0, f.baseline.capture_at_step - f.baseline.steps).toLocaleString()} steps to go)`
                                      : f.baseline.state) : "–"],
+        ["detectors", detectorsText(f?.baseline?.detectors)],
         ["open alerts", state.alertsAvailable ? String(open.length) : "–"],
         ["sensors", String(d.sensors.length)], ["γ", String(gamma())], ["learner kind", d.engine_profile.learner],
         ["sample period", period ? `${duration(period)} (measured)` : "–"],
