@@ -16,8 +16,14 @@ Datasets
   device time from its start, or at its longest gap (default; half-way in time if it has none),
   or by file (``--calibration-data CSV``: calibration file, then the evaluation file).
 
-A recording's sensor ranges (the pipeline's ``low``/``high``) are its calibration stretch's
-0.1 %/99.9 % quantiles widened by 10 % of the span on each side.
+A recording's sensor ranges (the pipeline's ``low``/``high``, the ranges a device is registered with)
+are registered as a user would with no datasheet at hand: its calibration stretch's minimum and maximum
+(``hordewatch calibrate --ranges-from-data``'s rule, missing values left out) widened by that span on
+each side (the UR3's joint temperatures rose by their whole span over the 49-minute calibration session
+and were still rising at its end: a tighter range would call a warm joint out of range; the same rule
+as the service's end-to-end UR3 test). Before, they were the 0.1 %/99.9 % quantiles widened by
+10 % of the span, and the warm second session's temperatures read out of range (6 of hordewatch's 10
+false alarms there).
 
 Protocol (per dataset)
 ----------------------
@@ -231,10 +237,15 @@ class Dataset:
         return len(range(*rows.indices(self.n))) * self.period_s / 3600.0
 
 
-def ranges_from(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    low, high = np.nanquantile(values, [0.001, 0.999], axis=0)
+#: A recording's registered ranges: its calibration stretch's min and max widened by this many spans on each side.
+RANGE_HEADROOM = 1.0
+
+
+def ranges_from(values: np.ndarray, headroom: float = RANGE_HEADROOM) -> tuple[np.ndarray, np.ndarray]:
+    """The ranges a user registers from a healthy recording: min and max, widened by ``headroom`` spans."""
+    low, high = np.nanmin(values, axis=0), np.nanmax(values, axis=0)
     span = np.where(high > low, high - low, np.maximum(np.abs(high), 1.0))
-    return low - 0.1 * span, high + 0.1 * span
+    return low - headroom * span, high + headroom * span
 
 
 def recording_dataset(name: str, stream: SensorStream, split: int | None = None, split_hours: float | None = None,

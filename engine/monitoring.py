@@ -249,8 +249,11 @@ class HordeMonitor:
     and the checks' interval summary; when the policy fits its baseline (automatically, after
     the warm-up), the records of its sample fit the residuals' healthy level and scale and the
     checks' longest healthy runs; :meth:`capture` fits all three from the last ``span_steps`` of
-    records, :meth:`reset` forgets all three (a new sample starts). The residual thresholds come
-    from that sample too: per component, ``max(residual_floor, residual_margin x the largest
+    records, :meth:`reset` forgets all three (a new sample starts). The residuals then keep
+    calibrating for ``residual_calibration_s`` seconds of healthy device time (time gaps and the
+    settling after them not counted; not judged meanwhile): at its end their healthy level and
+    scale are fitted again on the records of the sample *and* that extension, and their thresholds
+    set on the same records, per component ``max(residual_floor, residual_margin x the largest
     healthy |z|)`` (:meth:`engine.residuals.TDResidualMonitor.calibrate_thresholds`). Before they
     are calibrated, residuals and stuck/missing checks give no condition (out of range does:
     it needs no calibration); :meth:`detector_status` says why.
@@ -271,10 +274,17 @@ class HordeMonitor:
         warmed up) and its TD errors are those of relearning. The reading checks are judged.
     residual_margin, residual_floor
         The residual thresholds' margin on the largest healthy ``|z|`` and their floor (defaults 2
-        and 6, chosen on the UR3 recording's *calibration* session only: its healthy sample of 23
-        snapshots reached a spread ``|z|`` of 3.6 and a mean ``|z|`` of 2.2, the rest of that session
-        after the baseline 12.2 (one 26 s excursion, shorter than the pending time) and 3.3; the
-        spread's in-sample scale underestimates its healthy tails, protective stops included).
+        and 6, chosen on the UR3 recording's *calibration* session only).
+    residual_calibration_s
+        Seconds of healthy device time after the baseline's sample over which the residuals go on
+        calibrating before they are judged (0: level, scale and thresholds from the sample alone).
+        Default 600, chosen on the UR3 recording's *calibration* session only (bench suite's
+        detector spans: a 574-reading sample, 1,434 readings of the session after it): fitted on the
+        sample alone (23 snapshots) the spread's healthy scale is too small, and over the rest of
+        the session the largest ``|z|`` held for 3 snapshots (what outlasts the alerts' pending
+        time) is 6.6 (Temperature_T0, against thresholds 6.4 and 7.2); fitted on the sample and 600 s
+        more (45 snapshots), it is 3.8 over the remaining 32 snapshots, against thresholds 7.7 and
+        7.4 (900 s: 3.7; 1,200 s: 2.3 over too few snapshots to tell).
 
     Examples
     --------
@@ -283,7 +293,8 @@ class HordeMonitor:
     >>> names = ["a", "b", "c", "d"]
     >>> pipeline = HordePipeline([0.0] * 4, [1.0] * 4, EngineProfile(prototypes=200), names, snapshot_every=20)
     >>> policy = BaselinePolicy(names, StepSizeDivergence(window=3, threshold=6.0), warmup_steps=200, span_steps=400)
-    >>> monitor = HordeMonitor(pipeline, policy, residuals_for(pipeline, window_s=10.0), checks_for(pipeline))
+    >>> monitor = HordeMonitor(pipeline, policy, residuals_for(pipeline, window_s=10.0), checks_for(pipeline),
+    ...                        residual_calibration_s=60.0)
     >>> rng = np.random.default_rng(0)
     >>> for k in range(700):
     ...     reading = monitor.learn(float(k), 0.5 + 0.1 * np.sin(k / 7 + np.arange(4)) + rng.normal(0, 0.01, 4))
@@ -302,7 +313,7 @@ class HordeMonitor:
     ['c constant at 0.42 for 4.7 min (longest while healthy: 0 s; limit 3.0 min); step-size statistic +0.6 (threshold 6.00)']
     >>> again = HordeMonitor(HordePipeline.from_state_dict(pipeline.state_dict()),
     ...                      BaselinePolicy(names, StepSizeDivergence(window=3, threshold=6.0), 200, 400),
-    ...                      residuals_for(pipeline, window_s=10.0), checks_for(pipeline))
+    ...                      residuals_for(pipeline, window_s=10.0), checks_for(pipeline), residual_calibration_s=60.0)
     >>> again.load_state_dict(monitor.state_dict())
     >>> for k in range(1000, 1040):
     ...     a, b = monitor.learn(float(k), np.full(4, 0.42)), again.learn(float(k), np.full(4, 0.42))
@@ -315,7 +326,7 @@ class HordeMonitor:
 
     def __init__(self, pipeline: HordePipeline, policy: BaselinePolicy, residuals: TDResidualMonitor | None = None,
                  checks: ReadingChecks | None = None, residual_margin: float = 2.0, residual_floor: float = 6.0,
-                 settle_s: float = 300.0):
+                 settle_s: float = 300.0, residual_calibration_s: float = 600.0):
         if len(policy.sensor_names) != pipeline.horde.n_gvfs:
             raise ValueError(f"the policy names {len(policy.sensor_names)} sensors, "
                              f"the pipeline has {pipeline.horde.n_gvfs} GVFs")
@@ -331,6 +342,12 @@ class HordeMonitor:
         self.residual_margin = float(residual_margin)
         self.residual_floor = float(residual_floor)
         self.settle_s = float(settle_s)
+        self.residual_calibration_s = float(residual_calibration_s)
+        if not self.residual_calibration_s >= 0 or not math.isfinite(self.residual_calibration_s):
+            raise ValueError(f"residual_calibration_s must be a finite number >= 0, got {residual_calibration_s!r}")
+        # While the residuals go on calibrating after a fit: {"after_step", "sample", "healthy_s",
+        # "last_t"}; None otherwise.
+        self._extension: dict | None = None
         self._episode_t: float | None = None  # device time of the last episode started at a gap
         # Per snapshot (step, t, residual window statistics or None, checks' interval summary or
         # None), back to the start of the healthy sample and at least span_steps.
@@ -367,10 +384,19 @@ class HordeMonitor:
             self._fit_detectors(self.policy.sample_after_step, "the automatic baseline's healthy sample")
         elif self._fit_due_step is not None and learned.snapshot.step >= self._fit_due_step:
             self._fit_detectors(learned.snapshot.step - self.policy.span_steps, "the last span after an upgrade")
+        elif self._extension is not None:
+            self._extend(learned.t)
         return MonitoredReading(learned, observation, self.evaluate(observation.score))
 
+    def _settling(self) -> bool:
+        """Whether the residuals are in the settling time after a gap (not judged, not calibrated on)."""
+        return bool(self._episode_t is not None and self.residuals is not None and self.residuals.samples
+                    and self.residuals._times[-1] - self._episode_t < self.settle_s)
+
     def _record(self, step: int, t: float) -> None:
-        features = self.residuals.features() if self.residuals is not None else None
+        # A residual window in the settling time after a gap is relearning, not healthy behaviour:
+        # no calibration uses it.
+        features = self.residuals.features() if self.residuals is not None and not self._settling() else None
         summary = self.checks.end_interval() if self.checks is not None else None
         self._records.append((int(step), float(t), features, summary))
         keep_after = step - self.policy.span_steps
@@ -378,6 +404,8 @@ class HordeMonitor:
             keep_after = min(keep_after, self.policy.sample_after_step)
         if self._fit_due_step is not None:
             keep_after = min(keep_after, self._fit_due_step - self.policy.span_steps)
+        if self._extension is not None:
+            keep_after = min(keep_after, self._extension["after_step"])
         while self._records and self._records[0][0] <= keep_after:
             self._records.pop(0)
 
@@ -390,12 +418,19 @@ class HordeMonitor:
         steps = [int(after_step), records[-1][0] if records else int(after_step)]
         if self.residuals is not None:
             features = [record[2] for record in records if record[2] is not None]
-            if len(features) >= 2:
+            self._extension = None
+            if len(features) >= 2 and self.residual_calibration_s > 0:
+                # Provisional level and scale (the window statistics are standardised meanwhile);
+                # no threshold, no judging, until the extension ends (:meth:`_extend`).
                 self.residuals.fit(features)
-                thresholds = self.residuals.calibrate_thresholds(features, self.residual_margin, self.residual_floor)
-                self._fits["residuals"] = {"calibrated": True, "sample": sample, "steps": steps, "span_s": span_s,
-                                           "windows": len(features),
-                                           "thresholds": dict(zip(COMPONENTS, thresholds.tolist()))}
+                self.residuals.thresholds = [math.inf] * len(COMPONENTS)
+                self._extension = {"after_step": int(after_step), "sample": sample, "healthy_s": 0.0,
+                                   "last_t": records[-1][1]}
+                self._fits["residuals"] = {
+                    "calibrated": False, "sample": sample, "steps": steps, "span_s": span_s, "windows": len(features),
+                    "reason": self._extension_reason()}
+            elif len(features) >= 2:
+                self._fit_residuals(records, sample, int(after_step))
             else:
                 self.residuals.unfit()
                 needs = self.residuals.min_coverage * self.residuals.window_s
@@ -413,6 +448,40 @@ class HordeMonitor:
                 self._fits["checks"] = {"calibrated": False, "sample": sample, "steps": steps, "span_s": 0.0,
                                         "reason": "the healthy sample held no snapshot"}
 
+    def _fit_residuals(self, records, sample: str, after_step: int, extended_s: float = 0.0) -> None:
+        """Level, scale and thresholds of the residuals from these records' window statistics."""
+        features = [record[2] for record in records if record[2] is not None]
+        self.residuals.fit(features)
+        thresholds = self.residuals.calibrate_thresholds(features, self.residual_margin, self.residual_floor)
+        self._fits["residuals"] = {"calibrated": True, "sample": sample,
+                                   "steps": [after_step, records[-1][0]],
+                                   "span_s": records[-1][1] - records[0][1], "windows": len(features),
+                                   "extended_s": extended_s,
+                                   "thresholds": dict(zip(COMPONENTS, thresholds.tolist()))}
+
+    def _extension_reason(self) -> str:
+        extension = self._extension
+        return (f"calibrating the thresholds: {extension['healthy_s']:.0f} s of healthy device time after "
+                f"{extension['sample']}, of {self.residual_calibration_s:.0f} s (time gaps and the "
+                f"{self.settle_s:.0f} s after each not counted)")
+
+    def _extend(self, t: float) -> None:
+        """One more snapshot of the residuals' calibration after a fit; at its end, fit them on
+        the sample and the extension."""
+        extension = self._extension
+        gap = self._episode_t is not None and self._episode_t > extension["last_t"]
+        if not gap and not self._settling():
+            extension["healthy_s"] += max(0.0, t - extension["last_t"])
+        extension["last_t"] = float(t)
+        if extension["healthy_s"] < self.residual_calibration_s:
+            if self._fits.get("residuals") is not None:
+                self._fits["residuals"]["reason"] = self._extension_reason()
+            return
+        self._extension = None
+        records = [record for record in self._records if record[0] > extension["after_step"]]
+        sample = f"{extension['sample']} and {extension['healthy_s']:.0f} s of healthy device time after it"
+        self._fit_residuals(records, sample, extension["after_step"], extension["healthy_s"])
+
     def capture(self, healthy_log_means: np.ndarray) -> DivergenceBaseline:
         """Fit a step-size baseline from the given snapshots (``n x n_gvfs``, the last
         ``span_steps``' as the service passes them), and the residuals and checks from the same
@@ -426,6 +495,7 @@ class HordeMonitor:
         starts after ``step``."""
         self.policy.reset(step)
         self._fit_due_step = None
+        self._extension = None
         if self.residuals is not None:
             self.residuals.unfit()
         if self.checks is not None:
@@ -438,9 +508,8 @@ class HordeMonitor:
         version = self.policy.baseline_version
         step_note = self._step_size_note(score)
         conditions = [self._with_step_evidence(c, score) for c in self.policy.conditions(score)]
-        settling = (self._episode_t is not None and self.residuals is not None and self.residuals.samples
-                    and self.residuals._times[-1] - self._episode_t < self.settle_s)
-        if self.residuals is not None and self.residuals.fitted and not settling:
+        if (self.residuals is not None and self.residuals.fitted and self._extension is None
+                and not self._settling()):
             residual = self.residuals.score()
             if residual is not None:
                 component = {"biased": 0, "noisy": 1, "flat": 1}
@@ -515,7 +584,8 @@ class HordeMonitor:
                 "checks": None if self.checks is None else self.checks.state_dict(),
                 "records": [[step, t, _jsonable(features), _jsonable(summary)]
                             for step, t, features, summary in self._records],
-                "fits": _jsonable(self._fits), "fit_due_step": self._fit_due_step, "episode_t": self._episode_t}
+                "fits": _jsonable(self._fits), "fit_due_step": self._fit_due_step, "episode_t": self._episode_t,
+                "residual_extension": None if self._extension is None else dict(self._extension)}
 
     def load_state_dict(self, state: dict) -> None:
         """Continue from :meth:`state_dict`'s state, or from a policy-only one (saved before the
@@ -524,6 +594,7 @@ class HordeMonitor:
         if "policy" not in state:
             self.policy.load_state_dict(state)
             self._records, self._fits = [], {"residuals": None, "checks": None}
+            self._extension = None
             self._fit_due_step = (self.pipeline.steps + self.policy.span_steps
                                   if self.policy.detector.baseline is not None else None)
             return
@@ -548,6 +619,9 @@ class HordeMonitor:
                       "checks": fits.get("checks") if self.checks is not None else None}
         self._fit_due_step = state.get("fit_due_step")
         self._episode_t = state.get("episode_t")
+        # A state saved before the extension existed: its residuals were calibrated on the sample alone.
+        extension = state.get("residual_extension")
+        self._extension = None if extension is None or self.residuals is None else dict(extension)
         missing = [name for name, detector in (("residuals", self.residuals), ("checks", self.checks))
                    if detector is not None and state.get(name) is None]
         if missing and self.policy.detector.baseline is not None and self._fit_due_step is None:
