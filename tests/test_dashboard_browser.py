@@ -292,6 +292,11 @@ def test_dashboard_in_a_browser(server, browser):
         assert set(alert["sensors"]) & ELBOW, alert
         assert alert["started_t"] >= float(streamer.times[fault_seq])
         assert alert["acknowledged_at"] is None
+        # The row shows the kind (a badge, its meaning in the title) and the detector's evidence.
+        assert alert["evidence"] and any(name in alert["evidence"] for name in alert["sensors"]), alert
+        assert alert_row.locator("[data-testid=kind] .badge.kind-falling").count() == 1
+        assert "step sizes falling" in alert_row.locator("[data-testid=kind]").get_attribute("title")
+        alert_row.locator(f"[data-testid=evidence]:has-text({alert['evidence'][:40]!r})").wait_for()
         # Alert markers: on the divergence chart every alert's start; on the signal chart those of
         # the chosen sensor: pick the alerting elbow sensor by its small multiple.
         page.wait_for_selector("#chart-divergence .shapelayer path", state="attached")
