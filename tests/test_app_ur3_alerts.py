@@ -188,6 +188,8 @@ def test_the_baseline_is_fitted_in_the_first_session(server, streamed, ur3):
         assert baseline["state"] == "active" and baseline["version"] == 1, baseline
         assert baseline["step_to"] < ur3.split, baseline
         assert status["state"] == "active", status
+        assert {name: entry["calibrated"] for name, entry in status["detectors"].items()} == {
+            "step_size": True, "residuals": True, "checks": True}, status
     # Every detector calibrated from that sample (the dashboard's device status carries each one's).
     with server.http() as http:
         fleet = {entry["id"]: entry for entry in http.get("/api/dashboard/fleet").json()}

@@ -156,7 +156,7 @@ def baseline_status(learners: LearnerPool, device_id: int) -> BaselineStatus:
         return BaselineStatus(device_id=device_id, state="unavailable", version=None, steps=0, capture_at_step=None)
     return BaselineStatus(device_id=device_id, state="active" if policy.baseline_version else "warming up",
                           version=policy.baseline_version, steps=learner.steps,
-                          capture_at_step=policy.steps_to_baseline)
+                          capture_at_step=policy.steps_to_baseline, detectors=learner.detector_status())
 
 
 def stored_baseline_status(learners: LearnerPool, device_id: int) -> BaselineStatus:
