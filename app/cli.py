@@ -83,6 +83,9 @@ def cmd_worker(args: argparse.Namespace) -> None:
     if found != head:  # the server migrates; a worker never changes the schema
         raise SystemExit(f"hordewatch worker: the database schema is at revision {found}, the code needs {head}: "
                          "run `hordewatch migrate` (or start `hordewatch serve` first)")
+    from app.ops.stages import start_dump_from_environment
+
+    start_dump_from_environment("worker")  # the benchmarks' per-stage costs (nothing unless asked)
     run_worker(settings)
 
 

@@ -22,6 +22,7 @@ from app.ingest.service import IngestHub, ReadingLogWriter
 from app.learning.pool import LearnerPool, warm_up_engine
 from app.migrations import current_revision, head_revision
 from app.ops.metrics import StateCollector
+from app.ops.stages import StageCollector, start_dump_from_environment
 
 log = logging.getLogger("hordewatch")
 
@@ -62,6 +63,7 @@ class Runtime:
         self.ingest.metrics.collect_state(StateCollector(
             self.session_factory, self.learners.all, self._stored_top,
             silenced_total=lambda: self.silence_filter.silenced_total))
+        self.ingest.metrics.registry.register(StageCollector())
 
     def start(self) -> None:
         # Learner threads run numpy in many short GIL-releasing calls; with Python's default
@@ -76,6 +78,7 @@ class Runtime:
             )
         self.notifier.start()
         self.log_writer.start()
+        start_dump_from_environment("server")  # the benchmarks' per-stage costs (nothing unless asked)
         if self.external_learners:
             # `hordewatch worker` processes learn, holding leases (app.fleet); this server only
             # stores and serves, and its learner pool stays empty.

@@ -84,10 +84,11 @@ def all_leased(engine, n: int) -> bool:
         return connection.scalar(select(func.count()).select_from(Lease).where(Lease.owner.is_not(None))) >= n
 
 
-async def run_level(server, workers, engine, devices, seconds: float, rate_hz: float) -> dict:
+async def run_level(server, workers, engine, devices, seconds: float, rate_hz: float, stats_dir: Path) -> dict:
     for device in devices:
         device.client.stats.ack_latencies_s.clear()
         device.client.stats.frames_acked = 0
+    stages_before = await asyncio.to_thread(ingest.fresh_stage_totals, stats_dir)
     pids = [server.process.pid] + [worker.process.pid for worker in workers]
     cpu_before, wall_before = [ingest.cpu_seconds(pid) for pid in pids], time.perf_counter()
     start_at = time.perf_counter() + 0.5
@@ -97,7 +98,8 @@ async def run_level(server, workers, engine, devices, seconds: float, rate_hz: f
     cpu = [(ingest.cpu_seconds(pid) - before) / wall for pid, before in zip(pids, cpu_before)]
     lag = await asyncio.to_thread(learner_lag, engine, [d.device_id for d in devices])
     latencies, acked = await ingest.settled_acks(devices)
-    return {"sustained": acked / seconds, "p50": statistics.median(latencies) if latencies else float("nan"),
+    stages_after = await asyncio.to_thread(ingest.fresh_stage_totals, stats_dir)
+    return {"stage_lines": ingest.stage_lines(stages_before, stages_after, acked), "sustained": acked / seconds, "p50": statistics.median(latencies) if latencies else float("nan"),
             "p99": float(np.percentile(latencies, 99)) if latencies else float("nan"),
             "lost": sum(sent) - acked, "errors": sum(len(d.client.stats.errors) for d in devices),
             "lag_s": lag / rate_hz, "cpu_server": cpu[0], "cpu_workers": sum(cpu[1:])}
@@ -108,6 +110,9 @@ async def bench_workers(args, n_workers: int, stream) -> int:
     database_url, drop = ingest.fresh_database(args.database, folder)
     env = {"HORDEWATCH_ENGINE_PROTOTYPES": str(30000 if args.paper else args.prototypes),
            "HORDEWATCH_ENGINE_ACTIVE_RATIO": "0.032", "HORDEWATCH_LEARNERS": "external"}
+    stats_dir = folder / "stages"
+    env[ingest.STATS_DIR_VARIABLE] = str(stats_dir)
+    env.update(dict(item.split("=", 1) for item in args.env))
     server = ServerProcess(database_url, folder / "data", env)
     for name in SMALL_ENGINE:  # the server's own defaults, not the tests' small engine
         server.env.pop(name, None)
@@ -131,7 +136,8 @@ async def bench_workers(args, n_workers: int, stream) -> int:
             while not all_leased(engine, level) and time.monotonic() < deadline:
                 await asyncio.sleep(0.2)
             try:
-                result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate)
+                result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate,
+                                         stats_dir)
             except (OSError, TimeoutError) as error:  # a server too busy to accept every socket
                 print(f"{level:>4} {level * args.rate:>9.0f}  connection failed: {type(error).__name__}: {error}  "
                       "BEHIND", flush=True)
@@ -142,6 +148,8 @@ async def bench_workers(args, n_workers: int, stream) -> int:
                   f"{result['p99'] * 1e3:>7.1f} {result['lost']:>5} {result['errors']:>6} {result['lag_s']:>6.1f} "
                   f"{result['cpu_server']:>7.0%} {result['cpu_workers']:>7.0%}  {'ok' if ok else 'BEHIND'}",
                   flush=True)
+            for line in result["stage_lines"]:
+                print(line, flush=True)
             if not ok and not args.keep_going:
                 break
     finally:
@@ -173,6 +181,8 @@ def main() -> None:
     parser.add_argument("--prototypes", type=int, default=4000)
     parser.add_argument("--database", help="a Postgres URL (a fresh database is made in it); default SQLite")
     parser.add_argument("--keep-going", action="store_true", help="run every level even when behind")
+    parser.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
+                        help="an extra setting for the server and workers (repeatable)")
     asyncio.run(bench(parser.parse_args()))
 
 

@@ -37,6 +37,7 @@ sys.path[:1] = [str(REPO), str(REPO / "tests")]
 from conftest import SMALL_ENGINE, ServerProcess  # noqa: E402  (the same server launcher as the tests)
 
 from app.ingest.client import Frame, IngestClient  # noqa: E402
+from app.ops.stages import STAGES, STATS_DIR_VARIABLE, read_dumps  # noqa: E402
 from engine.mpl import MPLSession  # noqa: E402
 
 P99_LIMIT_S = 0.250
@@ -104,10 +105,62 @@ async def settled_acks(devices, wait_s: float = 10.0) -> tuple[list[float], int]
     latencies = [s for d in devices for s in d.client.stats.ack_latencies_s]
     return latencies, sum(d.client.stats.frames_acked for d in devices)
 
-async def run_level(server: ServerProcess, devices: list[SimulatedDevice], seconds: float, rate_hz: float) -> dict:
+def stage_totals(folder: Path) -> dict:
+    """Sum of every process's stage totals in ``folder`` (what they last wrote), by role too:
+    {"stages": {stage: {seconds, cpu_seconds, readings}}, "cpu": {role: CPU seconds}}."""
+    stages = {stage: {"seconds": 0.0, "cpu_seconds": 0.0, "readings": 0} for stage in STAGES}
+    cpu: dict[str, float] = {}
+    for found in read_dumps(folder):
+        cpu[found["role"]] = cpu.get(found["role"], 0.0) + found["cpu_seconds"]
+        for stage, totals in found["stages"].items():
+            if stage in stages:
+                for key in stages[stage]:
+                    stages[stage][key] += totals.get(key, 0)
+    return {"stages": stages, "cpu": cpu}
+
+
+def fresh_stage_totals(folder: Path, wait_s: float = 1.5) -> dict:
+    """The totals once every process has written after now (they write every second)."""
+    time.sleep(wait_s)
+    return stage_totals(folder)
+
+
+LEARNER_STAGES = ("read_log", "learn", "derived", "checkpoint")
+
+
+def stage_lines(before: dict, after: dict, acked: int) -> list[str]:
+    """Microseconds per reading by stage over a level (wall: perf_counter, including waits for
+    the GIL, locks and the disk; cpu: the thread's CPU), and each role's CPU per reading.
+
+    A stage is divided by the readings it handled (learner stages: the readings learned; the
+    checkpoint by the readings learned), so the learner's figures hold even when it lags."""
+    learned = after["stages"]["learn"]["readings"] - before["stages"]["learn"]["readings"]
+    walls, cpus = [], []
+    for stage in STAGES:
+        a, b = after["stages"][stage], before["stages"][stage]
+        n = a["readings"] - b["readings"]
+        if stage == "checkpoint" or n <= 0:
+            n = learned if stage in LEARNER_STAGES else acked
+        if n <= 0:
+            walls.append(f"{stage} -")
+            cpus.append(f"{stage} -")
+            continue
+        walls.append(f"{stage} {(a['seconds'] - b['seconds']) / n * 1e6:.0f}")
+        cpus.append(f"{stage} {(a['cpu_seconds'] - b['cpu_seconds']) / n * 1e6:.0f}")
+    roles = []
+    for role in sorted(after["cpu"]):
+        spent = after["cpu"][role] - before["cpu"].get(role, 0.0)
+        roles.append(f"{role} {spent / max(1, acked) * 1e6:.0f}")
+    return [f"      us/reading wall: {', '.join(walls)}",
+            f"      us/reading cpu:  {', '.join(cpus)}; process CPU per acked reading: {', '.join(roles)}"]
+
+
+async def run_level(server: ServerProcess, devices: list[SimulatedDevice], seconds: float, rate_hz: float,
+                    stats_dir: Path | None = None) -> dict:
     for device in devices:
         device.client.stats.ack_latencies_s.clear()
         device.client.stats.frames_acked = 0
+    stages_before = await asyncio.to_thread(fresh_stage_totals, stats_dir) if stats_dir else None
     cpu_before, wall_before = cpu_seconds(server.process.pid), time.perf_counter()
     start_at = time.perf_counter() + 0.5
     # Spread the devices over one period, as independent robots would be.
@@ -117,6 +170,7 @@ async def run_level(server: ServerProcess, devices: list[SimulatedDevice], secon
     async with httpx.AsyncClient(base_url=server.base_url, headers=server.admin, timeout=60) as http:
         models = [(await http.get(f"/api/devices/{d.device_id}/model")).json() for d in devices]
     latencies, acked = await settled_acks(devices)
+    stages_after = await asyncio.to_thread(fresh_stage_totals, stats_dir) if stats_dir else None
     backlog = [(m["last_stored_seq"] or 0) - (m["learned_seq"] or 0) for m in models]
     return {
         "devices": len(devices), "offered": len(devices) * rate_hz, "sent": sum(sent), "acked": acked,
@@ -124,6 +178,7 @@ async def run_level(server: ServerProcess, devices: list[SimulatedDevice], secon
         "p99": float(np.percentile(latencies, 99)) if latencies else float("nan"),
         "lost": sum(sent) - acked, "errors": sum(len(d.client.stats.errors) for d in devices),
         "max_backlog": max(backlog), "cpu": cpu,
+        "stage_lines": stage_lines(stages_before, stages_after, acked) if stats_dir else [],
     }
 
 
@@ -134,6 +189,9 @@ async def bench(args) -> None:
            "HORDEWATCH_ENGINE_ACTIVE_RATIO": "0.032"}
     if args.checkpoint_every_seconds:
         env["HORDEWATCH_CHECKPOINT_EVERY_SECONDS"] = str(args.checkpoint_every_seconds)
+    stats_dir = folder / "stages"
+    env[STATS_DIR_VARIABLE] = str(stats_dir)
+    env.update(dict(item.split("=", 1) for item in args.env))
     server = ServerProcess(database_url, folder / "data", env)
     # The launcher's defaults are the tests' small engine and quick cadences: the benchmark
     # runs the server's own defaults instead, with only its env on top.
@@ -153,13 +211,15 @@ async def bench(args) -> None:
             while len(devices) < level:
                 created, token = server.create_device()
                 devices.append(SimulatedDevice(server, created, token, stream, offset=len(devices) * 997))
-            result = await run_level(server, devices[:level], args.seconds, args.rate)
+            result = await run_level(server, devices[:level], args.seconds, args.rate, stats_dir)
             behind = (result["p99"] > P99_LIMIT_S or result["lost"] > 0
                       or result["max_backlog"] > BACKLOG_LIMIT_S * args.rate)
             print(f"{level:>4} {result['offered']:>9.0f} {result['sustained']:>11.1f} "
                   f"{result['sustained'] / result['offered']:>6.3f} {result['p50'] * 1e3:>7.1f} "
                   f"{result['p99'] * 1e3:>7.1f} {result['lost']:>5} {result['errors']:>6} "
                   f"{result['max_backlog']:>7} {result['cpu']:>5.0%}  {'BEHIND' if behind else 'ok'}", flush=True)
+            for line in result["stage_lines"]:
+                print(line, flush=True)
             if behind and not args.keep_going:
                 break
     finally:
@@ -179,6 +239,8 @@ def main() -> None:
     parser.add_argument("--database", help="a Postgres URL (a fresh database is made in it); default SQLite")
     parser.add_argument("--checkpoint-every-seconds", type=float, help="server checkpoint cadence (default 300)")
     parser.add_argument("--keep-going", action="store_true", help="run every level even when behind")
+    parser.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
+                        help="an extra setting for the server (repeatable), e.g. HORDEWATCH_LEARN_INTERVAL_SECONDS=1")
     asyncio.run(bench(parser.parse_args()))
 
 

@@ -94,7 +94,10 @@ def encode_binary(seqs, times, values) -> bytes:
 
 def parse_message(message: str | bytes, sensor_names: list[str], max_bytes: int, max_frames: int,
                   max_seq_gap: int | None = None) -> Frames:
-    size = len(message.encode() if isinstance(message, str) else message)
+    if isinstance(message, str):  # the UTF-8 size (an ASCII text's is its length; isascii() is O(1))
+        size = len(message) if message.isascii() else len(message.encode())
+    else:
+        size = len(message)
     if size > max_bytes:
         raise FrameError(ErrorCode.MESSAGE_TOO_LARGE,
                          f"message of {size} bytes is larger than the limit of {max_bytes} bytes")
@@ -106,6 +109,8 @@ def parse_message(message: str | bytes, sensor_names: list[str], max_bytes: int,
         raise FrameError(ErrorCode.TOO_MANY_FRAMES,
                          f"message holds {len(frames.seqs)} frames, more than the limit of {max_frames}")
     _check_finite(frames, sensor_names)
+    if len(frames.seqs) == 1:  # one frame: nothing to compare within the message
+        return frames
     steps = np.diff(frames.seqs)
     if steps.size and np.any(steps <= 0):
         bad = int(np.argmax(steps <= 0)) + 1
@@ -221,6 +226,10 @@ def _refuse_duplicate_keys(message: str, document) -> None:
         pass
 
 
+#: The types of a frame's values that the fast path of :func:`_check_frame` converts at once.
+_PLAIN_VALUE_TYPES = frozenset({float, int, type(None)})
+
+
 def _is_number(value) -> bool:
     return type(value) is float or type(value) is int  # not bool, not str
 
@@ -250,6 +259,22 @@ def _check_frame(index: int, frame, sensor_names: list[str]):
         raise FrameError(ErrorCode.WRONG_VALUE_COUNT,
                          f"frame {index} (seq {seq}) has {len(raw_values)} values; this device has "
                          f"{len(sensor_names)} sensors, one value each", seq)
+    if set(map(type, raw_values)) <= _PLAIN_VALUE_TYPES:
+        # Fast path (every value a float, an int or null): numpy converts the list in C, null to
+        # NaN. A NaN that is not a null is the JSON literal NaN: the loop below names it.
+        try:
+            array = np.array(raw_values, dtype=np.float64)
+        except OverflowError:  # an integer beyond float64: the loop below says so
+            array = None
+        if array is not None:
+            n_null = raw_values.count(None)
+            if not n_null and math.isfinite(array.sum()):  # no NaN literal, no infinity (the common case)
+                return seq, float(t), array
+            missing = np.isnan(array)
+            if int(missing.sum()) == n_null:
+                if n_null:
+                    array[missing] = MISSING
+                return seq, float(t), array
     for position, value in enumerate(raw_values):
         if value is None:
             continue  # the sensor did not report: a missing value
@@ -270,18 +295,21 @@ def _check_frame(index: int, frame, sensor_names: list[str]):
 
 
 def _check_finite(frames: Frames, sensor_names: list[str]) -> None:
-    bad_times = ~np.isfinite(frames.times)
-    if bad_times.any():
+    times_fine = math.isfinite(frames.times.sum()) and 0 <= frames.times.min() and frames.times.max() <= MAX_T
+    bad_times = ~np.isfinite(frames.times) if not times_fine else None
+    if bad_times is not None and bad_times.any():
         index = int(np.argmax(bad_times))
         raise FrameError(ErrorCode.NON_FINITE_VALUE,
                          f"frame {index} (seq {int(frames.seqs[index])}): t is {float(frames.times[index])!r}, not finite",
                          int(frames.seqs[index]))
-    out_of_range = (frames.times < 0) | (frames.times > MAX_T)
-    if out_of_range.any():
+    out_of_range = (frames.times < 0) | (frames.times > MAX_T) if not times_fine else None
+    if out_of_range is not None and out_of_range.any():
         index = int(np.argmax(out_of_range))
         raise FrameError(ErrorCode.T_OUT_OF_RANGE,
                          f"frame {index} (seq {int(frames.seqs[index])}): t is {float(frames.times[index])!r}; t (device "
                          f"time in seconds) must be within 0 <= t <= {MAX_T:g}", int(frames.seqs[index]))
+    if math.isfinite(frames.values.sum()):  # no infinity, no missing value: nothing to look for
+        return
     bad_values = np.isinf(frames.values)  # NaN is a missing value (null in JSON), infinities are refused
     if bad_values.any():
         index, position = (int(i) for i in np.argwhere(bad_values)[0])

@@ -12,6 +12,8 @@ from app.deps import AfterSeqQuery, EndQuery, LimitQuery, ReaderDep, SessionDep,
 from app.devices.service import device_for_token, get_device
 from app.ingest import service
 from app.ingest.protocol import ErrorCode, FrameError, parse_message
+from app.ops.stages import TOTALS as STAGES
+from app.ops.stages import clock
 from app.ingest.schemas import ReadingsPage
 from app.runtime import Runtime
 from app.security import bearer_token
@@ -131,11 +133,14 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
             if data is None:
                 data = message.get("bytes") or b""
             try:
+                started = clock()
                 frames = parse_message(data, sensor_names, settings.max_message_bytes,
                                        settings.max_frames_per_message, settings.max_seq_gap)
+                parsed = STAGES.since("parse", started, len(frames.seqs))
                 del data, message  # the parsed frames are what is kept while waiting
                 metrics.readings_received.inc(len(frames.seqs))
                 hub.check_rate(state, frames)
+                STAGES.since("validate", parsed)
                 await hub.reserve(state, len(frames.seqs), tell_to_slow_down)
                 try:
                     accepted = await hub.store(state, frames)
@@ -157,8 +162,10 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
                 continue
             consecutive_errors = 0
             metrics.readings_accepted.inc(accepted.new_frames)
+            sending = clock()
             await websocket.send_json({"type": "ack", "seq": accepted.last_seq, "new": accepted.new_frames})
-            metrics.ack_latency.observe(time.perf_counter() - received_at)
+            acked_at = STAGES.since("ack", sending, accepted.new_frames)
+            metrics.ack_latency.observe(acked_at[0] - received_at)
             hub.busy.discard(websocket)
             if hub.draining:  # acknowledged what it had: now close
                 await hub.close_for_shutdown(websocket)

@@ -25,6 +25,8 @@ from app.ingest.protocol import ErrorCode, FrameError, Frames
 from app.ingest.schemas import ReadingsPage
 from app.ops.limits import TokenBucket
 from app.ops.metrics import IngestMetrics
+from app.ops.stages import TOTALS as STAGES
+from app.ops.stages import clock
 
 log = logging.getLogger("hordewatch.ingest")
 
@@ -52,6 +54,9 @@ def _resolve(pending: _PendingAppend, error: BaseException | None) -> None:
     pending.loop.call_soon_threadsafe(settle)
 
 
+_READINGS_INSERT = insert(Reading.__table__)
+
+
 class ReadingLogWriter:
     """One thread that appends readings to the log in group commits.
 
@@ -66,6 +71,7 @@ class ReadingLogWriter:
         self.on_committed = on_committed
         self._queue: queue.SimpleQueue[_PendingAppend | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="readings-log-writer", daemon=True)
+        self._connection = None  # the writer thread's own, opened at its first commit
 
     def start(self) -> None:
         self._thread.start()
@@ -73,6 +79,9 @@ class ReadingLogWriter:
     def stop(self) -> None:
         self._queue.put(None)
         self._thread.join()
+        if self._connection is not None:
+            self._connection.close()
+            self._connection = None
 
     async def append(self, device_id: int, rows: list[dict]) -> None:
         loop = asyncio.get_running_loop()
@@ -124,9 +133,30 @@ class ReadingLogWriter:
             _resolve(pending, errors[id(pending)])
 
     def _insert(self, rows: list[dict]) -> None:
-        with self.session_factory() as session:
-            session.execute(insert(Reading), rows)
-            session.commit()
+        started = clock()
+        # Core's executemany on the table over a connection this thread keeps, not an ORM session
+        # per commit: the session, the pool checkout and the ORM's bulk path cost about 40 % of a
+        # small group commit's CPU (measured: 104 against 64 us per row at 4 rows per commit).
+        if self._connection is None:
+            self._connection = self.session_factory.kw["bind"].connect()
+        try:
+            with self._connection.begin():
+                self._connection.execute(_READINGS_INSERT, rows)
+        except IntegrityError:
+            raise  # rolled back; the connection is fine
+        except Exception:
+            self._discard_connection()
+            raise
+        STAGES.since("store", started, len(rows))
+
+    def _discard_connection(self) -> None:
+        connection, self._connection = self._connection, None
+        if connection is not None:
+            try:
+                connection.invalidate()
+                connection.close()
+            except Exception:
+                pass
 
 
 class _StoredElsewhere(Exception):
@@ -334,6 +364,7 @@ class IngestHub:
         async with state.lock:
             if state.deleted:
                 raise FrameError(ErrorCode.STORAGE_UNAVAILABLE, "this device was deleted")
+            started = clock()
             last = -1 if state.last_stored_seq is None else state.last_stored_seq
             n_resent = int(np.searchsorted(frames.seqs, last, side="right"))
             if n_resent:
@@ -348,12 +379,14 @@ class IngestHub:
             new = slice(n_resent, len(frames.seqs))
             if new.start < new.stop:
                 self._check_new(state, frames, new.start)
+                checked = STAGES.since("validate", started, len(frames.seqs))
                 received_at = utc_now()
                 rows = [
                     {"device_id": state.device_id, "seq": int(seq), "t": float(t),
                      "values": values.astype(VALUES_DTYPE).tobytes(), "received_at": received_at}
                     for seq, t, values in zip(frames.seqs[new], frames.times[new], frames.values[new])
                 ]
+                STAGES.since("store", checked)
                 try:
                     await self.writer.append(state.device_id, rows)
                 except IntegrityError:
