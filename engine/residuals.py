@@ -105,7 +105,8 @@ class TDResidualMonitor:
       window's standard deviation of GVF ``i``'s TD errors.
 
     :meth:`fit` sets each component's healthy level (median) and scale (standard deviation, at
-    least ``min_relative_scale`` x the median sensor's scale of that component) from window
+    least ``min_relative_scale`` x the median sensor's scale of the mean, at least
+    ``spread_min_relative_scale`` x the median sensor's of the spread) from window
     statistics taken on a healthy stretch, and freezes them. :meth:`score` standardises the
     current window: ``z = (x - level) / scale``. A sensor's statistic is its component of larger
     ``|z|``, signed; its kind ``"biased"`` (the mean), ``"noisy"`` (spread, ``z > 0``) or
@@ -132,12 +133,22 @@ class TDResidualMonitor:
         Added to each standard deviation before its log (cumulants are normalised into
         ``[0, 1)``, so TD errors are of order 0.01-0.1; a flat sensor's are 0).
     min_relative_scale
-        Each sensor's healthy scale is at least this fraction of the median sensor's, per
-        component (a sensor that never moved in the healthy stretch is not infinitely sensitive).
+        Each sensor's healthy scale of the mean is at least this fraction of the median sensor's
+        (a sensor that never moved in the healthy stretch is not infinitely sensitive).
     attribution_ratio
         Implicated sensors are within this fraction of the strongest, in ``(0, 1]``.
     sensor_names
         Optional, for evidence strings.
+    spread_min_relative_scale
+        The same for the spread, in ``[0, 1]`` (default 1: no sensor's spread scale is below the
+        median sensor's). Chosen on the UR3 recording's calibration session: a sensor's spread scale
+        comes from a few dozen overlapping windows, and the sensors whose scale came out below the
+        median (Temperature_T0 0.66, Speed_J5 0.65, Current_J2 0.73 x the median) were the largest
+        out-of-sample healthy ``|z|`` over the rest of the session; floored at the median, the
+        session's largest out-of-sample spread ``|z|`` falls from 12.3 to 10.2 and the in-sample from
+        3.7 to 3.3 (600 s extension; 300 s: 11.7 to 10.6). The mean's scale is left at
+        ``min_relative_scale``: its out-of-sample ``|z|`` stayed below 4.3, and the temperatures' small
+        mean scale is what makes a biased temperature visible.
 
     Attributes
     ----------
@@ -189,7 +200,7 @@ class TDResidualMonitor:
 
     def __init__(self, n_sensors: int, window_s: float = 60.0, min_coverage: float = 0.5, min_samples: int = 5,
                  spread_floor: float = 1e-4, min_relative_scale: float = 0.1, attribution_ratio: float = 0.5,
-                 sensor_names: Sequence[str] | None = None):
+                 sensor_names: Sequence[str] | None = None, spread_min_relative_scale: float = 1.0):
         if int(n_sensors) != n_sensors or n_sensors < 3:
             raise ValueError(f"n_sensors must be an integer >= 3 (the median of fewer cancels nothing), "
                              f"got {n_sensors!r}")
@@ -205,6 +216,9 @@ class TDResidualMonitor:
         self.min_relative_scale = float(min_relative_scale)
         if not 0 <= self.min_relative_scale <= 1:
             raise ValueError(f"min_relative_scale must be in [0, 1], got {min_relative_scale!r}")
+        self.spread_min_relative_scale = float(spread_min_relative_scale)
+        if not 0 <= self.spread_min_relative_scale <= 1:
+            raise ValueError(f"spread_min_relative_scale must be in [0, 1], got {spread_min_relative_scale!r}")
         self.attribution_ratio = float(attribution_ratio)
         if not 0 < self.attribution_ratio <= 1:
             raise ValueError(f"attribution_ratio must be in (0, 1], got {attribution_ratio!r}")
@@ -312,7 +326,8 @@ class TDResidualMonitor:
             raise ValueError("the healthy window statistics must be finite")
         level = np.median(samples, axis=0)
         scale = samples.std(axis=0)
-        floor = self.min_relative_scale * np.median(scale, axis=1, keepdims=True)
+        factors = np.array([[self.min_relative_scale], [self.spread_min_relative_scale]])
+        floor = factors * np.median(scale, axis=1, keepdims=True)
         scale = np.maximum(scale, np.maximum(floor, 1e-12))
         self.level, self.scale = level, scale
         return self
@@ -377,7 +392,9 @@ class TDResidualMonitor:
 
     # ------------------------------------------------------------------ saving
     PARAMETERS = ("n_sensors", "window_s", "min_coverage", "min_samples", "spread_floor", "min_relative_scale",
-                  "attribution_ratio")
+                  "attribution_ratio", "spread_min_relative_scale")
+    #: Parameters a state saved before they existed may lack, with the value that state was made under.
+    ADDED_PARAMETERS = {"spread_min_relative_scale": 0.1}
 
     def state_dict(self) -> dict:
         """Parameters, frozen statistics, threshold and the window (numpy arrays and plain values)."""
@@ -390,6 +407,7 @@ class TDResidualMonitor:
 
     @classmethod
     def from_state_dict(cls, state: dict) -> "TDResidualMonitor":
+        state = {**cls.ADDED_PARAMETERS, **state}
         missing = set(cls.PARAMETERS) | {"thresholds", "level", "scale", "times", "errors"}
         missing -= set(state)
         if missing:
@@ -576,9 +594,9 @@ class FrozenModelResidualMonitor(TDResidualMonitor):
     def __init__(self, n_sensors: int, gamma=0.9, window_s: float = 60.0, min_coverage: float = 0.5,
                  min_samples: int = 5, spread_floor: float = 1e-4, min_relative_scale: float = 0.1,
                  attribution_ratio: float = 0.5, groups: Sequence[Sequence[int]] | None = None,
-                 sensor_names: Sequence[str] | None = None):
+                 sensor_names: Sequence[str] | None = None, spread_min_relative_scale: float = 1.0):
         super().__init__(n_sensors, window_s, min_coverage, min_samples, spread_floor, min_relative_scale,
-                         attribution_ratio, sensor_names)
+                         attribution_ratio, sensor_names, spread_min_relative_scale)
         gamma_array = np.array(gamma, dtype=np.float64).reshape(-1)
         if gamma_array.size == 1:
             gamma_array = np.full(self.n_sensors, gamma_array[0])
