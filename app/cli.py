@@ -35,6 +35,12 @@ def _ensure_admin_token(settings: Settings) -> None:
     print(f"hordewatch: generated an admin token in {settings.admin_token_file}", file=sys.stderr)
 
 
+#: WebSocket per-message compression (permessage-deflate) is not offered: a device compressing each
+#: 2 KB JSON frame of 108 sensors spends about 170 us of CPU on it (the server 15-30 us inflating and
+#: deflating its acks) to halve the bytes; at 4 readings/s over a LAN the bytes are cheap.
+WS_PER_MESSAGE_DEFLATE = False
+
+
 def _uvicorn_config(settings: Settings, access_log: bool = True):
     import uvicorn
 
@@ -44,6 +50,7 @@ def _uvicorn_config(settings: Settings, access_log: bool = True):
                           log_level=settings.log_level, ws_max_size=settings.ws_protocol_max_bytes,
                           ws_ping_interval=settings.ws_ping_interval_seconds,
                           ws_ping_timeout=settings.ws_ping_timeout_seconds,
+                          ws_per_message_deflate=WS_PER_MESSAGE_DEFLATE,
                           access_log=access_log, lifespan="on", timeout_graceful_shutdown=30)
 
 
@@ -55,15 +62,52 @@ def _migrate(settings: Settings) -> None:
     upgrade(settings.resolved_database_url)
 
 
+#: ``HORDEWATCH_LOCAL_WORKERS``: on SQLite, how many ``hordewatch worker`` processes ``serve`` starts and
+#: supervises (the server then learns nothing itself); ``auto``: one per core; 0 (the default): none,
+#: the server's own learner threads learn (``HORDEWATCH_LEARNERS``). Ignored on Postgres, where workers
+#: are started on their own (any number, any host).
+LOCAL_WORKERS_VARIABLE = "HORDEWATCH_LOCAL_WORKERS"
+
+
+def _local_workers_setting() -> int | None:
+    """The local-workers setting: None (auto: one per core), 0 (none) or N."""
+    raw = os.environ.get(LOCAL_WORKERS_VARIABLE, "0").strip().lower()
+    if raw in ("auto", ""):
+        return None
+    try:
+        value = int(raw)
+    except ValueError:
+        raise SystemExit(f"hordewatch: {LOCAL_WORKERS_VARIABLE} must be 'auto' or a number of workers, got {raw!r}")
+    if value < 0:
+        raise SystemExit(f"hordewatch: {LOCAL_WORKERS_VARIABLE} must be 'auto' or >= 0, got {value}")
+    return value
+
+
 def cmd_serve(args: argparse.Namespace) -> None:
     overrides = {key: value for key, value in (("host", args.host), ("port", args.port)) if value is not None}
     settings = Settings(**overrides) if overrides else get_settings()
     _ensure_admin_token(settings)
     _migrate(settings)
+    from app.fleet.supervisor import LocalWorkers, local_worker_count, worker_environment
     from app.ops.shutdown import GracefulServer
 
-    config = _uvicorn_config(settings)
-    GracefulServer(config, config.app, settings.shutdown_drain_seconds).run()
+    workers = None
+    setting = _local_workers_setting()
+    if settings.resolved_database_url.startswith("sqlite") and setting != 0 and settings.learners == "in-process":
+        count = local_worker_count(setting)
+        settings = settings.model_copy(update={"learners": "external"})
+        workers = LocalWorkers(count, worker_environment(dict(os.environ), settings.resolved_database_url),
+                               settings.worker_stop_seconds)
+        workers.start()
+    try:
+        config = _uvicorn_config(settings)
+        # The workers stop after the app (its log writer has stored all it acknowledged), inside
+        # the server's shutdown: uvicorn re-raises a SIGTERM once run() returns.
+        GracefulServer(config, config.app, settings.shutdown_drain_seconds,
+                       after_shutdown=workers.stop if workers is not None else None).run()
+    finally:
+        if workers is not None:  # a failed start, or a shutdown that did not get that far
+            workers.stop()
 
 
 def cmd_worker(args: argparse.Namespace) -> None:

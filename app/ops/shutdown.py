@@ -19,11 +19,14 @@ log = logging.getLogger("hordewatch")
 
 
 class GracefulServer(uvicorn.Server):
-    def __init__(self, config: uvicorn.Config, app, drain_seconds: float):
+    def __init__(self, config: uvicorn.Config, app, drain_seconds: float, after_shutdown=None):
         super().__init__(config)
         self.hordewatch_app = app
         self.drain_seconds = drain_seconds
         self.shutdown_started: float | None = None
+        # Called (in a thread) once the app has shut down, before the process exits: uvicorn
+        # re-raises a captured SIGTERM when run() returns, so code after run() may never run.
+        self.after_shutdown = after_shutdown
 
     async def shutdown(self, sockets=None) -> None:
         self.shutdown_started = time.monotonic()
@@ -35,4 +38,8 @@ class GracefulServer(uvicorn.Server):
             log.info("shutdown: ingest drained in %.3f s (%d sockets still open)",
                      time.monotonic() - self.shutdown_started, open_sockets)
         await super().shutdown(sockets)
+        if self.after_shutdown is not None:
+            import asyncio
+
+            await asyncio.to_thread(self.after_shutdown)
         log.info("shutdown: done in %.3f s", time.monotonic() - self.shutdown_started)
