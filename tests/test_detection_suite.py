@@ -258,3 +258,12 @@ def test_any_recording_with_any_number_of_sensors(tmp_path):
     (result,) = json.loads((out / "results.json").read_text())["results"]
     assert result["sensors"] == 3 and result["split"] == 2520 and set(result["methods"]) == {"horde", "rolling"}
     assert "| StuckAtLast | horde |" in (out / "results.md").read_text()
+
+
+def test_a_recording_is_registered_with_its_calibration_range_and_a_span_of_headroom():
+    values = np.array([[0.0, 10.0], [2.0, 10.0], [np.nan, 10.0], [1.0, 10.0]])
+    low, high = suite.ranges_from(values)
+    assert low.tolist() == [-2.0, 0.0] and high.tolist() == [4.0, 20.0]  # a constant sensor: |value| of room
+    stream = SensorStream(np.vstack([values, [[50.0, 50.0]]]), np.arange(5.0), ("a", "b"))
+    dataset = suite.recording_dataset("r", stream, split=4)  # the evaluation row is not looked at
+    assert dataset.ranges[0].tolist() == [-2.0, 0.0] and dataset.ranges[1].tolist() == [4.0, 20.0]

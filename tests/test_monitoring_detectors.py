@@ -1,7 +1,11 @@
 """HordeMonitor with its TD-error residuals and reading checks, on the real UR3 recording: a stuck
-sensor gives "stuck" naming it, a noisy one "noisy", a healthy stream across its 5-hour gap and its
-missing values fires nothing; the state round trip (through JSON) continues bit for bit; an old
-policy-only state loads."""
+sensor gives "stuck" naming it, a noisy one "noisy", the healthy rest of the recording, across its
+5-hour gap and with its missing values, gives no condition at all; the state round trip (through JSON)
+continues bit for bit; an old policy-only state loads.
+
+The device is registered as a user would from its first session only: each sensor's minimum and
+maximum there, widened by that span on each side (``bench.detection_suite.ranges_from``; the joint
+temperatures rose by their whole span during that session and were still rising)."""
 
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import numpy as np
 import pytest
 
 from bench.shared_data import UR3_COBOTOPS
+from bench.detection_suite import ranges_from
 from engine.alerting import ALERT_KINDS, AlertBook
 from engine.datasets import CsvDialect, read_csv
 from engine.detection import StepSizeDivergence
@@ -22,6 +27,9 @@ from engine.profile import EngineProfile
 UR3_DIALECT = CsvDialect(separator=";", decimal=",", time_column="Timestamp", time_format="iso",
                          ignore=("Num", "cycle", "Robot_ProtectiveStop", "grip_lost"))
 WARMUP, SPAN, EVERY = 900, 600, 26  # readings (1 Hz): 15 min warm-up, 10 min healthy sample
+#: Readings learned before the tests start: the baseline at ~1,500, the residuals' 600 s of
+#: calibration after it (HordeMonitor's default residual_calibration_s), all in the first session.
+CALIBRATED = 2200
 
 
 def build(names, low, high, profile=None) -> HordeMonitor:
@@ -35,22 +43,27 @@ def ur3():
     assert UR3_COBOTOPS.exists(), f"the UR3 recording is missing: {UR3_COBOTOPS}"
     stream = read_csv(UR3_COBOTOPS, UR3_DIALECT)
     split = int(np.argmax(np.diff(stream.times))) + 1
-    # registered ranges: what a user would declare (the arm's readings, with room)
-    low = np.nanmin(stream.values, axis=0)
-    high = np.nanmax(stream.values, axis=0)
-    pad = 0.25 * (high - low) + 1e-3
-    return stream, split, low - pad, high + pad
+    # registered ranges: what a user would declare from the first session (its readings, with room)
+    low, high = ranges_from(stream.values[:split])
+    return stream, split, low, high
 
 
 @pytest.fixture(scope="module")
 def calibrated(ur3):
-    """A monitor that has learned the first 1,800 readings (its baseline at reading ~1,500)."""
+    """A monitor that has learned the first 2,200 readings (its baseline at reading ~1,500, the
+    residuals calibrated 600 s later)."""
     stream, split, low, high = ur3
     monitor = build(list(stream.sensor_names), low, high)
-    for k in range(1800):
+    for k in range(1560):  # the baseline at the first snapshot after step 1,500
+        monitor.learn(stream.times[k], stream.values[k])
+    status = monitor.detector_status()
+    assert status["step_size"]["calibrated"] and status["checks"]["calibrated"], status
+    assert not status["residuals"]["calibrated"] and "calibrating the thresholds" in status["residuals"]["reason"]
+    for k in range(1560, CALIBRATED):
         monitor.learn(stream.times[k], stream.values[k])
     status = monitor.detector_status()
     assert all(status[name]["calibrated"] for name in ("step_size", "residuals", "checks")), status
+    assert status["residuals"]["extended_s"] >= 600.0 and "after it" in status["residuals"]["sample"]
     return monitor
 
 
@@ -77,7 +90,7 @@ def test_monitor_kinds_are_alert_kinds():
 def test_a_stuck_sensor_gives_stuck_naming_it(ur3, calibrated):
     stream, split, _, _ = ur3
     monitor = copy.deepcopy(calibrated)
-    rows = slice(1800, 2200)
+    rows = slice(CALIBRATED, CALIBRATED + 400)
     values = stream.values[rows].copy()
     j = list(stream.sensor_names).index("Current_J2")
     values[:, j] = values[0, j]  # stuck at its last value, exactly
@@ -92,7 +105,7 @@ def test_a_stuck_sensor_gives_stuck_naming_it(ur3, calibrated):
 def test_a_noisy_sensor_gives_noisy_naming_it(ur3, calibrated):
     stream, split, low, high = ur3
     monitor = copy.deepcopy(calibrated)
-    rows = slice(1800, 2100)
+    rows = slice(CALIBRATED, CALIBRATED + 300)
     values = stream.values[rows].copy()
     j = list(stream.sensor_names).index("Current_J2")
     noise = np.random.default_rng(0).normal(0.0, 0.3 * (high[j] - low[j]), values.shape[0])
@@ -103,34 +116,29 @@ def test_a_noisy_sensor_gives_noisy_naming_it(ur3, calibrated):
     assert "x its healthy level" in noisy.evidence and "healthy standard deviations" in noisy.evidence
 
 
-def test_a_healthy_stream_across_the_gap_with_missing_values_fires_nothing(ur3, calibrated):
+def test_the_healthy_rest_of_the_recording_across_the_gap_gives_no_condition_at_all(ur3, calibrated):
     stream, split, _, _ = ur3
     monitor = copy.deepcopy(calibrated)
-    rows = slice(1800, split + 1200)  # the rest of the first session, the 5 h 14 min gap, 20 min of the second
+    rows = slice(CALIBRATED, stream.n_steps)  # the rest of the first session, the 5 h 14 min gap, the second
     values = stream.values[rows].copy()
     assert np.isnan(values).any()
-    values[600:610, 3] = np.nan  # and ten more seconds of one sensor missing
+    values[300:310, 3] = np.nan  # and ten more seconds of one sensor missing
     gaps_before = monitor.pipeline.gaps
     book, judged = stream_into(monitor, stream.times[rows], values)
     assert monitor.pipeline.gaps > gaps_before
-    fired = firing(book)
-    # Nothing from the step sizes or the reading checks, and nothing in the five minutes after the
-    # gap (the residuals settle: the six joint temperatures are 10 degC above anything the model saw).
-    assert [f for f in fired if f[0] not in {"noisy", "biased", "flat"}] == []
-    # KNOWN false alarm, kept visible rather than tuned away on the second session: 14 min after the
-    # gap three joint temperatures' prediction-error spread reaches 1.3x its healthy level, 7.3-7.4
-    # healthy standard deviations against a self-calibrated 7.2 (a ten-minute healthy sample
-    # underestimates a quantised temperature's spread). Nothing else may fire.
-    assert {f for f in fired} <= {("noisy", (f"Temperature_{j}",)) for j in ("T0", "J1", "J2", "J3", "J4", "J5")}, fired
+    assert len(judged) > 150  # every snapshot was judged
+    # No condition at all (not even one that would clear before the pending time), so no alert.
+    assert [c for conditions in judged for c in conditions] == []
+    assert book.transitions == []
 
 
 def test_state_round_trip_continues_bit_for_bit(ur3, calibrated):
     stream, split, low, high = ur3
     monitor = copy.deepcopy(calibrated)
-    rows = slice(1800, 2100)
+    rows = slice(CALIBRATED, CALIBRATED + 300)
     values = stream.values[rows].copy()
     values[150:, 0] = values[150, 0]
-    for t, row in zip(stream.times[1800:1900], values[:100]):
+    for t, row in zip(stream.times[CALIBRATED:CALIBRATED + 100], values[:100]):
         monitor.learn(t, row)
     state = json.loads(json.dumps(monitor.state_dict(), allow_nan=False))  # what a checkpoint stores
     restored = build(list(stream.sensor_names), low, high)
@@ -138,7 +146,7 @@ def test_state_round_trip_continues_bit_for_bit(ur3, calibrated):
                                           monitor.pipeline.stream_state())
     restored.load_state_dict(state)
     assert restored.detector_status() == monitor.detector_status()
-    for t, row in zip(stream.times[1900:2100], values[100:]):
+    for t, row in zip(stream.times[CALIBRATED + 100:CALIBRATED + 300], values[100:]):
         a, b = monitor.learn(t, row), restored.learn(t, row)
         assert a.conditions == b.conditions
     assert json.dumps(monitor.state_dict()) == json.dumps(restored.state_dict())
@@ -154,10 +162,16 @@ def test_an_old_policy_only_state_loads_and_the_new_detectors_calibrate_one_span
     status = old.detector_status()
     assert status["step_size"]["calibrated"] and not status["residuals"]["calibrated"]
     assert "predates" in status["residuals"]["reason"]
-    for t, row in zip(stream.times[1800:1800 + SPAN + 2 * EVERY], stream.values[1800:1800 + SPAN + 2 * EVERY]):
+    end = CALIBRATED + SPAN + 2 * EVERY
+    for t, row in zip(stream.times[CALIBRATED:end], stream.values[CALIBRATED:end]):
         old.learn(t, row)
     status = old.detector_status()
-    assert status["residuals"]["calibrated"] and status["checks"]["calibrated"], status
+    assert status["checks"]["calibrated"], status
+    assert not status["residuals"]["calibrated"] and "calibrating the thresholds" in status["residuals"]["reason"]
+    for t, row in zip(stream.times[end:split + 1200], stream.values[end:split + 1200]):  # across the gap
+        old.learn(t, row)
+    status = old.detector_status()
+    assert status["residuals"]["calibrated"] and status["residuals"]["extended_s"] >= 600.0, status
 
 
 def test_reset_forgets_and_capture_fits_every_detector(ur3, calibrated):
@@ -167,14 +181,20 @@ def test_reset_forgets_and_capture_fits_every_detector(ur3, calibrated):
     status = monitor.detector_status()
     assert not any(status[name]["calibrated"] for name in ("step_size", "residuals", "checks"))
     log_means = []
-    for t, row in zip(stream.times[1800:2200], stream.values[1800:2200]):
+    for t, row in zip(stream.times[CALIBRATED:CALIBRATED + 400], stream.values[CALIBRATED:CALIBRATED + 400]):
         reading = monitor.learn(t, row)
         if reading.observation is not None:
             log_means.append(reading.observation.log_means)
     monitor.capture(np.array(log_means))
     status = monitor.detector_status()
-    assert all(status[name]["calibrated"] for name in ("step_size", "residuals", "checks")), status
+    assert status["step_size"]["calibrated"] and status["checks"]["calibrated"], status
     assert status["residuals"]["sample"] == "a capture on request"
+    assert not status["residuals"]["calibrated"] and "calibrating the thresholds" in status["residuals"]["reason"]
+    for t, row in zip(stream.times[CALIBRATED + 400:split + 1200], stream.values[CALIBRATED + 400:split + 1200]):
+        monitor.learn(t, row)
+    status = monitor.detector_status()
+    assert status["residuals"]["calibrated"], status
+    assert status["residuals"]["sample"].startswith("a capture on request and ")
 
 
 def test_too_short_a_healthy_span_says_why():
@@ -190,3 +210,60 @@ def test_too_short_a_healthy_span_says_why():
     assert status["step_size"]["calibrated"] and status["checks"]["calibrated"]
     assert not status["residuals"]["calibrated"] and "at least 2 are needed" in status["residuals"]["reason"]
     json.dumps(status)
+
+
+def synthetic_monitor(**params):
+    names = ["a", "b", "c", "d"]
+    pipeline = HordePipeline([0.0] * 4, [1.0] * 4, EngineProfile(prototypes=200), names, snapshot_every=20,
+                             max_gap_s=60.0)
+    policy = BaselinePolicy(names, StepSizeDivergence(window=3, threshold=6.0), warmup_steps=200, span_steps=400)
+    return HordeMonitor(pipeline, policy, residuals_for(pipeline, window_s=10.0), checks_for(pipeline), **params)
+
+
+def healthy_row(rng, k):
+    return 0.5 + 0.1 * np.sin(k / 7 + np.arange(4)) + rng.normal(0, 0.01, 4)
+
+
+def test_the_residuals_go_on_calibrating_for_their_span_of_healthy_device_time_gaps_not_counted():
+    rng = np.random.default_rng(0)
+    monitor = synthetic_monitor(residual_calibration_s=200.0, settle_s=50.0)
+    at_once = synthetic_monitor(residual_calibration_s=0.0)
+    t = 0.0
+    for k in range(640):  # the baseline is fitted at step 620
+        row = healthy_row(rng, k)
+        monitor.learn(t, row), at_once.learn(t, row)
+        t += 1.0
+    assert at_once.detector_status()["residuals"]["calibrated"]  # 0: from the sample alone, as before
+    status = monitor.detector_status()["residuals"]
+    assert not status["calibrated"] and "calibrating the thresholds" in status["reason"]
+    assert not np.any(np.isfinite(monitor.residuals.thresholds))
+    for k in range(640, 740):
+        monitor.learn(t, healthy_row(rng, k))
+        t += 1.0
+    state = json.loads(json.dumps(monitor.state_dict(), allow_nan=False))  # mid-calibration, through JSON
+    healthy_s = state["residual_extension"]["healthy_s"]
+    assert 100.0 <= healthy_s < 200.0
+    t += 3600.0  # an hour's gap, then the settling time: neither counts
+    for k in range(740, 800):
+        reading = monitor.learn(t, healthy_row(rng, k))
+        t += 1.0
+        if reading.conditions is not None:
+            assert reading.conditions == []  # not judged while calibrating
+    assert monitor.pipeline.gaps == 1
+    extension = monitor.state_dict()["residual_extension"]
+    assert extension is not None and extension["healthy_s"] <= healthy_s + 20.0
+    restored = synthetic_monitor(residual_calibration_s=200.0, settle_s=50.0)
+    restored.pipeline.load_learning_state(monitor.pipeline.horde.state_dict(), monitor.pipeline.last_active,
+                                          monitor.pipeline.stream_state())
+    restored.load_state_dict(json.loads(json.dumps(monitor.state_dict(), allow_nan=False)))
+    for k in range(800, 960):
+        row = healthy_row(rng, k)
+        a, b = monitor.learn(t, row), restored.learn(t, row)
+        assert a.conditions == b.conditions
+        t += 1.0
+    status = monitor.detector_status()["residuals"]
+    assert status["calibrated"] and status["extended_s"] >= 200.0, status
+    assert status == restored.detector_status()["residuals"]
+    assert np.all(np.isfinite(monitor.residuals.thresholds))
+    monitor.reset(monitor.pipeline.steps)
+    assert monitor.state_dict()["residual_extension"] is None

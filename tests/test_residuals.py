@@ -356,3 +356,27 @@ def test_frozen_bad_parameters_are_named():
     fitted, _, _ = two_state_monitor(n=7)
     with pytest.raises(ValueError, match="before fit"):
         fitted.groups = [[0, 1, 2], [3, 4, 5, 6]]
+
+
+def test_no_sensor_s_spread_scale_is_below_the_median_sensor_s_by_default():
+    rng = np.random.default_rng(3)
+    quiet = np.ones(N)
+    quiet[4] = 0.3  # one GVF's spread varies much less than the others' while healthy
+    healthy = rng.normal(0.0, 1.0, (40, 2, N)) * quiet * np.array([[0.01], [0.05]])
+    default = TDResidualMonitor(N).fit(healthy)
+    median = np.median(healthy.std(axis=0), axis=1)
+    assert default.scale[1, 4] == pytest.approx(median[1]) and np.all(default.scale[1] >= median[1] - 1e-15)
+    assert default.scale[0, 4] == pytest.approx(healthy[:, 0, 4].std())  # the mean's own (0.3 > 0.1 x median)
+    loose = TDResidualMonitor(N, spread_min_relative_scale=0.1).fit(healthy)
+    assert loose.scale[1, 4] == pytest.approx(healthy[:, 1, 4].std())
+    with pytest.raises(ValueError, match="spread_min_relative_scale"):
+        TDResidualMonitor(N, spread_min_relative_scale=1.5)
+
+
+def test_a_state_saved_before_the_spread_floor_existed_loads():
+    monitor, rng, steps = fitted_monitor()
+    state = monitor.state_dict()
+    del state["spread_min_relative_scale"]
+    again = TDResidualMonitor.from_state_dict(state)
+    assert again.spread_min_relative_scale == 0.1  # what that state was fitted under
+    assert np.array_equal(again.scale, monitor.scale)
