@@ -29,7 +29,7 @@ from engine.datasets import CsvDialect, MissingValueHold, SensorStream, fill_mis
 from engine.alerting import AlertBook, Transition
 from engine.detection import TailCalibration
 from engine.faults import Broken, Stuck
-from engine.monitoring import DETECTOR_KINDS, HordeMonitor
+from engine.monitoring import MONITOR_KINDS, HordeMonitor
 from engine.mpl import JOINTS, MPL_SENSORS, SENSOR_GROUPS, SENSOR_NAMES, STEP_SECONDS, MPLSession
 from engine.profile import EngineProfile
 
@@ -301,8 +301,8 @@ class MonitoredStream:
                     self.statistics.append(None if score is None else score.statistics.copy())
                 if self.raw is not None:
                     self.block_log_std.append(self.raw.block_log_std())
-                if score is not None:  # as the learner: the lifecycle runs at every scored snapshot
-                    made = self.book.observe(policy.conditions(score), DETECTOR_KINDS, observation.t)
+                if reading.conditions is not None:  # as the learner: every detector's conditions, each snapshot
+                    made = self.book.observe(reading.conditions, MONITOR_KINDS, observation.t)
                     self.transitions.extend(made)
                     keys = firing_keys(made)
                     if keys:
