@@ -566,8 +566,9 @@ class HordewatchDetector(HordeDetector):
     what the service would alert.
 
     Calibration stretch only. The residuals and checks calibrate themselves on the step-size baseline's
-    healthy sample (rows ``[warmup_steps, baseline_step)``), thresholds included, as the service does; the
-    suite sets nothing of theirs. The step-size threshold is set as ``horde``'s (what ``hordewatch
+    healthy sample (rows ``[warmup_steps, baseline_step)``), the residuals also on the
+    ``residual_calibration_s`` (600 s) of device time after it, thresholds included, as the service does;
+    the suite sets nothing of theirs. The step-size threshold is set as ``horde``'s (what ``hordewatch
     calibrate`` on a healthy recording gives): on rows ``[baseline_step, split)``. The largest residual
     ``|z|`` per component on those rows is recorded (``info``) against the self-calibrated thresholds: the
     margin a device's own sample leaves, measured out of sample but still on calibration rows.
