@@ -62,27 +62,6 @@ def _migrate(settings: Settings) -> None:
     upgrade(settings.resolved_database_url)
 
 
-#: ``HORDEWATCH_LOCAL_WORKERS``: on SQLite, how many ``hordewatch worker`` processes ``serve`` starts and
-#: supervises (the server then learns nothing itself); ``auto``: one per core; 0 (the default): none,
-#: the server's own learner threads learn (``HORDEWATCH_LEARNERS``). Ignored on Postgres, where workers
-#: are started on their own (any number, any host).
-LOCAL_WORKERS_VARIABLE = "HORDEWATCH_LOCAL_WORKERS"
-
-
-def _local_workers_setting() -> int | None:
-    """The local-workers setting: None (auto: one per core), 0 (none) or N."""
-    raw = os.environ.get(LOCAL_WORKERS_VARIABLE, "0").strip().lower()
-    if raw in ("auto", ""):
-        return None
-    try:
-        value = int(raw)
-    except ValueError:
-        raise SystemExit(f"hordewatch: {LOCAL_WORKERS_VARIABLE} must be 'auto' or a number of workers, got {raw!r}")
-    if value < 0:
-        raise SystemExit(f"hordewatch: {LOCAL_WORKERS_VARIABLE} must be 'auto' or >= 0, got {value}")
-    return value
-
-
 def cmd_serve(args: argparse.Namespace) -> None:
     overrides = {key: value for key, value in (("host", args.host), ("port", args.port)) if value is not None}
     settings = Settings(**overrides) if overrides else get_settings()
@@ -92,9 +71,9 @@ def cmd_serve(args: argparse.Namespace) -> None:
     from app.ops.shutdown import GracefulServer
 
     workers = None
-    setting = _local_workers_setting()
+    setting = settings.local_workers
     if settings.resolved_database_url.startswith("sqlite") and setting != 0 and settings.learners == "in-process":
-        count = local_worker_count(setting)
+        count = local_worker_count(None if setting == "auto" else setting)
         settings = settings.model_copy(update={"learners": "external"})
         workers = LocalWorkers(count, worker_environment(dict(os.environ), settings.resolved_database_url),
                                settings.worker_stop_seconds)

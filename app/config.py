@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import (Field, SecretStr, ValidationError, ValidatorFunctionWrapHandler, create_model, field_validator,
                       model_validator)
@@ -169,6 +169,11 @@ class Settings(EngineSettings):
     learn_interval_seconds: float = Field(
         0.5, ge=0, description="Pause of a caught-up learner before it reads the log again (batches "
         "its database writes; predictions lag by up to this much, acks not at all).")
+    derived_gather_seconds: float = Field(
+        0.1, ge=0, description="The learners of one process commit their derived rows (predictions, snapshots, "
+        "baselines, alerts) together: the process's derived writer gathers them for up to this long, then "
+        "commits them in one transaction, each device's write still checked against its lease (0: commit "
+        "what is waiting at once).")
     max_gap_seconds: float = Field(
         60.0, gt=0, description="The floor of the gap limit: a reading more than max(this, 10 x the device's "
         "measured sample period) seconds (device time) after the previous learned one starts a new episode: no "
@@ -195,6 +200,11 @@ class Settings(EngineSettings):
     worker_poll_seconds: float = Field(
         1.0, gt=0, description="How often a worker renews its leases and claims free or expired ones "
         "(keep it well below lease_seconds).")
+    local_workers: Annotated[int, Field(ge=0)] | Literal["auto"] = Field(
+        0, description="On SQLite, how many `hordewatch worker` processes `hordewatch serve` starts and "
+        "supervises (restarted when one dies, stopped with the server); the server then learns nothing itself. "
+        "'auto': one per core; 0: none, the server's own learner threads learn. Not used on Postgres, where "
+        "workers are started on their own (any number, any host).")
     worker_stop_seconds: float = Field(
         4.0, gt=0, description="On SIGTERM, longest wait for a worker's final checkpoints before its leases "
         "are released anyway.")

@@ -112,6 +112,40 @@ def check_fence(session: Session, device_id: int, owner: str, epoch: int) -> Non
     raise LeaseLost(device_id, owner, epoch, found.owner if found else None, found.epoch if found else None)
 
 
+def check_fences(session: Session, fences: list[Fence]) -> dict[int, LeaseLost | None]:
+    """:func:`check_fence` for many devices in one statement or two (a process's group commit of
+    derived writes): by device id, None where the lease is still the fence's (owner, epoch), else
+    the :class:`LeaseLost` to raise. The held leases stay locked until the transaction ends, as
+    with :func:`check_fence` (SQLite: the no-op ``UPDATE`` takes the write lock; Postgres: the
+    device rows ``FOR KEY SHARE``, then the leases ``FOR SHARE``, in device order)."""
+    if not fences:
+        return {}
+    wanted = {fence.device_id: fence for fence in fences}
+    if len(wanted) != len(fences):
+        raise ValueError("one fence per device")
+    ids = sorted(wanted)
+    if _dialect(session) == "sqlite":
+        rows = session.execute(
+            update(Lease).where(Lease.device_id.in_(ids)).values(epoch=Lease.epoch)
+            .returning(Lease.device_id, Lease.owner, Lease.epoch)
+            .execution_options(synchronize_session=False)).all()
+    else:
+        session.execute(select(Device.id).where(Device.id.in_(ids)).order_by(Device.id)
+                        .with_for_update(read=True, key_share=True))
+        rows = session.execute(select(Lease.device_id, Lease.owner, Lease.epoch).where(Lease.device_id.in_(ids))
+                               .order_by(Lease.device_id).with_for_update(read=True)).all()
+    found = {device_id: (owner, epoch) for device_id, owner, epoch in rows}
+    results: dict[int, LeaseLost | None] = {}
+    for device_id, fence in wanted.items():
+        owner, epoch = found.get(device_id, (None, None))
+        if owner == fence.owner and epoch == fence.epoch:
+            results[device_id] = None
+        else:
+            results[device_id] = LeaseLost(device_id, fence.owner, fence.epoch, owner,
+                                           epoch if device_id in found else None)
+    return results
+
+
 # --------------------------------------------------------------------------- leases
 def ensure_leases(session: Session) -> int:
     """Give every device without a lease row a free one (epoch 0); returns how many were added."""

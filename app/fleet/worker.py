@@ -26,6 +26,7 @@ import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 import uuid
@@ -141,6 +142,10 @@ class FleetWorker:
 
     # ------------------------------------------------------------------ the process
     def run(self) -> None:
+        # As in the server (app.runtime): many learner threads run numpy in short GIL-releasing
+        # calls; a short switch interval gives the GIL back sooner to the thread that holds the
+        # database's write lock (the derived writer), so that the lock is held for less time.
+        sys.setswitchinterval(self.settings.gil_switch_interval_s)
         warm_up_engine()
         self.notifier.start()
         if self.engine.dialect.name == "postgresql":

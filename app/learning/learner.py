@@ -54,9 +54,12 @@ from app.fleet.service import LeaseLost
 from app.ingest.models import VALUES_DTYPE, Reading
 from app.learning import checkpoints
 from app.learning.checkpoints import ChainPosition, CheckpointInfo
+from app.learning.derived import DerivedWriter
 from app.monitoring import service as monitoring
 from app.monitoring.detection import monitor_for
 from app.monitoring.histograms import HistogramBins
+from app.ops.stages import TOTALS as STAGES
+from app.ops.stages import clock
 from engine.monitoring import MONITOR_KINDS, BaselinePolicy, HordeMonitor
 from engine.pipeline import HordePipeline
 from engine.profile import EngineProfile
@@ -91,8 +94,10 @@ class DeviceLearner:
     def __init__(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict,
                  settings: Settings, session_factory: sessionmaker[Session],
                  on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None,
-                 fence: Callable[[Session], None] | None = None):
+                 fence: Callable[[Session], None] | None = None, derived_writer: DerivedWriter | None = None):
         self.device_id = device_id
+        # Commits the derived rows of each chunk with other learners' (None: in a transaction of its own).
+        self.derived_writer = derived_writer
         # Called inside every writing transaction, before it writes (invariant 6); None: no check.
         self.fence = fence
         self.writes_refused = 0
@@ -293,12 +298,14 @@ class DeviceLearner:
         """Learn the next chunk of the log: None if there was nothing, "full" if the chunk was full."""
         monitor, pipeline = self.monitor, self.monitor.pipeline
         after = -1 if self.learned_seq is None else self.learned_seq
+        reading_started = clock()
         with self.session_factory() as session:
             rows = session.execute(
                 select(Reading.seq, Reading.t, Reading.values)
                 .where(Reading.device_id == self.device_id, Reading.seq > after)
                 .order_by(Reading.seq).limit(self.settings.learn_chunk_readings)
             ).all()
+        learn_started = STAGES.since("read_log", reading_started, len(rows))
         if not rows:
             if self.state == "replaying":
                 self.state = "learning"
@@ -329,10 +336,10 @@ class DeviceLearner:
                     judged.append((float(t), row, observation, version, reading.conditions))
         self.learn_seconds_total += time.perf_counter() - started
         self.steps_learned_total += pipeline.steps - steps_before
-        transitions: list[AlertTransition] = []
-        with self.session_factory() as session:
-            self._check_fence(session)
-            monitoring.store_derived(session, predictions, snapshots)
+        STAGES.since("learn", learn_started, len(rows))
+
+        def write_judged(session: Session) -> list[AlertTransition]:
+            transitions: list[AlertTransition] = []
             for device_t, row, observation, version, conditions in judged:  # in order: alerts run on device time
                 if observation is not None and observation.fitted is not None:
                     step_from, t_from = observation.sample_from
@@ -343,7 +350,23 @@ class DeviceLearner:
                         session, self.device_id, conditions, set(MONITOR_KINDS), device_t=device_t, now=utc_now(),
                         pending_seconds=self.settings.alert_pending_seconds,
                         resolve_seconds=self.settings.alert_resolve_seconds)
-            session.commit()
+            return transitions
+
+        transitions: list[AlertTransition] = []
+        if not (predictions or snapshots or judged):
+            pass  # nothing derived (every reading skipped, or predictions thinned out): no transaction
+        elif self.derived_writer is not None:
+            # Committed with the other learners' derived writes (app.learning.derived), fenced per device.
+            transitions = self.derived_writer.submit(self.fence, write_judged if judged else None, len(rows),
+                                                     predictions, snapshots)
+        else:
+            writing = clock()
+            with self.session_factory() as session:
+                self._check_fence(session)
+                monitoring.store_derived(session, predictions, snapshots)
+                transitions = write_judged(session)
+                session.commit()
+            STAGES.since("derived", writing, len(rows))
         if transitions and self.on_alert_transitions is not None:
             self.on_alert_transitions(transitions)
         self._checkpoint_if_due(by_time=False)
@@ -427,6 +450,7 @@ class DeviceLearner:
         # Only this thread changes the model, so nothing is learned between the encoding and
         # mark_saved below: the rows counted from there are those changed after this checkpoint.
         pipeline, base = self.monitor.pipeline, self._checkpoint_base
+        started = clock()
         with self.model_lock:
             encoded = checkpoints.encode_next(pipeline, base, self.settings.checkpoint_full_every, self.learned_seq)
             kind = encoded.kind
@@ -449,6 +473,7 @@ class DeviceLearner:
             info.id, 0 if info.kind == checkpoints.FULL else base.deltas_since_full + 1)
         self._last_checkpoint_steps = steps
         self._last_checkpoint_time = time.monotonic()
+        STAGES.since("checkpoint", started)
         return info
 
     def _prune_if_due(self) -> None:

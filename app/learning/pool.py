@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.alerts.service import AlertTransition
 from app.config import Settings
+from app.learning.derived import DerivedWriter
 from app.learning.learner import DeviceLearner
 from engine.coding import SelectiveKanervaCoder
 from engine.horde import Horde
@@ -49,13 +50,15 @@ class LearnerPool:
         self.on_alert_transitions = on_alert_transitions
         self._learners: dict[int, DeviceLearner] = {}
         self._lock = threading.Lock()
+        # Every learner of this pool commits its derived rows through this one writer (group commits).
+        self.derived_writer = DerivedWriter(session_factory, settings.derived_gather_seconds)
 
     def start(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict,
               fence: Callable[[Session], None] | None = None) -> DeviceLearner:
         """Start a device's learner; ``fence``: checked in each of its writing transactions (a worker's lease)."""
         with self._lock:
             learner = DeviceLearner(device_id, sensors, profile, self.settings, self.session_factory,
-                                    self.on_alert_transitions, fence=fence)
+                                    self.on_alert_transitions, fence=fence, derived_writer=self.derived_writer)
             self._learners[device_id] = learner
         learner.start()
         return learner
@@ -113,3 +116,4 @@ class LearnerPool:
             learner.begin_stop()
         for learner in learners:
             learner.stop()
+        self.derived_writer.stop()  # after the learners: their last chunks' rows go through it

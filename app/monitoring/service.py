@@ -200,12 +200,18 @@ def snapshot_row(device_id: int, seq: int, snapshot: StepSizes, observation: Obs
     }
 
 
+_PREDICTIONS_INSERT = insert(Prediction.__table__)
+_SNAPSHOTS_INSERT = insert(StepSizeSnapshot.__table__)
+
+
 def store_derived(session: Session, predictions: list[dict], snapshots: list[dict]) -> None:
     """Insert prediction and snapshot rows (from :func:`prediction_row`, :func:`snapshot_row`)."""
+    # Core's executemany on the tables in the session's transaction, not the ORM's bulk insert
+    # (its per-row Python, annotations and the mapper's parameters, was most of a learner's writes).
     if predictions:
-        session.execute(insert(Prediction), predictions)
+        session.connection().execute(_PREDICTIONS_INSERT, predictions)
     if snapshots:
-        session.execute(insert(StepSizeSnapshot), snapshots)
+        session.connection().execute(_SNAPSHOTS_INSERT, snapshots)
 
 
 def forget_derived_after(session: Session, device_id: int, seq: int) -> None:

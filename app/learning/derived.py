@@ -1,0 +1,174 @@
+"""One transaction for the derived writes of many learners: a process's group commit of
+predictions, step-size snapshots, baselines and alerts.
+
+Each learner used to commit its chunk's derived rows on its own: two transactions a second per
+device at the default cadence, each with its fsync (SQLite: its turn at the one write lock, for
+which the log writer queued; 400 devices were 800 commits a second). A :class:`DerivedWriter` thread
+takes the writes learners hand it (:meth:`DerivedWriter.submit`, which blocks the learner until
+its rows are committed or refused), gathers them for up to ``gather_seconds`` and commits them
+together.
+
+Fencing is kept per device: a write is a ``fence`` (the learner's lease check, raising
+:class:`app.fleet.service.LeaseLost`), its rows (predictions, snapshots) and a ``body`` (baselines,
+alerts). In the shared transaction every fence is checked first, before anything is written
+(the leases of all devices in one statement, :func:`app.fleet.service.check_fences`); a refused
+fence drops that write alone, and the lease rows the others checked stay locked until the shared
+commit (Postgres ``FOR SHARE``, SQLite the write lock), exactly as in a transaction of their own.
+Then the accepted writes' rows go in one executemany per table, then their bodies in order. Anything else failing inside the shared transaction rolls it back
+whole, and each write is tried again in a transaction of its own, so that one learner's failure
+is its own.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.fleet.service import Fence, LeaseLost, check_fences
+from app.monitoring.service import store_derived
+from app.ops.stages import TOTALS as STAGES
+from app.ops.stages import clock
+
+log = logging.getLogger("hordewatch.learner")
+
+
+@dataclass
+class _Write:
+    fence: Callable[[Session], None] | None
+    body: Callable[[Session], Any] | None
+    readings: int
+    predictions: list[dict]
+    snapshots: list[dict]
+    done: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
+
+
+class DerivedWriter:
+    """A thread that commits learners' derived writes in shared transactions."""
+
+    def __init__(self, session_factory: sessionmaker[Session], gather_seconds: float, max_batch: int = 1000):
+        self.session_factory = session_factory
+        self.gather_seconds = gather_seconds
+        self.max_batch = max_batch
+        self._queue: queue.SimpleQueue[_Write | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="derived-writer", daemon=True)
+        self._started = False
+        self._stopped = False
+        self._lock = threading.Lock()
+        self.commits = 0
+        self.writes = 0
+
+    def submit(self, fence: Callable[[Session], None] | None, body: Callable[[Session], Any] | None,
+               readings: int = 0, predictions: list[dict] = (), snapshots: list[dict] = ()) -> Any:
+        """Commit ``predictions`` and ``snapshots`` (rows of :func:`app.monitoring.service.store_derived`),
+        then ``body``, after ``fence``, with the other learners' writes; returns what ``body``
+        returned, or raises what the fence, the body or the commit raised."""
+        write = _Write(fence, body, readings, list(predictions), list(snapshots))
+        with self._lock:
+            if self._stopped:  # a learner still running after its pool stopped: a transaction of its own
+                value, error = self._alone(write)
+                if error is not None:
+                    raise error
+                return value
+            if not self._started:
+                self._started = True
+                self._thread.start()
+        self._queue.put(write)
+        return write.done.result()
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopped = True
+            if not self._started:
+                return
+        self._queue.put(None)
+        self._thread.join()
+
+    # ------------------------------------------------------------------ the thread
+    def _run(self) -> None:
+        stopping = False
+        while not stopping:
+            first = self._queue.get()
+            if first is None:
+                break
+            batch = [first]
+            deadline = time.monotonic() + self.gather_seconds
+            while len(batch) < self.max_batch:
+                wait = deadline - time.monotonic()
+                try:
+                    write = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if write is None:
+                    stopping = True
+                    break
+                batch.append(write)
+            self._commit(batch)
+
+    def _commit(self, batch: list[_Write]) -> None:
+        started = clock()
+        try:
+            results = self._together(batch)
+        except Exception as error:
+            if len(batch) == 1:
+                results = [(None, error)]
+            else:  # someone's body failed, or the commit: each on its own, so that it is its own failure
+                log.info("derived writes of %d learners retried one by one: %s: %s", len(batch),
+                         type(error).__name__, error)
+                results = [self._alone(write) for write in batch]
+        self.commits += 1
+        self.writes += len(batch)
+        STAGES.since("derived", started, sum(write.readings for write in batch))
+        for write, (value, error) in zip(batch, results):
+            if error is None:
+                write.done.set_result(value)
+            else:
+                write.done.set_exception(error)
+
+    def _together(self, batch: list[_Write]) -> list[tuple[Any, BaseException | None]]:
+        refused: dict[int, BaseException] = {}
+        with self.session_factory() as session:
+            # The fences first, before anything is written: the leases' (owner, epoch) of every
+            # device in one check (one statement on SQLite, two on Postgres), locked until the commit.
+            batched, alone = {}, []
+            for index, write in enumerate(batch):
+                fence = write.fence
+                if isinstance(fence, Fence) and fence.device_id not in batched:
+                    batched[fence.device_id] = (index, fence)
+                elif fence is not None:  # another kind of check, or a second learner of a device
+                    alone.append(index)
+            checked = check_fences(session, [fence for _, fence in batched.values()])
+            for device_id, (index, _) in batched.items():
+                if checked[device_id] is not None:
+                    refused[index] = checked[device_id]
+            for index in alone:
+                try:
+                    batch[index].fence(session)
+                except LeaseLost as error:
+                    refused[index] = error
+            accepted = [write for index, write in enumerate(batch) if index not in refused]
+            # Every accepted learner's rows in one executemany per table, then the rest in order.
+            store_derived(session, [row for write in accepted for row in write.predictions],
+                          [row for write in accepted for row in write.snapshots])
+            values = {index: write.body(session) if write.body is not None else None
+                      for index, write in enumerate(batch) if index not in refused}
+            session.commit()
+        return [(None, refused[index]) if index in refused else (values[index], None) for index in range(len(batch))]
+
+    def _alone(self, write: _Write) -> tuple[Any, BaseException | None]:
+        try:
+            with self.session_factory() as session:
+                if write.fence is not None:
+                    write.fence(session)
+                store_derived(session, write.predictions, write.snapshots)
+                value = write.body(session) if write.body is not None else None
+                session.commit()
+            return value, None
+        except Exception as error:
+            return None, error
