@@ -29,7 +29,7 @@ from engine.datasets import CsvDialect, MissingValueHold, SensorStream, fill_mis
 from engine.alerting import AlertBook, Transition
 from engine.detection import TailCalibration
 from engine.faults import Broken, Stuck
-from engine.monitoring import MONITOR_KINDS, HordeMonitor
+from engine.monitoring import DETECTOR_KINDS, MONITOR_KINDS, HordeMonitor
 from engine.mpl import JOINTS, MPL_SENSORS, SENSOR_GROUPS, SENSOR_NAMES, STEP_SECONDS, MPLSession
 from engine.profile import EngineProfile
 
@@ -244,16 +244,22 @@ class MonitoredStream:
                  keep_statistics: bool = False, chunk: int = 2048):
         self.monitor, self.book, self.raw = monitor, book, raw
         self.keep_statistics, self.chunk = keep_statistics, chunk
+        self.step_size_only = False  # True: alerts from the step-size conditions alone
         self.index = 0  # next reading's index in the stream
         self._empty_records()
 
     @classmethod
-    def for_benchmark(cls, config: BenchConfig, raw: bool = True, keep_statistics: bool = False) -> "MonitoredStream":
-        """A new MPL device under ``config``, with the shipped calibration (and the raw baselines)."""
+    def for_benchmark(cls, config: BenchConfig, raw: bool = True, keep_statistics: bool = False,
+                      step_size_only: bool = False) -> "MonitoredStream":
+        """A new MPL device under ``config``, with the shipped calibration (and the raw baselines).
+        Its alerts are every detector's, as the service's (``step_size_only``: the step-size
+        detector's alone, what the step-size benchmark re-judges from the recorded snapshots)."""
         settings = config.settings()
-        return cls(monitor_for(MPL_SENSOR_SPECS, settings, config.profile),
-                   AlertBook(settings.alert_pending_seconds, settings.alert_resolve_seconds),
-                   RawBaselines(config, len(SENSOR_NAMES)) if raw else None, keep_statistics)
+        device = cls(monitor_for(MPL_SENSOR_SPECS, settings, config.profile),
+                     AlertBook(settings.alert_pending_seconds, settings.alert_resolve_seconds),
+                     RawBaselines(config, len(SENSOR_NAMES)) if raw else None, keep_statistics)
+        device.step_size_only = bool(step_size_only)
+        return device
 
     def _empty_records(self) -> None:
         self.snapshots: list[tuple[int, float, float | None, float | None, int | None]] = []
@@ -301,8 +307,12 @@ class MonitoredStream:
                     self.statistics.append(None if score is None else score.statistics.copy())
                 if self.raw is not None:
                     self.block_log_std.append(self.raw.block_log_std())
-                if reading.conditions is not None:  # as the learner: every detector's conditions, each snapshot
+                if self.step_size_only:
+                    made = (self.book.observe(policy.conditions(score), DETECTOR_KINDS, observation.t)
+                            if score is not None else [])
+                else:  # as the learner: every detector's conditions, at each snapshot
                     made = self.book.observe(reading.conditions, MONITOR_KINDS, observation.t)
+                if made:
                     self.transitions.extend(made)
                     keys = firing_keys(made)
                     if keys:
@@ -392,7 +402,9 @@ def run_session(config: BenchConfig, seed: int, hours: float, faults: list[Fault
         n_healthy = stream.n_steps
         hours = n_healthy * config.step_s / 3600
     times, values = stream.times, stream.values
-    device = MonitoredStream.for_benchmark(config)
+    # The step-size benchmark: its methods and its re-judging of the recorded snapshots are the
+    # step-size detector's (the fault suite, bench/detection_suite.py, judges every detector).
+    device = MonitoredStream.for_benchmark(config, step_size_only=True)
     branches, steps, position = [], 0, 0
     for fault in sorted(faults, key=lambda fault: fault.onset):
         device.learn(times[position:fault.onset], values[position:fault.onset])
