@@ -52,7 +52,11 @@ def make_engine(settings: Settings) -> Engine:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         # Many learner threads and one log writer share the file: WAL lets readers run
         # beside the single writer, and the busy timeout makes writers queue, not fail.
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 60})
+        # The pool: a connection for each thread that reads at once (a worker's hundred learner
+        # threads read the log every learn interval), never a wait for one; beyond 32 they are
+        # opened and closed as needed (an SQLite connection is cheap to open).
+        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 60},
+                               pool_size=32, max_overflow=-1)
         synchronous = settings.sqlite_synchronous
 
         @event.listens_for(engine, "connect")

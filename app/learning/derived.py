@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.fleet.service import Fence, LeaseLost, check_fences
@@ -60,6 +61,8 @@ class DerivedWriter:
         self._thread = threading.Thread(target=self._run, name="derived-writer", daemon=True)
         self._started = False
         self._stopped = False
+        self._busy = False  # True while a shared transaction is open
+        self._connection = None  # the writer thread's own (see _session)
         self._lock = threading.Lock()
         self.commits = 0
         self.writes = 0
@@ -89,6 +92,9 @@ class DerivedWriter:
                 return
         self._queue.put(None)
         self._thread.join()
+        if self._connection is not None:
+            self._connection.close()
+            self._connection = None
 
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
@@ -111,17 +117,39 @@ class DerivedWriter:
                 batch.append(write)
             self._commit(batch)
 
+    def wait_quiet(self, timeout: float = 1.0) -> None:
+        """Called by a learner before its next chunk: wait while a shared transaction is open.
+
+        The transaction holds the database's write lock (SQLite: the whole database's, which the
+        log writer of the server needs for every acknowledgement); each of its statements gives
+        the GIL up and must win it back from every learner thread that is computing, so with a
+        hundred of them it held the lock for most of each second. Learners that start no chunk
+        meanwhile leave the GIL to it (one in the middle of a chunk finishes it)."""
+        deadline = None
+        while self._busy:  # a plain flag and short sleeps: an Event's lock, taken by a hundred
+            # waiters at each set(), was contended enough to be half the writer's time
+            if deadline is None:
+                deadline = time.monotonic() + timeout
+            elif time.monotonic() >= deadline:
+                return
+            time.sleep(0.002)
+
     def _commit(self, batch: list[_Write]) -> None:
         started = clock()
+        self._busy = True
         try:
             results = self._together(batch)
         except Exception as error:
+            if isinstance(error, DBAPIError):  # the connection may be broken: a new one for what follows
+                self._drop_connection()
             if len(batch) == 1:
                 results = [(None, error)]
             else:  # someone's body failed, or the commit: each on its own, so that it is its own failure
                 log.info("derived writes of %d learners retried one by one: %s: %s", len(batch),
                          type(error).__name__, error)
                 results = [self._alone(write) for write in batch]
+        finally:
+            self._busy = False
         self.commits += 1
         self.writes += len(batch)
         STAGES.since("derived", started, sum(write.readings for write in batch))
@@ -131,9 +159,25 @@ class DerivedWriter:
             else:
                 write.done.set_exception(error)
 
+    def _session(self) -> Session:
+        """A session on this thread's own connection: the pool's are the learners' (a hundred learner
+        threads reading the log kept it empty, and the writer, holding the write lock, queued for one)."""
+        if self._connection is None or self._connection.invalidated or self._connection.closed:
+            self._connection = self.session_factory.kw["bind"].connect()
+        return Session(bind=self._connection, expire_on_commit=False)
+
+    def _drop_connection(self) -> None:
+        connection, self._connection = self._connection, None
+        if connection is not None:
+            try:
+                connection.invalidate()
+                connection.close()
+            except Exception:
+                pass
+
     def _together(self, batch: list[_Write]) -> list[tuple[Any, BaseException | None]]:
         refused: dict[int, BaseException] = {}
-        with self.session_factory() as session:
+        with self._session() as session:
             # The fences first, before anything is written: the leases' (owner, epoch) of every
             # device in one check (one statement on SQLite, two on Postgres), locked until the commit.
             batched, alone = {}, []
@@ -163,7 +207,7 @@ class DerivedWriter:
 
     def _alone(self, write: _Write) -> tuple[Any, BaseException | None]:
         try:
-            with self.session_factory() as session:
+            with self._session() as session:
                 if write.fence is not None:
                     write.fence(session)
                 store_derived(session, write.predictions, write.snapshots)
@@ -171,4 +215,6 @@ class DerivedWriter:
                 session.commit()
             return value, None
         except Exception as error:
+            if isinstance(error, DBAPIError):
+                self._drop_connection()
             return None, error

@@ -298,6 +298,8 @@ class DeviceLearner:
         """Learn the next chunk of the log: None if there was nothing, "full" if the chunk was full."""
         monitor, pipeline = self.monitor, self.monitor.pipeline
         after = -1 if self.learned_seq is None else self.learned_seq
+        if self.derived_writer is not None:
+            self.derived_writer.wait_quiet()  # not while the process's derived writes hold the write lock
         reading_started = clock()
         with self.session_factory() as session:
             rows = session.execute(
