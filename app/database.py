@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import fcntl
+import threading
 from datetime import datetime, timezone
 
 from sqlalchemy import DateTime, Engine, MetaData, create_engine, event
@@ -70,6 +72,51 @@ def make_engine(settings: Settings) -> Engine:
         return engine
     # One connection per learner thread at most, plus the log writer and the requests.
     return create_engine(url, pool_size=10, max_overflow=40, pool_pre_ping=True)
+
+
+class SqliteWriteGate:
+    """A lock file beside an SQLite database that its busiest writers (the readings-log writer, the
+    learners' derived writer) take, in every process, around each write transaction.
+
+    SQLite's own write lock makes a waiting writer sleep and retry (the busy handler: 1, 2, 5, 10,
+    15, 20, 25 ... 100 ms): one that comes a moment after another waits at least the next
+    sleep, and under load acks waited for those sleeps, not for the commits. ``flock`` queues in
+    the kernel and hands over at once. Writers that do not take the gate (lease polls, checkpoints,
+    REST) still queue through SQLite's lock as before, so the gate only orders, it guards nothing.
+    """
+
+    def __init__(self, database_path: str):
+        self.path = database_path + ".write-gate"
+        self._local = threading.local()
+
+    def __enter__(self):
+        handle = open(self.path, "a+b")
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        self._local.handle = handle
+        return self
+
+    def __exit__(self, *exc):
+        handle = self._local.handle
+        self._local.handle = None
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        handle.close()
+        return False
+
+
+class _NoGate:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def write_gate(engine: Engine):
+    """The :class:`SqliteWriteGate` of an SQLite file database, else a gate that does nothing."""
+    url = engine.url
+    if url.get_backend_name() == "sqlite" and url.database and url.database != ":memory:":
+        return SqliteWriteGate(url.database)
+    return _NoGate()
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:

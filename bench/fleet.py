@@ -4,7 +4,8 @@
 For each W (default 1 and 2) and each D it prints the acknowledged readings/s, ack latency
 p50/p99, frames never acknowledged, the learner lag at the end of the window (the largest
 over devices of readings stored but not yet learned, in seconds of readings) and the CPU use
-of the server and of the workers; "ok" means p99 ack <= 100 ms, nothing lost and a lag of at
+of the server, of the workers and of this process's simulated devices (the clients), and the
+load average (1 min) at the end of the window; "ok" means p99 ack <= 100 ms, nothing lost and a lag of at
 most 5 s (issue 13's bar). The last line per W is the most devices that were ok.
 
     python bench/fleet.py                                   # default engine, SQLite
@@ -91,10 +92,13 @@ async def run_level(server, workers, engine, devices, seconds: float, rate_hz: f
     stages_before = await asyncio.to_thread(ingest.fresh_stage_totals, stats_dir)
     pids = [server.process.pid] + [worker.process.pid for worker in workers]
     cpu_before, wall_before = [ingest.cpu_seconds(pid) for pid in pids], time.perf_counter()
+    own_before = os.times()
     start_at = time.perf_counter() + 0.5
     sent = await asyncio.gather(*[d.run(start_at + i / (rate_hz * len(devices)), seconds, rate_hz)
                                   for i, d in enumerate(devices)])
     wall = time.perf_counter() - wall_before
+    own = os.times()
+    clients_cpu = (own.user + own.system - own_before.user - own_before.system) / wall
     cpu = [(ingest.cpu_seconds(pid) - before) / wall for pid, before in zip(pids, cpu_before)]
     lag = await asyncio.to_thread(learner_lag, engine, [d.device_id for d in devices])
     latencies, acked = await ingest.settled_acks(devices)
@@ -102,7 +106,8 @@ async def run_level(server, workers, engine, devices, seconds: float, rate_hz: f
     return {"stage_lines": ingest.stage_lines(stages_before, stages_after, acked), "sustained": acked / seconds, "p50": statistics.median(latencies) if latencies else float("nan"),
             "p99": float(np.percentile(latencies, 99)) if latencies else float("nan"),
             "lost": sum(sent) - acked, "errors": sum(len(d.client.stats.errors) for d in devices),
-            "lag_s": lag / rate_hz, "cpu_server": cpu[0], "cpu_workers": sum(cpu[1:])}
+            "lag_s": lag / rate_hz, "cpu_server": cpu[0], "cpu_workers": sum(cpu[1:]), "cpu_clients": clients_cpu,
+            "load": os.getloadavg()[0]}
 
 
 async def bench_workers(args, n_workers: int, stream) -> int:
@@ -126,7 +131,7 @@ async def bench_workers(args, n_workers: int, stream) -> int:
           f"{make_url(database_url).get_backend_name()}; {args.seconds:.0f} s per level at {args.rate:g} Hz; "
           f"cores {os.cpu_count()}", flush=True)
     print(f"{'D':>4} {'offered/s':>9} {'acked/s':>8} {'p50 ms':>7} {'p99 ms':>7} {'lost':>5} {'errors':>6} "
-          f"{'lag s':>6} {'cpu srv':>7} {'cpu wrk':>7}  verdict", flush=True)
+          f"{'lag s':>6} {'cpu srv':>7} {'cpu wrk':>7} {'cpu cli':>7} {'load':>5}  verdict", flush=True)
     try:
         for level in args.devices:
             while len(devices) < level:
@@ -146,7 +151,8 @@ async def bench_workers(args, n_workers: int, stream) -> int:
             best = level if ok else best
             print(f"{level:>4} {level * args.rate:>9.0f} {result['sustained']:>8.1f} {result['p50'] * 1e3:>7.1f} "
                   f"{result['p99'] * 1e3:>7.1f} {result['lost']:>5} {result['errors']:>6} {result['lag_s']:>6.1f} "
-                  f"{result['cpu_server']:>7.0%} {result['cpu_workers']:>7.0%}  {'ok' if ok else 'BEHIND'}",
+                  f"{result['cpu_server']:>7.0%} {result['cpu_workers']:>7.0%} {result['cpu_clients']:>7.0%} "
+                  f"{result['load']:>5.1f}  {'ok' if ok else 'BEHIND'}",
                   flush=True)
             for line in result["stage_lines"]:
                 print(line, flush=True)

@@ -18,7 +18,7 @@ from sqlalchemy import func, insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.database import in_range, one_page, utc_now
+from app.database import in_range, one_page, utc_now, write_gate
 from app.devices.models import Device
 from app.ingest.models import VALUES_DTYPE, Reading, values_or_null
 from app.ingest.protocol import ErrorCode, FrameError, Frames
@@ -139,8 +139,9 @@ class ReadingLogWriter:
         # small group commit's CPU (measured: 104 against 64 us per row at 4 rows per commit).
         if self._connection is None:
             self._connection = self.session_factory.kw["bind"].connect()
+            self._gate = write_gate(self._connection.engine)
         try:
-            with self._connection.begin():
+            with self._gate, self._connection.begin():
                 self._connection.execute(_READINGS_INSERT, rows)
         except IntegrityError:
             raise  # rolled back; the connection is fine

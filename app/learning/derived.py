@@ -32,6 +32,7 @@ from typing import Any, Callable
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.database import write_gate
 from app.fleet.service import Fence, LeaseLost, check_fences
 from app.monitoring.service import store_derived
 from app.ops.stages import TOTALS as STAGES
@@ -164,6 +165,7 @@ class DerivedWriter:
         threads reading the log kept it empty, and the writer, holding the write lock, queued for one)."""
         if self._connection is None or self._connection.invalidated or self._connection.closed:
             self._connection = self.session_factory.kw["bind"].connect()
+            self._gate = write_gate(self._connection.engine)
         return Session(bind=self._connection, expire_on_commit=False)
 
     def _drop_connection(self) -> None:
@@ -177,7 +179,7 @@ class DerivedWriter:
 
     def _together(self, batch: list[_Write]) -> list[tuple[Any, BaseException | None]]:
         refused: dict[int, BaseException] = {}
-        with self._session() as session:
+        with self._session() as session, self._gate:
             # The fences first, before anything is written: the leases' (owner, epoch) of every
             # device in one check (one statement on SQLite, two on Postgres), locked until the commit.
             batched, alone = {}, []
