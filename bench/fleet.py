@@ -80,9 +80,13 @@ def learner_lag(engine, device_ids: list[int]) -> int:
     return max((top - learned.get(device_id, -1) for device_id, top in stored.items()), default=0)
 
 
-def all_leased(engine, n: int) -> bool:
+def all_leased(engine, n: int, n_workers: int = 1) -> bool:
+    """Every device leased and the leases balanced (no worker above its fair share, so that no
+    handover, with its final checkpoint, falls into the measured window)."""
     with engine.connect() as connection:
-        return connection.scalar(select(func.count()).select_from(Lease).where(Lease.owner.is_not(None))) >= n
+        held = dict(connection.execute(select(Lease.owner, func.count()).where(Lease.owner.is_not(None))
+                                       .group_by(Lease.owner)).all())
+    return sum(held.values()) >= n and max(held.values(), default=0) <= -(-n // n_workers)
 
 
 async def run_level(server, workers, engine, devices, seconds: float, rate_hz: float, stats_dir: Path) -> dict:
@@ -138,8 +142,9 @@ async def bench_workers(args, n_workers: int, stream) -> int:
                 created, token = server.create_device()
                 devices.append(ingest.SimulatedDevice(server, created, token, stream, offset=len(devices) * 997))
             deadline = time.monotonic() + 60
-            while not all_leased(engine, level) and time.monotonic() < deadline:
+            while not all_leased(engine, level, n_workers) and time.monotonic() < deadline:
                 await asyncio.sleep(0.2)
+            await asyncio.sleep(2.0)  # the new learners' restore and first chunks, outside the window
             try:
                 result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate,
                                          stats_dir)

@@ -212,7 +212,7 @@ async def bench(args) -> None:
                 created, token = server.create_device()
                 devices.append(SimulatedDevice(server, created, token, stream, offset=len(devices) * 997))
             result = await run_level(server, devices[:level], args.seconds, args.rate, stats_dir)
-            behind = (result["p99"] > P99_LIMIT_S or result["lost"] > 0
+            behind = (result["p99"] > args.p99_limit_ms / 1e3 or result["lost"] > 0
                       or result["max_backlog"] > BACKLOG_LIMIT_S * args.rate)
             print(f"{level:>4} {result['offered']:>9.0f} {result['sustained']:>11.1f} "
                   f"{result['sustained'] / result['offered']:>6.3f} {result['p50'] * 1e3:>7.1f} "
@@ -239,6 +239,8 @@ def main() -> None:
     parser.add_argument("--database", help="a Postgres URL (a fresh database is made in it); default SQLite")
     parser.add_argument("--checkpoint-every-seconds", type=float, help="server checkpoint cadence (default 300)")
     parser.add_argument("--keep-going", action="store_true", help="run every level even when behind")
+    parser.add_argument("--p99-limit-ms", type=float, default=P99_LIMIT_S * 1e3,
+                        help="p99 ack above this is behind (default 250; issue 13's bar is 100)")
     parser.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
                         help="an extra setting for the server (repeatable), e.g. HORDEWATCH_LEARN_INTERVAL_SECONDS=1")
     asyncio.run(bench(parser.parse_args()))
