@@ -92,7 +92,8 @@ def _detector_defaults() -> dict[str, Any]:
     from engine.residuals import TDResidualMonitor
 
     residual = {name: engine_default(TDResidualMonitor, name)
-                for name in ("min_coverage", "min_samples", "spread_floor", "min_relative_scale")}
+                for name in ("min_coverage", "min_samples", "spread_floor", "min_relative_scale",
+                             "spread_min_relative_scale")}
     return {
         **{f"residual_{name}": value for name, value in residual.items()},
         "residual_window_seconds": engine_default(residuals_for, "window_s"),
@@ -100,6 +101,7 @@ def _detector_defaults() -> dict[str, Any]:
         "residual_threshold_margin": engine_default(HordeMonitor, "residual_margin"),
         "residual_threshold_floor": engine_default(HordeMonitor, "residual_floor"),
         "residual_settle_seconds": engine_default(HordeMonitor, "settle_s"),
+        "residual_calibration_seconds": engine_default(HordeMonitor, "residual_calibration_s"),
         "reading_checks_stuck_floor_seconds": engine_default(ReadingChecks, "stuck_floor_s"),
         "reading_checks_stuck_factor": engine_default(ReadingChecks, "stuck_factor"),
         "reading_checks_missing_floor_seconds": engine_default(ReadingChecks, "missing_floor_s"),
@@ -291,14 +293,13 @@ class Settings(EngineSettings):
 
     # --- detection: TD-error residuals (engine.residuals.TDResidualMonitor) -------------------
     # Calibrated per device from the same healthy sample as the step-size baseline (fitted with it,
-    # captured and reset with it): alert kinds biased, noisy, flat.
-    # Off by default: on the simulated MPL with a short healthy sample (1,000 readings, 4.4 min;
-    # tests/test_alerts_transient.py) they open pending noisy/flat alerts on healthy finger
-    # accelerometers (which clear before firing); on the UR3 they are what catches added noise.
+    # captured and reset with it) and the residual_calibration_seconds after it: alert kinds biased,
+    # noisy, flat. On by default: they are what the detection benchmark measures as the product's
+    # detector (method hordewatch), and what catches added noise on the real UR3 arm.
     residual_enabled: bool = Field(
-        False, description="Judge each GVF's windowed TD errors (prediction-error residuals) against the device's "
-        "own healthy sample: alerts of kind biased (mean moved), noisy (spread up), flat (spread down). Off by "
-        "default: with a short healthy sample they open (pending) alerts on healthy sensors of the simulated MPL.")
+        True, description="Judge each GVF's windowed TD errors (prediction-error residuals) against the device's "
+        "own healthy data: alerts of kind biased (mean moved), noisy (spread up), flat (spread down). A device "
+        "of fewer than three sensors has none (each residual is judged against the median sensor's).")
     residual_window_seconds: float = Field(
         DETECTOR_DEFAULTS["residual_window_seconds"], gt=0, allow_inf_nan=False,
         description="The residual window, in seconds of device time.")
@@ -312,9 +313,13 @@ class Settings(EngineSettings):
         DETECTOR_DEFAULTS["residual_spread_floor"], gt=0, allow_inf_nan=False, description="Added to each TD-error "
         "standard deviation before its log (normalised TD errors are of order 0.01-0.1; a flat sensor's are 0).")
     residual_min_relative_scale: float = Field(
-        DETECTOR_DEFAULTS["residual_min_relative_scale"], ge=0, le=1, description="Each sensor's healthy scale is at "
-        "least this fraction of the median sensor's (a sensor quiet in the healthy sample is not infinitely "
-        "sensitive).")
+        DETECTOR_DEFAULTS["residual_min_relative_scale"], ge=0, le=1, description="Each sensor's healthy scale of "
+        "the windowed mean residual is at least this fraction of the median sensor's (a sensor quiet in the "
+        "healthy sample is not infinitely sensitive).")
+    residual_spread_min_relative_scale: float = Field(
+        DETECTOR_DEFAULTS["residual_spread_min_relative_scale"], ge=0, le=1, description="The same floor for the "
+        "scale of the residuals' log spread (chosen on the UR3's calibration session: the sensors whose spread "
+        "scale came out below the median's were its largest healthy excursions).")
     residual_attribution_ratio: float = Field(
         DETECTOR_DEFAULTS["residual_attribution_ratio"], gt=0, le=1, description="A sensor is implicated when its "
         "residual statistic is beyond the threshold and at least this fraction of the strongest's.")
@@ -328,6 +333,11 @@ class Settings(EngineSettings):
         DETECTOR_DEFAULTS["residual_settle_seconds"], ge=0, allow_inf_nan=False, description="Seconds of device "
         "time after a time gap (a new episode) during which the residuals are not judged (the Horde catches up "
         "with what changed while the device was away, e.g. joints that warmed up).")
+    residual_calibration_seconds: float = Field(
+        DETECTOR_DEFAULTS["residual_calibration_seconds"], ge=0, allow_inf_nan=False, description="Seconds of "
+        "healthy device time after the baseline's sample (gaps and settling not counted) over which the "
+        "residuals keep calibrating, not judged, before their level, scale and thresholds are fitted on the "
+        "sample and this extension together; 0: from the sample alone.")
 
     # --- detection: reading checks (engine.reading_checks.ReadingChecks) ---------------------
     reading_checks_enabled: bool = Field(

@@ -171,3 +171,23 @@ def test_the_snapshots_carry_the_statistics_the_alerts_were_judged_on(server, st
     # Latched: after the delay, some elbow sensor stays beyond the threshold, falling.
     assert np.mean(strongest_falling <= -threshold) >= 0.9
     assert {series["name"] for series in page["sensors"]} == ELBOW
+
+
+@pytest.mark.parametrize("n_sensors", [1, 2, 3])
+def test_residuals_enabled_never_break_a_small_device(n_sensors):
+    # The residuals judge each GVF against the median GVF, so they need three sensors; with the
+    # setting on, a one- or two-sensor device (which the server accepts) learns without them.
+    from app.config import Settings
+    from app.monitoring.detection import monitor_for
+
+    sensors = [{"name": f"s{i}", "low": 0.0, "high": 1.0} for i in range(n_sensors)]
+    monitor = monitor_for(sensors, Settings(residual_enabled=True, baseline_warmup_steps=100,
+                                            baseline_span_steps=300, histogram_every_steps=50,
+                                            engine_prototypes=200))
+    assert (monitor.residuals is None) == (n_sensors < 3)
+    rng = np.random.default_rng(n_sensors)
+    for step in range(1500):  # past the baseline: warm-up 100 + 12 snapshots of 50
+        monitor.learn(step * 0.5, rng.uniform(0.2, 0.8, n_sensors))
+    status = monitor.detector_status()
+    assert status["step_size"]["calibrated"] and status["checks"]["calibrated"] is not None
+    assert (status["residuals"] is None) == (n_sensors < 3)

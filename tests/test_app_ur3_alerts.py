@@ -14,7 +14,7 @@ the first session's maxima (the joints warmed up), Speed_J1 0.52 above (asserted
 out-of-range reading is a fault the reading checks report. The server's warm-up and baseline span
 are shortened so that the baseline (step sizes, TD-error residuals, reading checks) is fitted
 within the first, healthy session, and the residuals are enabled (``HORDEWATCH_RESIDUAL_ENABLED``,
-off by default). Each device streams the first session, then the second over the real WebSocket,
+the default). Each device streams the first session, then the second over the real WebSocket,
 as fast as the server takes it:
 
 (a) ``stuck``: from ``ONSET_ROW`` readings into the second session, ``STUCK_SENSOR`` is stuck at its
@@ -77,7 +77,7 @@ UR3_ENV = {
     "HORDEWATCH_ALERT_PENDING_SECONDS": str(PENDING_S),
     "HORDEWATCH_ALERT_RESOLVE_SECONDS": str(RESOLVE_S),
     "HORDEWATCH_NO_DATA_SECONDS": "3600",  # the streams end: not what this tests
-    "HORDEWATCH_RESIDUAL_ENABLED": "true",  # off by default (app/config.py); the reading checks are on
+    "HORDEWATCH_RESIDUAL_ENABLED": "true",  # the default (app/config.py), said here: the noisy case needs them
 }
 
 

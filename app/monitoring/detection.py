@@ -34,14 +34,18 @@ def policy_from_settings(sensor_names: list[str], settings: Settings) -> Baselin
 
 
 def residuals_from_settings(pipeline: HordePipeline, settings: Settings) -> TDResidualMonitor | None:
-    """The TD-error residual monitor a device gets (``HORDEWATCH_RESIDUAL_*``); None when disabled."""
-    if not settings.residual_enabled:
+    """The TD-error residual monitor a device gets (``HORDEWATCH_RESIDUAL_*``); None when disabled,
+    and for a device of fewer than three sensors (each residual is judged relative to the median
+    sensor's, which with one or two cancels nothing: the monitor refuses them, and a learner must
+    not die of a setting the server accepted)."""
+    if not settings.residual_enabled or pipeline.horde.n_gvfs < 3:
         return None
     return residuals_for(pipeline, window_s=settings.residual_window_seconds,
                          attribution_ratio=settings.residual_attribution_ratio,
                          min_coverage=settings.residual_min_coverage, min_samples=settings.residual_min_samples,
                          spread_floor=settings.residual_spread_floor,
-                         min_relative_scale=settings.residual_min_relative_scale)
+                         min_relative_scale=settings.residual_min_relative_scale,
+                         spread_min_relative_scale=settings.residual_spread_min_relative_scale)
 
 
 def checks_from_settings(pipeline: HordePipeline, settings: Settings) -> ReadingChecks | None:
@@ -70,4 +74,5 @@ def monitor_for(sensors: list[dict], settings: Settings, profile: EngineProfile 
                         checks=checks_from_settings(pipeline, settings),
                         residual_margin=settings.residual_threshold_margin,
                         residual_floor=settings.residual_threshold_floor,
-                        settle_s=settings.residual_settle_seconds)
+                        settle_s=settings.residual_settle_seconds,
+                        residual_calibration_s=settings.residual_calibration_seconds)
