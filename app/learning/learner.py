@@ -197,6 +197,7 @@ class DeviceLearner:
         try:
             self._restore_when_database_answers()
             while True:
+                stop_seen = self._stopping.is_set()
                 self._new_readings.clear()
                 try:
                     learned_any = self._learn_chunk()
@@ -205,7 +206,13 @@ class DeviceLearner:
                     self._recover_from(error)
                     continue
                 if self._stopping.is_set():
-                    break  # the rest of the log is replayed at the next start: stopping stays quick
+                    # One chunk read after the stop was seen, then stop: the server stops its log
+                    # writer before its learners, so that chunk holds every reading acknowledged
+                    # (up to a chunk), where one read before may have missed the last ones. Anything
+                    # beyond is replayed at the next start: stopping stays quick.
+                    if stop_seen:
+                        break
+                    continue
                 if learned_any == "full":
                     continue  # more is waiting: no pause
                 if learned_any:
@@ -336,39 +343,42 @@ class DeviceLearner:
                 # evaluated; at each snapshot a complete list), judged below in order, in device time.
                 if observation is not None or reading.conditions is not None:
                     judged.append((float(t), row, observation, version, reading.conditions))
-        self.learn_seconds_total += time.perf_counter() - started
-        self.steps_learned_total += pipeline.steps - steps_before
-        STAGES.since("learn", learn_started, len(rows))
+            # Still under the model lock: a reader of the model (REST /model, a checkpoint) sees
+            # learned_seq only once the predictions, snapshots and alerts derived up to it are
+            # committed (a group commit can take the derived writer's gather time).
+            self.learn_seconds_total += time.perf_counter() - started
+            self.steps_learned_total += pipeline.steps - steps_before
+            STAGES.since("learn", learn_started, len(rows))
 
-        def write_judged(session: Session) -> list[AlertTransition]:
+            def write_judged(session: Session) -> list[AlertTransition]:
+                transitions: list[AlertTransition] = []
+                for device_t, row, observation, version, conditions in judged:  # in order: alerts run on device time
+                    if observation is not None and observation.fitted is not None:
+                        step_from, t_from = observation.sample_from
+                        monitoring.add_baseline(session, self.device_id, version, "warm-up", observation.fitted,
+                                                step_from, t_from, row)
+                    if conditions is not None:
+                        transitions += observe_conditions(
+                            session, self.device_id, conditions, set(MONITOR_KINDS), device_t=device_t, now=utc_now(),
+                            pending_seconds=self.settings.alert_pending_seconds,
+                            resolve_seconds=self.settings.alert_resolve_seconds)
+                return transitions
+
             transitions: list[AlertTransition] = []
-            for device_t, row, observation, version, conditions in judged:  # in order: alerts run on device time
-                if observation is not None and observation.fitted is not None:
-                    step_from, t_from = observation.sample_from
-                    monitoring.add_baseline(session, self.device_id, version, "warm-up", observation.fitted,
-                                            step_from, t_from, row)
-                if conditions is not None:
-                    transitions += observe_conditions(
-                        session, self.device_id, conditions, set(MONITOR_KINDS), device_t=device_t, now=utc_now(),
-                        pending_seconds=self.settings.alert_pending_seconds,
-                        resolve_seconds=self.settings.alert_resolve_seconds)
-            return transitions
-
-        transitions: list[AlertTransition] = []
-        if not (predictions or snapshots or judged):
-            pass  # nothing derived (every reading skipped, or predictions thinned out): no transaction
-        elif self.derived_writer is not None:
-            # Committed with the other learners' derived writes (app.learning.derived), fenced per device.
-            transitions = self.derived_writer.submit(self.fence, write_judged if judged else None, len(rows),
-                                                     predictions, snapshots)
-        else:
-            writing = clock()
-            with self.session_factory() as session:
-                self._check_fence(session)
-                monitoring.store_derived(session, predictions, snapshots)
-                transitions = write_judged(session)
-                session.commit()
-            STAGES.since("derived", writing, len(rows))
+            if not (predictions or snapshots or judged):
+                pass  # nothing derived (every reading skipped, or predictions thinned out): no transaction
+            elif self.derived_writer is not None:
+                # Committed with the other learners' derived writes (app.learning.derived), fenced per device.
+                transitions = self.derived_writer.submit(self.fence, write_judged if judged else None, len(rows),
+                                                         predictions, snapshots)
+            else:
+                writing = clock()
+                with self.session_factory() as session:
+                    self._check_fence(session)
+                    monitoring.store_derived(session, predictions, snapshots)
+                    transitions = write_judged(session)
+                    session.commit()
+                STAGES.since("derived", writing, len(rows))
         if transitions and self.on_alert_transitions is not None:
             self.on_alert_transitions(transitions)
         self._checkpoint_if_due(by_time=False)

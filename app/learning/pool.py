@@ -58,7 +58,8 @@ class LearnerPool:
         """Start a device's learner; ``fence``: checked in each of its writing transactions (a worker's lease)."""
         with self._lock:
             learner = DeviceLearner(device_id, sensors, profile, self.settings, self.session_factory,
-                                    self.on_alert_transitions, fence=fence, derived_writer=self.derived_writer)
+                                    self.on_alert_transitions, fence=fence,
+                                    derived_writer=self.derived_writer if self.settings.derived_gather_seconds > 0 else None)
             self._learners[device_id] = learner
         learner.start()
         return learner
