@@ -119,6 +119,16 @@ def write_gate(engine: Engine):
     return _NoGate()
 
 
+def discard_connection(connection) -> None:
+    """Invalidate and close a connection a writer thread kept (after an error: it may be broken)."""
+    if connection is not None:
+        try:
+            connection.invalidate()
+            connection.close()
+        except Exception:
+            pass
+
+
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
 

@@ -18,7 +18,7 @@ from sqlalchemy import func, insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.database import in_range, one_page, utc_now, write_gate
+from app.database import discard_connection, in_range, one_page, utc_now, write_gate
 from app.devices.models import Device
 from app.ingest.models import VALUES_DTYPE, Reading, values_or_null
 from app.ingest.protocol import ErrorCode, FrameError, Frames
@@ -152,12 +152,7 @@ class ReadingLogWriter:
 
     def _discard_connection(self) -> None:
         connection, self._connection = self._connection, None
-        if connection is not None:
-            try:
-                connection.invalidate()
-                connection.close()
-            except Exception:
-                pass
+        discard_connection(connection)
 
 
 class _StoredElsewhere(Exception):

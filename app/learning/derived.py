@@ -32,7 +32,7 @@ from typing import Any, Callable
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.database import write_gate
+from app.database import discard_connection, write_gate
 from app.fleet.service import Fence, LeaseLost, check_fences
 from app.monitoring.service import store_derived
 from app.ops.stages import TOTALS as STAGES
@@ -170,12 +170,7 @@ class DerivedWriter:
 
     def _drop_connection(self) -> None:
         connection, self._connection = self._connection, None
-        if connection is not None:
-            try:
-                connection.invalidate()
-                connection.close()
-            except Exception:
-                pass
+        discard_connection(connection)
 
     def _together(self, batch: list[_Write]) -> list[tuple[Any, BaseException | None]]:
         refused: dict[int, BaseException] = {}
