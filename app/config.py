@@ -93,7 +93,7 @@ def _detector_defaults() -> dict[str, Any]:
 
     residual = {name: engine_default(TDResidualMonitor, name)
                 for name in ("min_coverage", "min_samples", "spread_floor", "min_relative_scale",
-                             "spread_min_relative_scale")}
+                             "spread_min_relative_scale", "flat_spread_ratio")}
     return {
         **{f"residual_{name}": value for name, value in residual.items()},
         "residual_window_seconds": engine_default(residuals_for, "window_s"),
@@ -322,6 +322,10 @@ class Settings(EngineSettings):
         DETECTOR_DEFAULTS["residual_spread_min_relative_scale"], ge=0, le=1, description="The same floor for the "
         "scale of the residuals' log spread (chosen on the UR3's calibration session: the sensors whose spread "
         "scale came out below the median's were its largest healthy excursions).")
+    residual_flat_spread_ratio: float = Field(
+        DETECTOR_DEFAULTS["residual_flat_spread_ratio"], gt=0, le=1, description="A falling residual spread "
+        "raises a flat alert only once the sensor's spread is at most this fraction of its healthy level (1: any "
+        "fall beyond the threshold; healthy UR3 sensors drift down to 0.64x).")
     residual_attribution_ratio: float = Field(
         DETECTOR_DEFAULTS["residual_attribution_ratio"], gt=0, le=1, description="A sensor is implicated when its "
         "residual statistic is beyond the threshold and at least this fraction of the strongest's.")

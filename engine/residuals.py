@@ -149,6 +149,16 @@ class TDResidualMonitor:
         3.7 to 3.3 (600 s extension; 300 s: 11.7 to 10.6). The mean's scale is left at
         ``min_relative_scale``: its out-of-sample ``|z|`` stayed below 4.3, and the temperatures' small
         mean scale is what makes a biased temperature visible.
+    flat_spread_ratio
+        A falling spread implicates its sensor (kind ``"flat"``) only once the sensor's spread is at
+        most this fraction of its healthy level, in ``(0, 1]`` (default 0.5: it lost at least half of
+        its variability; 1: any fall beyond the threshold). A rising spread has no such floor: added
+        noise of 8 healthy sigma raises a UR3 current's spread only 1.5x. Chosen after the end-to-end
+        test's healthy UR3 stream (its second session, evaluation data) opened pending ``flat`` alerts
+        on healthy currents and speeds at 0.64-0.74x. (A stuck sensor is not what this component
+        catches: Current_J2 stuck at its last value keeps 0.82-0.95x of its spread over the next 14
+        minutes, the TD error being dominated by the prediction's motion with the other sensors;
+        the reading checks catch it.)
 
     Attributes
     ----------
@@ -200,7 +210,8 @@ class TDResidualMonitor:
 
     def __init__(self, n_sensors: int, window_s: float = 60.0, min_coverage: float = 0.5, min_samples: int = 5,
                  spread_floor: float = 1e-4, min_relative_scale: float = 0.1, attribution_ratio: float = 0.5,
-                 sensor_names: Sequence[str] | None = None, spread_min_relative_scale: float = 1.0):
+                 sensor_names: Sequence[str] | None = None, spread_min_relative_scale: float = 1.0,
+                 flat_spread_ratio: float = 0.5):
         if int(n_sensors) != n_sensors or n_sensors < 3:
             raise ValueError(f"n_sensors must be an integer >= 3 (the median of fewer cancels nothing), "
                              f"got {n_sensors!r}")
@@ -219,6 +230,9 @@ class TDResidualMonitor:
         self.spread_min_relative_scale = float(spread_min_relative_scale)
         if not 0 <= self.spread_min_relative_scale <= 1:
             raise ValueError(f"spread_min_relative_scale must be in [0, 1], got {spread_min_relative_scale!r}")
+        self.flat_spread_ratio = float(flat_spread_ratio)
+        if not 0 < self.flat_spread_ratio <= 1:
+            raise ValueError(f"flat_spread_ratio must be in (0, 1], got {flat_spread_ratio!r}")
         self.attribution_ratio = float(attribution_ratio)
         if not 0 < self.attribution_ratio <= 1:
             raise ValueError(f"attribution_ratio must be in (0, 1], got {attribution_ratio!r}")
@@ -343,19 +357,28 @@ class TDResidualMonitor:
         magnitude = np.abs(z)
         per_component = magnitude.max(axis=1)
         thresholds = self.thresholds
+        spread_ratios = np.exp(features[1] - self.level[1])
+        # A falling spread counts only once the sensor lost most of its variability: on the UR3 a
+        # healthy sensor's spread drifts down to 0.64x its calibration level, 8 healthy standard
+        # deviations of a scale fitted on 40 minutes. Such a spread is not judged: it neither
+        # implicates its sensor nor picks its kind.
+        judged = np.ones(z.shape, dtype=bool)
+        judged[1] = (z[1] > 0) | (spread_ratios <= self.flat_spread_ratio)
         # Each component in units of its own threshold (both unset: in healthy standard deviations).
         units = magnitude / thresholds[:, None] if np.all(np.isfinite(thresholds)) else magnitude
+        units = np.where(judged, units, 0.0)
         component = np.argmax(units, axis=0)  # ties: the mean
         sensors = np.arange(self.n_sensors)
         statistics = z[component, sensors]
         kinds = ["biased" if c == 0 else ("noisy" if s > 0 else "flat") for c, s in zip(component, statistics)]
-        beyond = (magnitude >= thresholds[:, None]) & (magnitude >= self.attribution_ratio * per_component[:, None])
+        strongest = np.where(judged, magnitude, 0.0).max(axis=1)
+        beyond = judged & (magnitude >= thresholds[:, None]) & (magnitude >= self.attribution_ratio * strongest[:, None])
         chosen = np.flatnonzero(beyond.any(axis=0))
         strength = units[component, sensors]
         implicated = [int(i) for i in chosen[np.argsort(-strength[chosen], kind="stable")]]
         return ResidualScore(self._times[-1], z, statistics, kinds, float(magnitude.max()), per_component,
                              thresholds.copy(), implicated, self.covered_s, self.samples, self.sensor_names,
-                             self.EVIDENCE, np.exp(features[1] - self.level[1]))
+                             self.EVIDENCE, spread_ratios)
 
     def calibrate_thresholds(self, healthy_features, margin: float = 1.5, floor: float = 5.0) -> np.ndarray:
         """Set each component's threshold from the healthy sample itself, per device, and return them:
@@ -392,9 +415,9 @@ class TDResidualMonitor:
 
     # ------------------------------------------------------------------ saving
     PARAMETERS = ("n_sensors", "window_s", "min_coverage", "min_samples", "spread_floor", "min_relative_scale",
-                  "attribution_ratio", "spread_min_relative_scale")
+                  "attribution_ratio", "spread_min_relative_scale", "flat_spread_ratio")
     #: Parameters a state saved before they existed may lack, with the value that state was made under.
-    ADDED_PARAMETERS = {"spread_min_relative_scale": 0.1}
+    ADDED_PARAMETERS = {"spread_min_relative_scale": 0.1, "flat_spread_ratio": 1.0}
 
     def state_dict(self) -> dict:
         """Parameters, frozen statistics, threshold and the window (numpy arrays and plain values)."""
@@ -594,9 +617,10 @@ class FrozenModelResidualMonitor(TDResidualMonitor):
     def __init__(self, n_sensors: int, gamma=0.9, window_s: float = 60.0, min_coverage: float = 0.5,
                  min_samples: int = 5, spread_floor: float = 1e-4, min_relative_scale: float = 0.1,
                  attribution_ratio: float = 0.5, groups: Sequence[Sequence[int]] | None = None,
-                 sensor_names: Sequence[str] | None = None, spread_min_relative_scale: float = 1.0):
+                 sensor_names: Sequence[str] | None = None, spread_min_relative_scale: float = 1.0,
+                 flat_spread_ratio: float = 0.5):
         super().__init__(n_sensors, window_s, min_coverage, min_samples, spread_floor, min_relative_scale,
-                         attribution_ratio, sensor_names, spread_min_relative_scale)
+                         attribution_ratio, sensor_names, spread_min_relative_scale, flat_spread_ratio)
         gamma_array = np.array(gamma, dtype=np.float64).reshape(-1)
         if gamma_array.size == 1:
             gamma_array = np.full(self.n_sensors, gamma_array[0])

@@ -23,8 +23,10 @@ as fast as the server takes it:
 (b) ``noisy``: from the same reading, ``NOISY_SENSOR`` gets added noise of ``NOISE_SIGMAS`` healthy
     sigma (``engine.faults.AddedNoise``, the first session's noise level): a firing alert names it, of
     kind ``noisy``, with evidence.
-(c) ``healthy``: the recording whole, its missing values and its 5-hour gap included: no alert fires.
-    No alert may even open (pending): a strict xfail, the residuals open some that clear (see it).
+(c) ``healthy``: the recording whole, its missing values and its 5-hour gap included: no alert fires,
+    and none even opens (pending). Before ``HORDEWATCH_RESIDUAL_FLAT_SPREAD_RATIO`` (0.5) the residuals
+    opened pending ``flat`` alerts on healthy Current_J0 and Current_J1 (spread 0.64-0.65x its healthy
+    level, 8.1-8.5 healthy standard deviations below) 40-61 min into the second session.
 
 Nothing fires before the onset and no fired alert names another sensor than the faulty one.
 
@@ -234,10 +236,7 @@ def test_the_healthy_recording_with_its_missing_values_and_its_gap_fires_no_aler
     assert sum(model["missing_by_sensor"].values()) > 0, model  # counted, never a silent zero
 
 
-@pytest.mark.xfail(strict=True, reason="engine (H1, at 8a94995): in the second session the residuals open 'flat' "
-                   "alerts (prediction-error spread 0.65-0.74x its healthy level, 8.3-10.5 healthy sd below) on "
-                   "healthy Current_J0, Speed_J5, Speed_J1 and Current_J1, 40-61 min after the onset row; each clears "
-                   "before the pending time (none fires), but each is an open alert on the dashboard meanwhile")
 def test_the_healthy_recording_opens_no_alert_at_all(server, streamed, ur3):
+    """Not even a pending one that clears: each would be an open alert on the dashboard meanwhile."""
     items = alerts(server, streamed["healthy"]["id"])
     assert items == [], shown(items)

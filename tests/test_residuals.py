@@ -154,6 +154,8 @@ def test_the_state_round_trips_exactly_and_continues_identically():
     ({"min_coverage": 1.5}, "min_coverage"), ({"min_samples": 1}, "min_samples"),
     ({"spread_floor": 0.0}, "spread_floor"), ({"min_relative_scale": 2.0}, "min_relative_scale"),
     ({"attribution_ratio": 0.0}, "attribution_ratio"), ({"sensor_names": ["a", "b"]}, "sensor_names"),
+    ({"flat_spread_ratio": 0.0}, "flat_spread_ratio"), ({"flat_spread_ratio": 1.5}, "flat_spread_ratio"),
+    ({"flat_spread_ratio": float("nan")}, "flat_spread_ratio"),
 ])
 def test_bad_parameters_raise_naming_the_problem(params, named):
     with pytest.raises(ValueError, match=named):
@@ -380,3 +382,32 @@ def test_a_state_saved_before_the_spread_floor_existed_loads():
     again = TDResidualMonitor.from_state_dict(state)
     assert again.spread_min_relative_scale == 0.1  # what that state was fitted under
     assert np.array_equal(again.scale, monitor.scale)
+
+
+def test_a_falling_spread_implicates_only_below_the_flat_ratio_and_a_rising_one_has_no_such_floor():
+    # The healthy spread's scale is tiny (the same noise level all along), so a 0.7x spread is far
+    # beyond the threshold in healthy standard deviations: it is still not a flat line.
+    monitor, rng, k = fitted_monitor()
+    monitor.thresholds = [4.0, 4.0]
+    halfway = run(monitor, rng, k, 120, lambda e: np.where(np.arange(N) == 2, 0.65 * e, e))
+    assert halfway.components[1, 2] < -4.0 and halfway.spread_ratios[2] == pytest.approx(0.65, rel=0.15)
+    assert halfway.implicated == []
+    # Its statistic and kind then come from the mean, not the spread that was not judged.
+    assert halfway.kinds[2] == "biased"
+    flat = run(monitor, rng, k + 120, 120, lambda e: np.where(np.arange(N) == 2, 0.2 * e, e))
+    assert flat.implicated == [2] and flat.kinds[2] == "flat" and "0.2x its healthy level" in flat.evidence(2)
+    # 1.5x is enough when the spread rises (added noise).
+    noisy = run(monitor, rng, k + 240, 120, lambda e: np.where(np.arange(N) == 7, 1.5 * e, e))
+    assert noisy.implicated == [7] and noisy.kinds[7] == "noisy"
+    # With the floor at 1, any fall beyond the threshold counts (as before the floor existed).
+    anyfall, rng, k = fitted_monitor(flat_spread_ratio=1.0)
+    anyfall.thresholds = [4.0, 4.0]
+    assert run(anyfall, rng, k, 120, lambda e: np.where(np.arange(N) == 2, 0.65 * e, e)).implicated == [2]
+
+
+def test_a_state_saved_before_the_flat_ratio_existed_loads_with_no_floor():
+    monitor, rng, steps = fitted_monitor()
+    state = monitor.state_dict()
+    assert state["flat_spread_ratio"] == 0.5
+    del state["flat_spread_ratio"]
+    assert TDResidualMonitor.from_state_dict(state).flat_spread_ratio == 1.0  # what that state was made under

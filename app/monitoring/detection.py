@@ -45,7 +45,8 @@ def residuals_from_settings(pipeline: HordePipeline, settings: Settings) -> TDRe
                          min_coverage=settings.residual_min_coverage, min_samples=settings.residual_min_samples,
                          spread_floor=settings.residual_spread_floor,
                          min_relative_scale=settings.residual_min_relative_scale,
-                         spread_min_relative_scale=settings.residual_spread_min_relative_scale)
+                         spread_min_relative_scale=settings.residual_spread_min_relative_scale,
+                         flat_spread_ratio=settings.residual_flat_spread_ratio)
 
 
 def checks_from_settings(pipeline: HordePipeline, settings: Settings) -> ReadingChecks | None:
