@@ -80,8 +80,13 @@ def test_sigkill_at_random_moments_loses_nothing_acknowledged(server, mpl_sessio
     print(f"sigkill: {len(kills)} kills survived, 0 acknowledged readings lost")
 
 
-def test_sigterm_finishes_acknowledges_checkpoints_and_exits_in_bounded_time(database_url, tmp_path, mpl_session):
-    server = ServerProcess(database_url, tmp_path / "data")
+# Both ways a learner commits its derived rows: in a transaction of its own, and gathered with the
+# other learners' by the process's derived writer (app.learning.derived).
+@pytest.mark.parametrize("derived_gather_seconds", ["0", "0.1"], ids=["own-commits", "group-commits"])
+def test_sigterm_finishes_acknowledges_checkpoints_and_exits_in_bounded_time(database_url, tmp_path, mpl_session,
+                                                                            derived_gather_seconds):
+    server = ServerProcess(database_url, tmp_path / "data",
+                           {"HORDEWATCH_DERIVED_GATHER_SECONDS": derived_gather_seconds})
     server.start()
     try:
         device, token = server.create_device()
@@ -125,7 +130,8 @@ def test_sigterm_finishes_acknowledges_checkpoints_and_exits_in_bounded_time(dat
         # and everything acknowledged is stored.
         assert max(stored) == client.acked_seq
         assert sorted(stored) == list(range(client.acked_seq + 1))
-        assert newest_checkpoint_seq(server.database_url, device["id"]) == client.acked_seq
+        checkpoint_seq = newest_checkpoint_seq(server.database_url, device["id"])
+        assert checkpoint_seq == client.acked_seq, f"final checkpoint at seq {checkpoint_seq}, acknowledged {client.acked_seq}"
         # Restart from that checkpoint: the same Horde as an uninterrupted run.
         server.start()
         resent = frames[:client.acked_seq + 1]

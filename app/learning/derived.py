@@ -83,7 +83,9 @@ class DerivedWriter:
             if not self._started:
                 self._started = True
                 self._thread.start()
-        self._queue.put(write)
+            # Under the lock: every write queued is queued before stop()'s None, so the thread
+            # commits it before it ends (one put after the None would wait for ever).
+            self._queue.put(write)
         return write.done.result()
 
     def stop(self) -> None:

@@ -66,6 +66,10 @@ from engine.profile import EngineProfile
 
 log = logging.getLogger("hordewatch.learner")
 
+#: A stopping learner (with a final checkpoint) keeps learning the log until it has caught up,
+#: or for at most this long after it was told to stop (LearnerPool.stop_some passes its own bound).
+STOP_CATCH_UP_SECONDS = 10.0
+
 
 class BaselineUnavailable(ValueError):
     """Too few step-size snapshots to fit a baseline from."""
@@ -117,6 +121,7 @@ class DeviceLearner:
         self._new_readings = threading.Event()
         self._stopping = threading.Event()
         self._final_checkpoint = True
+        self._catch_up_deadline: float | None = None  # set by the first begin_stop
         # Work other threads hand to this one (checkpoints, baseline capture and reset): it
         # runs between chunks, so it never sees the model halfway through a reading.
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
@@ -138,9 +143,14 @@ class DeviceLearner:
         """New readings were committed to the log."""
         self._new_readings.set()
 
-    def begin_stop(self, final_checkpoint: bool = True) -> None:
-        """Ask the thread to learn what is in the log, checkpoint (optionally) and end."""
+    def begin_stop(self, final_checkpoint: bool = True, catch_up_seconds: float | None = None) -> None:
+        """Ask the thread to learn what is in the log (with a final checkpoint: until it has read
+        to the end of it, for at most ``catch_up_seconds``, default :data:`STOP_CATCH_UP_SECONDS`,
+        from the first call), checkpoint (optionally) and end."""
         self._final_checkpoint = final_checkpoint
+        if self._catch_up_deadline is None:
+            self._catch_up_deadline = time.monotonic() + (
+                STOP_CATCH_UP_SECONDS if catch_up_seconds is None else catch_up_seconds)
         self._stopping.set()
         self._new_readings.set()
 
@@ -206,11 +216,20 @@ class DeviceLearner:
                     self._recover_from(error)
                     continue
                 if self._stopping.is_set():
-                    # One chunk read after the stop was seen, then stop: the server stops its log
-                    # writer before its learners, so that chunk holds every reading acknowledged
-                    # (up to a chunk), where one read before may have missed the last ones. Anything
-                    # beyond is replayed at the next start: stopping stays quick.
-                    if stop_seen:
+                    # Invariant (the final checkpoint covers every reading acknowledged before the
+                    # stop): the server stops its log writer before its learners, so every reading
+                    # it acknowledged is in the log when begin_stop is called. A learner therefore
+                    # stops only after a chunk *read after the stop was seen* came back not full:
+                    # that read reached the end of the log. One chunk after the stop is not enough:
+                    # a learner can be more than a chunk behind (the derived writer's group commits
+                    # make each chunk wait up to the gather time, so a fast stream outruns it; the
+                    # SIGTERM test then checkpointed seq 132 of 164 acknowledged). The catch-up is
+                    # bounded (STOP_CATCH_UP_SECONDS, or the caller's): past it, what is left is
+                    # replayed at the next start. Without a final checkpoint (device deleted, lease
+                    # lost) there is nothing to catch up for.
+                    if not self._final_checkpoint:
+                        break
+                    if stop_seen and (learned_any != "full" or time.monotonic() >= self._catch_up_deadline):
                         break
                     continue
                 if learned_any == "full":

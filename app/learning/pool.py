@@ -102,8 +102,10 @@ class LearnerPool:
         ``timeout`` seconds in all. Returns those still running after it."""
         with self._lock:
             learners = [self._learners.pop(device_id) for device_id in list(device_ids) if device_id in self._learners]
+        # Half the time for learning the rest of the log, the rest for the final checkpoints.
+        catch_up = None if timeout is None else timeout / 2
         for learner in learners:  # all at once: the final checkpoints are written in parallel
-            learner.begin_stop()
+            learner.begin_stop(catch_up_seconds=catch_up)
         deadline = None if timeout is None else time.monotonic() + timeout
         for learner in learners:
             learner.stop(timeout=None if deadline is None else max(0.0, deadline - time.monotonic()))
