@@ -60,7 +60,7 @@ __all__ = [
 ]
 
 
-def log_step_size_means(step_sizes: np.ndarray, updated: np.ndarray) -> np.ndarray:
+def log_step_size_means(step_sizes: np.ndarray, updated: np.ndarray | None = None) -> np.ndarray:
     """Per GVF, the mean natural log of its step sizes over the features ever updated.
 
     Parameters
@@ -70,21 +70,25 @@ def log_step_size_means(step_sizes: np.ndarray, updated: np.ndarray) -> np.ndarr
     updated
         Boolean, per feature: learned at least once. Features never updated still hold
         the initial step size and say nothing about the sensor; with none updated, every
-        feature counts.
+        feature counts. None: every column of ``step_sizes`` counts (they are the chosen
+        features' already, as :meth:`engine.pipeline.StepSizeSnapshot.step_sizes_of` gives).
 
     Examples
     --------
     >>> step_sizes = np.array([[1.0, np.e, 5.0], [np.e ** 2, 1.0, 5.0]])
     >>> log_step_size_means(step_sizes, np.array([True, True, False])).tolist()
     [0.5, 1.0]
+    >>> log_step_size_means(step_sizes[:, :2]).tolist()
+    [0.5, 1.0]
     """
     step_sizes = np.asarray(step_sizes)
-    selected = np.flatnonzero(updated) if np.any(updated) else np.arange(step_sizes.shape[1])
-    means = np.empty(step_sizes.shape[0], dtype=np.float64)
-    # One GVF at a time: short numpy calls, between which a server's other threads get the GIL.
-    for gvf in range(step_sizes.shape[0]):
-        means[gvf] = np.log(step_sizes[gvf, selected].astype(np.float64)).mean()
-    return means
+    if updated is not None:
+        selected = np.flatnonzero(updated) if np.any(updated) else np.arange(step_sizes.shape[1])
+        step_sizes = step_sizes[:, selected]
+    # C order, so that each GVF's row is logged and summed as one contiguous array: the same
+    # bits as one GVF at a time (numpy's pairwise sum runs along the contiguous axis; a
+    # column-ordered copy would be summed in another order).
+    return np.log(np.ascontiguousarray(step_sizes, dtype=np.float64)).mean(axis=1)
 
 
 def relative_levels(log_means: np.ndarray) -> np.ndarray:

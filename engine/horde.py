@@ -280,11 +280,18 @@ class Horde:
         active = self._validated_indices("active", active)
         return self.weights[active].sum(axis=0)
 
-    def step_sizes(self) -> np.ndarray:
-        """The ``n_gvfs x n_features`` array of step sizes (TD: each GVF's constant)."""
+    def step_sizes(self, features=None) -> np.ndarray:
+        """The ``n_gvfs x n_features`` array of step sizes (TD: each GVF's constant), C-ordered.
+
+        ``features``: indices of the features to give (columns in that order), default all: a
+        snapshot that needs a few hundred features does not build all of them (3.2 M values
+        at the paper's size). Each value is the same bits either way.
+        """
         if self.learner == "td":
-            return np.repeat(self.step_size[:, None], self.n_features, axis=1)
-        return (self.relative_step_sizes.T * np.exp(self.log_step_size_scale)[:, None]).astype(self.dtype)
+            count = self.n_features if features is None else len(features)
+            return np.repeat(self.step_size[:, None], count, axis=1)
+        rows = self.relative_step_sizes if features is None else self.relative_step_sizes[np.asarray(features)]
+        return np.ascontiguousarray((rows.T * np.exp(self.log_step_size_scale)[:, None]).astype(self.dtype))
 
     def updated_features(self) -> np.ndarray:
         """Boolean mask of the features that have been active, so learned, at least once."""
@@ -489,6 +496,8 @@ class Horde:
 
     def _rescale(self, overshoot: np.ndarray) -> None:
         """beta <- beta - log(M) for every feature, as the GVF's scale; fold a far scale."""
+        if not np.any(overshoot > 1.0):
+            return  # M = 1 everywhere (the common case): log M = 0 changes no bit, no scale moved
         self.log_step_size_scale -= np.log(overshoot.astype(np.float64))
         far = np.flatnonzero(np.abs(self.log_step_size_scale) > _SCALE_FOLD_LIMIT)
         if far.size:

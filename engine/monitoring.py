@@ -103,7 +103,7 @@ class BaselinePolicy:
     # ------------------------------------------------------------------ per snapshot
     def observe_snapshot(self, snapshot: StepSizeSnapshot) -> Observation:
         """Summarise the step sizes over the sample's features and observe them."""
-        log_means = log_step_size_means(snapshot.step_sizes, self.detector.features_for(snapshot.updated))
+        log_means = log_step_size_means(snapshot.step_sizes_of(self.detector.features_for(snapshot.updated)))
         return self.observe(snapshot.step, snapshot.t, log_means)
 
     def observe(self, step: int, t: float, log_means: np.ndarray) -> Observation:

@@ -124,16 +124,35 @@ def state_digest(horde_state: dict, last_active: np.ndarray | None, stream: dict
 
 @dataclass
 class StepSizeSnapshot:
-    """The Horde's step sizes after learning step ``step`` (device time ``t``).
+    """The Horde's step sizes after learning step ``step`` (device time ``t``), of the features
+    learned so far.
 
-    ``step_sizes`` is ``n_gvfs x n_features``; ``updated`` marks the features learned at
-    least once (the others still hold the initial step size).
+    ``updated`` marks the features learned at least once (``n_features``); ``updated_step_sizes``
+    is ``n_gvfs x updated.sum()``, C-ordered: the step sizes of those features, in feature
+    order. The others still hold their initial relative step size and say nothing about a
+    sensor, and no consumer reads them (the detector's means and the histograms are over
+    learned features): most of a 4,000-prototype Horde's features are never active on one
+    robot's readings (the MPL: 362 after 8,000 readings). :meth:`step_sizes_of` gives any
+    subset of them.
     """
 
     step: int
     t: float
-    step_sizes: np.ndarray
+    updated_step_sizes: np.ndarray
     updated: np.ndarray
+
+    def step_sizes_of(self, features) -> np.ndarray:
+        """``n_gvfs x features.sum()``: the step sizes of the features a boolean mask marks,
+        all of them learned (within ``updated``)."""
+        features = np.asarray(features, dtype=bool)
+        if features.shape != self.updated.shape:
+            raise ValueError(f"expected a mask of {self.updated.size} features, got shape {features.shape}")
+        if np.any(features & ~self.updated):
+            raise ValueError("the snapshot holds the step sizes of learned features only")
+        if np.array_equal(features, self.updated):
+            return self.updated_step_sizes
+        columns = np.cumsum(self.updated)[features] - 1  # each feature's column among the learned
+        return np.ascontiguousarray(self.updated_step_sizes[:, columns])
 
 
 @dataclass
@@ -190,8 +209,10 @@ class HordePipeline:
     >>> snapshots = [learned.snapshot for learned in
     ...              (pipeline.learn(t, values) for t, values in zip(stream.times, stream.values))
     ...              if learned.snapshot is not None]
-    >>> pipeline.steps, [snapshot.step for snapshot in snapshots], snapshots[0].step_sizes.shape
-    (112, [50, 100], (108, 500))
+    >>> pipeline.steps, [snapshot.step for snapshot in snapshots], snapshots[0].updated.shape
+    (112, [50, 100], (500,))
+    >>> snapshots[0].updated_step_sizes.shape == (108, snapshots[0].updated.sum())
+    True
     >>> restored = HordePipeline.from_state_dict(pipeline.state_dict())
     >>> restored.digest() == pipeline.digest()
     True
@@ -225,6 +246,7 @@ class HordePipeline:
         self.gaps = 0
         self.intervals = np.full(PERIOD_SAMPLES, np.nan)
         self.n_intervals = 0
+        self._period: float | None = None  # the cached sample_period_s
         # Invariant 4: rows that may differ from the last saved state; None: no saved state to
         # differ from (or every row may differ).
         self._rows_changed: np.ndarray | None = None
@@ -312,7 +334,14 @@ class HordePipeline:
     @property
     def sample_period_s(self) -> float | None:
         """The measured sample period (median of the first intervals), None before any."""
-        return float(np.median(self.intervals[: self.n_intervals])) if self.n_intervals else None
+        if not self.n_intervals:
+            return None
+        # The median of at most PERIOD_SAMPLES intervals, fixed once they are known: computed
+        # once per new interval (every writer of the intervals sets _period to None), not at
+        # every reading's gap test.
+        if self._period is None:
+            self._period = float(np.median(self.intervals[: self.n_intervals]))
+        return self._period
 
     def gap_limit(self) -> float | None:
         """Seconds after which a reading starts a new episode (invariant 7); None: never."""
@@ -331,6 +360,7 @@ class HordePipeline:
         if self.n_intervals < PERIOD_SAMPLES:
             self.intervals[self.n_intervals] = t - previous_t
             self.n_intervals += 1
+            self._period = None
         return limit is not None and t - previous_t > limit
 
     def _skipped(self, t: float) -> LearnedReading:
@@ -363,7 +393,8 @@ class HordePipeline:
 
     def snapshot(self, t: float) -> StepSizeSnapshot:
         """The step sizes now (also between cadences, e.g. for a display)."""
-        return StepSizeSnapshot(self.horde.steps, float(t), self.horde.step_sizes(), self.horde.updated_features())
+        updated = self.horde.updated_features()
+        return StepSizeSnapshot(self.horde.steps, float(t), self.horde.step_sizes(np.flatnonzero(updated)), updated)
 
     def predict(self) -> np.ndarray:
         """Every GVF's prediction for the last reading's state (zeros before the first)."""
@@ -421,7 +452,7 @@ class HordePipeline:
     def load_stream_state(self, stream: dict[str, Any] | None) -> None:
         """Set the stream state from :meth:`stream_state`'s entries (None: a new one)."""
         hold = MissingValueHold(self.normaliser.low, self.normaliser.high, self.normaliser.sensor_names)
-        self.intervals, self.n_intervals = np.full(PERIOD_SAMPLES, np.nan), 0
+        self.intervals, self.n_intervals, self._period = np.full(PERIOD_SAMPLES, np.nan), 0, None
         if stream is None:
             self.hold, self.previous_t, self.gaps = hold, None, 0
             return

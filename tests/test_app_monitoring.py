@@ -24,7 +24,7 @@ def streamed(server, mpl_session):
 
 def reference_histograms(device, frames, bins: HistogramBins, steps: int) -> np.ndarray:
     horde = reference_run(device, frames[:steps + 1]).horde
-    return step_size_histograms(horde.step_sizes(), horde.updated_features(), bins)
+    return step_size_histograms(horde.step_sizes()[:, horde.updated_features()], bins)
 
 
 def test_snapshots_every_k_steps_over_a_time_range(server, streamed):

@@ -81,9 +81,9 @@ def learn(profile: EngineProfile, stream: str = "noise") -> None:
             assert np.abs(learned.predictions).max() <= largest, (profile, learned.t, learned.predictions)
             if learned.snapshot is not None:
                 snapshots += 1
-                step_sizes = learned.snapshot.step_sizes
+                step_sizes = learned.snapshot.updated_step_sizes
                 assert np.all(np.isfinite(step_sizes)) and np.all(step_sizes > 0), (profile, step_sizes.min())
-                summary = log_step_size_means(step_sizes, learned.snapshot.updated)
+                summary = log_step_size_means(step_sizes)
                 assert np.all(np.isfinite(summary)), (profile, summary)
                 assert reading.observation is not None and np.all(np.isfinite(reading.observation.log_means))
     assert pipeline.steps == N_READINGS - 1 and snapshots == (N_READINGS - 1) // 50

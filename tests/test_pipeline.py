@@ -44,7 +44,7 @@ def assert_same_reading(a, b):
     assert (a.snapshot is None) == (b.snapshot is None)
     if a.snapshot is not None:
         assert (a.snapshot.step, a.snapshot.t) == (b.snapshot.step, b.snapshot.t)
-        assert np.array_equal(a.snapshot.step_sizes, b.snapshot.step_sizes)
+        assert np.array_equal(a.snapshot.updated_step_sizes, b.snapshot.updated_step_sizes)
         assert np.array_equal(a.snapshot.updated, b.snapshot.updated)
 
 
@@ -125,7 +125,8 @@ def test_the_pipeline_is_its_parts_driven_one_reading_at_a_time(stream):
         assert np.array_equal(learned.predictions, horde.predict(active))
         if learned.snapshot is not None:
             assert horde.steps % 40 == 0 and learned.snapshot.step == horde.steps
-            assert np.array_equal(learned.snapshot.step_sizes, horde.step_sizes())
+            # the learned features' columns of the whole matrix, bit for bit
+            assert np.array_equal(learned.snapshot.updated_step_sizes, horde.step_sizes()[:, horde.updated_features()])
             assert np.array_equal(learned.snapshot.updated, horde.updated_features())
     assert pipeline.digest() == state_digest(horde.state_dict(), last) == batched.digest()
 

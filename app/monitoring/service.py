@@ -185,7 +185,7 @@ def snapshot_row(device_id: int, seq: int, snapshot: StepSizes, observation: Obs
                  baseline_version: int | None) -> dict:
     """The ``step_size_snapshots`` row of one snapshot: histogram counts from its step sizes
     over the updated features, the per-GVF log means and the score the policy gave them."""
-    counts = step_size_histograms(snapshot.step_sizes, snapshot.updated, bins)
+    counts = step_size_histograms(snapshot.updated_step_sizes, bins)
     score = observation.score
     return {
         "device_id": device_id, "step": snapshot.step, "seq": seq, "t": snapshot.t, "created_at": utc_now(),
