@@ -20,6 +20,11 @@ from engine.alerting import Condition
 
 __all__ = ["ReadingChecks", "CHECK_KINDS", "SUMMARY_ROWS"]
 
+try:
+    import numba
+except ImportError:  # pragma: no cover - exercised where numba is not installed
+    numba = None
+
 #: The kinds :class:`ReadingChecks` decides on.
 CHECK_KINDS = frozenset({"stuck", "missing", "out_of_range"})
 #: The rows of an interval summary (:meth:`ReadingChecks.end_interval`), per sensor: the longest
@@ -45,6 +50,38 @@ def _floats(values, n: int, name: str) -> np.ndarray:
     if array.shape != (n,):
         raise ValueError(f"{name} must have {n} values, got {array.size}")
     return array
+
+
+def _advance(t, x, run_value, run_start, run_last, last_value, missing_since, interval):
+    """One reading's update of every sensor's runs and the interval summary, in place.
+
+    One loop over the sensors, compiled by numba where it is installed (about 20 numpy calls
+    per reading before, some 60 us at 108 sensors; the same arithmetic, so the same bits) and
+    run as plain Python where it is not. A NaN value: the sensor did not report.
+    """
+    for i in range(x.shape[0]):
+        value = x[i]
+        if value == value:  # reported
+            if value != run_value[i]:  # a new run (NaN run_value: none yet)
+                if last_value[i] == last_value[i]:
+                    interval[2, i] += 1.0  # a change of value, not the first report
+                run_value[i] = value
+                run_start[i] = t
+            run_last[i] = t
+            last_value[i] = value
+            missing_since[i] = math.nan
+        elif missing_since[i] != missing_since[i]:
+            missing_since[i] = t  # a missing stretch starts
+        constant = run_last[i] - run_start[i]
+        if constant == constant and constant > interval[0, i]:
+            interval[0, i] = constant
+        missing = t - missing_since[i]
+        if missing == missing and missing > interval[1, i]:
+            interval[1, i] = missing
+
+
+if numba is not None:
+    _advance = numba.njit(cache=True, nogil=True)(_advance)
 
 
 def _encode(array: np.ndarray) -> list:
@@ -185,19 +222,8 @@ class ReadingChecks:
         if new_episode or (self.t is not None and t < self.t):
             self.start_episode()
         self.t = t
-        reported = ~np.isnan(x)
-        same = reported & (x == self.run_value)
-        new = reported & ~same
-        self.run_value[new], self.run_start[new] = x[new], t
-        self.run_last[reported] = t
-        self.interval[2] += (new & ~np.isnan(self.last_value)).astype(np.float64)
-        self.last_value[reported] = x[reported]
-        self.missing_since[reported] = np.nan
-        starting = ~reported & np.isnan(self.missing_since)
-        self.missing_since[starting] = t
-        constant, missing = self.constant_s(), self.missing_s()
-        np.maximum(self.interval[0], constant, out=self.interval[0])
-        np.maximum(self.interval[1], missing, out=self.interval[1])
+        _advance(t, x, self.run_value, self.run_start, self.run_last, self.last_value, self.missing_since,
+                 self.interval)
 
     def constant_s(self) -> np.ndarray:
         """Each sensor's current constant run, in seconds (0 without one)."""

@@ -187,3 +187,29 @@ def test_ur3_healthy_second_session_raises_nothing_after_calibrating_on_a_span_o
     assert checks.fitted and raised == []
     assert max(checks.healthy_constant_s[[names.index(f"Temperature_J{j}") for j in range(1, 6)]]) < 60
     assert isinstance(Condition("stuck", ("a",), "warning", 1.0, 1.0), Condition)
+
+
+def test_the_compiled_update_is_the_interpreted_one_bit_for_bit():
+    """``_advance`` runs compiled where numba is installed and as Python where it is not: the same state."""
+    from engine import reading_checks
+
+    compiled = reading_checks._advance
+    assert hasattr(compiled, "py_func"), "numba is installed here: the update must be the compiled one"
+    rng = np.random.default_rng(11)
+    n = 9
+    states = []
+    for advance in (compiled, compiled.py_func):
+        run_value, run_start, run_last, last_value, missing_since = (np.full(n, np.nan) for _ in range(5))
+        interval = np.zeros((3, n))
+        history = []
+        for k in range(400):
+            x = np.round(rng.normal(0.0, 1.0, n), 1)  # coarse: values repeat, runs form
+            x[rng.random(n) < 0.15] = np.nan  # missing
+            x[:2] = 0.5 if k % 50 < 30 else x[:2]  # two sensors stuck for stretches
+            advance(0.25 * k + 0.01 * rng.random(), x, run_value, run_start, run_last, last_value, missing_since,
+                    interval)
+            history.append(np.concatenate([run_value, run_start, run_last, last_value, missing_since, interval.ravel()]))
+        states.append(np.array(history))
+        rng = np.random.default_rng(11)  # the same readings for the second
+    assert np.array_equal(states[0], states[1], equal_nan=True)
+    assert states[0][-1, 5 * n:6 * n].max() > 5.0  # a constant run of seconds was measured
