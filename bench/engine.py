@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from engine import kernels  # noqa: E402
 from engine.coding import SelectiveKanervaCoder  # noqa: E402
+from engine.detection import log_step_size_means  # noqa: E402
 from engine.horde import Horde  # noqa: E402
 
 
@@ -169,6 +170,48 @@ def tidbd_bytes(active, n_gvfs, itemsize):
     rows = np.mean([np.union1d(a, b).size for a, b in zip(active[:-1], active[1:])])
     written = np.mean([a.size for a in active[:-1]])
     return (rows * 6 + written * 2) * n_gvfs * itemsize, rows
+
+
+def whole_matrix_summaries(horde, updated, bins):
+    """The baseline: every feature's step sizes built, then each GVF's learned columns gathered
+    and summarised one GVF at a time (the snapshot path before it held the learned features only)."""
+    # As Horde.step_sizes() built them then (column-ordered, no copy into C order).
+    step_sizes = (horde.relative_step_sizes.T * np.exp(horde.log_step_size_scale)[:, None]).astype(horde.dtype)
+    selected = np.flatnonzero(updated)
+    means = np.empty(step_sizes.shape[0])
+    counts = np.empty((step_sizes.shape[0], bins.n_bins + 2), dtype=np.int64)
+    scale = bins.n_bins / (bins.log10_max - bins.log10_min)
+    for gvf in range(step_sizes.shape[0]):
+        row = step_sizes[gvf, selected].astype(np.float64)
+        means[gvf] = np.log(row).mean()
+        position = np.floor(np.clip((np.log10(row) - bins.log10_min) * scale, -1.0, bins.n_bins))
+        counts[gvf] = np.bincount(position.astype(np.int64) + 1, minlength=bins.n_bins + 2)
+    return means, counts
+
+
+def snapshot_costs(n_gvfs, coder, active, cumulants, alpha, steps):
+    """What one step-size snapshot costs the learner (every ``snapshot_every`` readings): the step
+    sizes of the learned features, the detector's per-GVF log means and the stored histograms."""
+    from app.monitoring.histograms import HistogramBins, step_size_histograms
+
+    horde = Horde(n_gvfs, coder.n_features, learner="tidbd", alpha=alpha)
+    for t in range(steps):
+        horde.update(active[t], active[t + 1], cumulants[t + 1])
+    updated = horde.updated_features()
+    bins = HistogramBins(-6.0, 0.0, 120)
+
+    def snapshot():
+        learned = horde.step_sizes(np.flatnonzero(updated))
+        return log_step_size_means(learned), step_size_histograms(learned, bins)
+
+    means, counts = snapshot()
+    reference_means, reference_counts = whole_matrix_summaries(horde, updated, bins)
+    assert np.array_equal(means, reference_means) and np.array_equal(counts, reference_counts)
+    fast, whole = rate(1, snapshot), rate(1, lambda: whole_matrix_summaries(horde, updated, bins))
+    print(f"\nstep-size snapshot ({int(updated.sum()):,d} of {coder.n_features:,d} features learned after {steps} "
+          f"steps; log means + histograms, the same bits both ways):")
+    print(f"  whole matrix, one GVF at a time {1e3 / whole:8.2f} ms")
+    print(f"  learned features, every GVF     {1e3 / fast:8.2f} ms   {fast / whole:.1f}x faster")
 
 
 def main(argv=None):
@@ -311,6 +354,8 @@ def main(argv=None):
     print(f"\nbatched encoding of {devices} devices' readings (one product, same features as one at a time):")
     print(f"  one at a time {1e6 / one_at_a_time:8.0f} us per reading")
     print(f"  batched       {1e6 / batched:8.0f} us per reading   ratio {batched / one_at_a_time:.2f}x")
+
+    snapshot_costs(n_gvfs, coder, active, cumulants, alpha, args.steps)
 
     print(f"\nload average at the end: {os.getloadavg()[0]:.1f} (2 cores)")
     print("\nlearner state per Horde (bytes of numpy arrays):")
