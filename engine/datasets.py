@@ -827,6 +827,8 @@ class MissingValueHold:
         values = np.asarray(values, dtype=np.float64)
         if values.shape[-1] != self.n_sensors or values.ndim not in (1, 2):
             raise ValueError(f"expected {self.n_sensors} sensors, got shape {values.shape}")
+        if values.ndim == 1:
+            return self._fill_one(values)
         batch = values.reshape(-1, self.n_sensors)
         missing = np.isnan(batch)
         # Forward fill: each value's source row is the last row at or before it with a value,
@@ -842,6 +844,18 @@ class MissingValueHold:
         self.missing_counts += missing.sum(axis=0)
         self.skipped_readings += int(missing.all(axis=1).sum())
         return filled.reshape(values.shape), missing.reshape(values.shape)
+
+    def _fill_one(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`fill` of one reading (what a learner does at every reading): the batch's
+        forward fill with one row is "the value, or the held one where it is missing", without
+        the stacking and the accumulation (the same result; tested against the batch)."""
+        missing = np.isnan(values)
+        filled = np.where(missing, self.held, values)
+        self.held = filled.copy()
+        self.reported |= ~missing
+        self.missing_counts += missing
+        self.skipped_readings += int(missing.all())
+        return filled, missing
 
     def start_segment(self) -> None:
         """The next reading follows a time gap: hold nothing from before it (each sensor's

@@ -278,6 +278,8 @@ class Horde:
     def predict(self, active) -> np.ndarray:
         """The prediction of every GVF for the state whose active features are given."""
         active = self._validated_indices("active", active)
+        if kernels.AVAILABLE:  # the same bits as the numpy sum below (tested), without the gathered copy
+            return kernels.sum_rows(self.weights, active, np.empty(self.n_gvfs, dtype=self.weights.dtype))
         return self.weights[active].sum(axis=0)
 
     def step_sizes(self, features=None) -> np.ndarray:
@@ -496,9 +498,8 @@ class Horde:
 
     def _rescale(self, overshoot: np.ndarray) -> None:
         """beta <- beta - log(M) for every feature, as the GVF's scale; fold a far scale."""
-        if not np.any(overshoot > 1.0):
-            return  # M = 1 everywhere (the common case): log M = 0 changes no bit, no scale moved
-        self.log_step_size_scale -= np.log(overshoot.astype(np.float64))
+        if np.any(overshoot > 1.0):  # else M = 1 everywhere (the common case): log M = 0 would change no bit
+            self.log_step_size_scale -= np.log(overshoot.astype(np.float64))
         far = np.flatnonzero(np.abs(self.log_step_size_scale) > _SCALE_FOLD_LIMIT)
         if far.size:
             self.relative_step_sizes[:, far] *= np.exp(self.log_step_size_scale[far]).astype(self.dtype)

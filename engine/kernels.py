@@ -60,8 +60,8 @@ try:
 except ImportError:  # pragma: no cover - exercised where numba is not installed
     numba = None
 
-__all__ = ["AVAILABLE", "POLYNOMIAL_EXP_LIMIT", "advance_traces", "merge_support", "taylor_degree", "tidbd_lambda0",
-           "tidbd_traced"]
+__all__ = ["AVAILABLE", "POLYNOMIAL_EXP_LIMIT", "advance_traces", "merge_support", "sum_rows", "taylor_degree",
+           "tidbd_lambda0", "tidbd_traced"]
 
 AVAILABLE = numba is not None
 # ``numba.literally``: compile a function for the value of an argument (a no-op in Python)
@@ -241,6 +241,22 @@ def _strictly_increasing_below(indices, limit):
             return False
         previous = index
     return previous < limit
+
+
+def _sum_rows(weights, rows, out):
+    """``out[g] = sum over rows r of weights[r, g]``, in the weights' dtype, row after row:
+    the order (and so the bits) of numpy's ``weights[rows].sum(axis=0)``, which adds the rows
+    of a gathered C-ordered block one after the other, without gathering the block (at the
+    paper's size 65 against 222 us per prediction). ``rows`` holds at least one index."""
+    n = out.shape[0]
+    first = weights[rows[0]]
+    for g in range(n):
+        out[g] = first[g]
+    for k in range(1, rows.shape[0]):
+        row = weights[rows[k]]
+        for g in range(n):
+            out[g] += row[g]
+    return out
 
 
 def _merge_support(active, next_active, support, kind):
@@ -555,6 +571,7 @@ if AVAILABLE:
     _weight_row = _jit(_weight_row)
     merge_support = _jit(_merge_support)
     strictly_increasing_below = _jit(_strictly_increasing_below)
+    sum_rows = _jit(_sum_rows)
     _merge_support = merge_support
     _td_errors = _jit(_td_errors)
     _td_errors_and_bound = _jit(_td_errors_and_bound)
@@ -565,4 +582,4 @@ if AVAILABLE:
 else:  # pragma: no cover - exercised where numba is not installed
     merge_support = _merge_support
     strictly_increasing_below = _strictly_increasing_below
-    tidbd_lambda0 = tidbd_traced = advance_traces = None
+    tidbd_lambda0 = tidbd_traced = advance_traces = sum_rows = None

@@ -229,6 +229,7 @@ def test_missing_value_hold_per_reading_equals_per_batch_and_state_round_trips()
     assert np.array_equal(np.array(rows), filled_batch) and not np.isnan(filled_batch).any()
     assert one.missing_counts.tolist() == batch.missing_counts.tolist() == np.isnan(readings).sum(axis=0).tolist()
     assert one.skipped_readings == batch.skipped_readings >= 1
+    assert np.array_equal(one.held, batch.held) and one.reported.tolist() == batch.reported.tolist()
 
 
 def test_nothing_is_held_across_a_gap():

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from engine import kernels
 from engine.horde import Horde
 
 
@@ -416,3 +417,18 @@ def test_the_meta_step_polynomials_are_within_one_ulp_of_exp(degree, limit):
     compiled = np.array([kernels._exp_taylor(value, degree) for value in u])
     exact = np.exp(u)
     assert np.max(np.abs(compiled - exact) / np.spacing(exact)) <= 1.0
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("n_features, n_active, n_gvfs", [(4000, 128, 108), (30000, 960, 108), (300, 1, 3),
+                                                          (5000, 2000, 19)])
+def test_the_compiled_prediction_is_the_bits_of_numpy_s_sum(dtype, n_features, n_active, n_gvfs):
+    assert kernels.AVAILABLE, "numba is installed here: predict must take the compiled sum"
+    rng = np.random.default_rng(n_features + n_active)
+    horde = Horde(n_gvfs=n_gvfs, n_features=n_features, n_active=n_active, dtype=dtype)
+    # Weights of many magnitudes and signs: any other order of the additions rounds differently.
+    horde.weights[:] = (rng.normal(0.0, 1.0, horde.weights.shape) * 10.0 ** rng.uniform(-3, 3, horde.weights.shape))
+    active = np.sort(rng.choice(n_features, n_active, replace=False)).astype(np.int64)
+    predicted = horde.predict(active)
+    assert predicted.dtype == horde.weights.dtype
+    assert np.array_equal(predicted, horde.weights[active].sum(axis=0))
