@@ -10,9 +10,8 @@ unreachable Postgres fails the test.
 
 And, on SQLite and Postgres: a server without learners (external) reads the device's model,
 status and baseline status from what the worker stored (``learned_by`` "worker": the newest
-checkpoint's seq, steps and digest, the learned seq, the lag, the lease's holder), and answers
-the requests that need the live learner (a checkpoint now, a baseline capture or reset) with a
-409 that says why.
+checkpoint's seq, steps and digest, the learned seq, the lag, the lease's holder), and
+hands the requests that need the live learner (a checkpoint now, a baseline reset) to the worker.
 
 The measured figures are printed (``pytest -s``)."""
 
@@ -272,14 +271,19 @@ def test_a_server_without_learners_reads_the_model_from_what_the_worker_stored(s
             assert (device_status["learned_by"], device_status["learned_seq"], device_status["learner_state"],
                     device_status["worker_id"]) == ("worker", 299, "learning", learning["worker_id"]), device_status
 
-            # Writes that need the live learner: 409, naming why and what can still be read.
-            for method, path in (("POST", "checkpoints"), ("POST", "baseline"), ("DELETE", "baseline")):
-                refused = http.request(method, f"/api/devices/{device_id}/{path}")
-                assert refused.status_code == 409, (method, path, refused.text)
-                assert "hordewatch worker" in refused.json()["detail"], refused.text
+            # Requests that need the live learner are run by the worker (tests/test_fleet_requests.py):
+            # a checkpoint now is the model the worker learned, a reset answers the live status.
+            checkpoint = http.post(f"/api/devices/{device_id}/checkpoints")
+            assert checkpoint.status_code == 201, checkpoint.text
+            assert checkpoint.json()["seq"] == 299, checkpoint.text
+            assert checkpoint.json()["state_sha256"] == reference_run(device, frames).digest(), checkpoint.text
+            reset = http.delete(f"/api/devices/{device_id}/baseline")
+            assert reset.status_code == 200 and reset.json()["state"] == "warming up", reset.text
+            assert reset.json()["detectors"] is not None, reset.text  # the live learner's answer, not the stored one
             baseline = http.get(f"/api/devices/{device_id}/baseline-status")
             assert baseline.status_code == 200, baseline.text
-            assert baseline.json()["state"] in ("warming up", "active") and baseline.json()["steps"] == newest["steps"]
+            assert baseline.json()["state"] in ("warming up", "active")
+            assert baseline.json()["steps"] == checkpoint.json()["steps"]  # the newest checkpoint's: the one asked for
 
             # SIGTERM: the final checkpoint covers every reading; its digest is the uninterrupted run's.
             worker.signal(signal.SIGTERM)

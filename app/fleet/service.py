@@ -43,16 +43,20 @@ import math
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import delete, func, insert, select, text, update
+from sqlalchemy import delete, func, insert, null, select, text, update
 from sqlalchemy.orm import Session
 
 from app.database import utc_now
 from app.devices.models import Device
-from app.fleet.models import Lease, Worker
+from app.fleet.models import LearnerRequest, Lease, Worker
 
 #: The Postgres channel a server notifies when a device is created: workers listening on it
 #: poll their leases at once instead of at their next poll.
 DEVICES_CHANNEL = "hordewatch_devices"
+#: The Postgres channel a server notifies when it asks a device's learner for something (a
+#: ``learner_requests`` row): workers listening on it take their devices' requests at once
+#: instead of at their next poll.
+REQUESTS_CHANNEL = "hordewatch_requests"
 
 
 class LeaseLost(RuntimeError):
@@ -210,8 +214,73 @@ def leases(session: Session) -> list[Lease]:
 
 def notify_devices_changed(session: Session) -> None:
     """On Postgres, wake the listening workers (delivered when the caller commits); elsewhere nothing."""
+    _notify(session, DEVICES_CHANNEL)
+
+
+def _notify(session: Session, channel: str) -> None:
     if _dialect(session) == "postgresql":
-        session.execute(text(f"NOTIFY {DEVICES_CHANNEL}"))
+        session.execute(text(f"NOTIFY {channel}"))
+
+
+# --------------------------------------------------------------------------- learner requests
+# A request that needs a device's live learner (app.learning.service, HORDEWATCH_LEARNERS=external):
+# pending -> running (a worker took it) -> done | failed, or pending -> expired (the server gave
+# up waiting: it never runs). Every change is one conditional UPDATE, so that of a worker's take
+# and a server's expiry exactly one wins, and two workers never both take a request.
+def add_request(session: Session, device_id: int, action: str, now: datetime, wait_seconds: float) -> int:
+    """A pending request, takeable until ``now + wait_seconds``; wakes the workers on Postgres
+    (at the caller's commit). Returns its id."""
+    request_id = session.scalar(insert(LearnerRequest).values(
+        device_id=device_id, action=action, state="pending", created_at=now,
+        expires_at=now + timedelta(seconds=wait_seconds)).returning(LearnerRequest.id))
+    _notify(session, REQUESTS_CHANNEL)
+    return request_id
+
+
+def request_outcome(session: Session, request_id: int):
+    """The request's (state, worker_id, result, error), or None once it is gone (its device deleted)."""
+    return session.execute(select(LearnerRequest.state, LearnerRequest.worker_id, LearnerRequest.result,
+                                  LearnerRequest.error).where(LearnerRequest.id == request_id)).first()
+
+
+def expire_request(session: Session, request_id: int, now: datetime) -> bool:
+    """Mark the request expired if it is still pending; whether it was (False: a worker took it, or it is gone)."""
+    return session.execute(update(LearnerRequest).where(LearnerRequest.id == request_id,
+                                                        LearnerRequest.state == "pending")
+                           .values(state="expired", finished_at=now)
+                           .execution_options(synchronize_session=False)).rowcount == 1
+
+
+def take_requests(session: Session, worker_id: str, device_ids, now: datetime) -> list[tuple[int, int, str]]:
+    """Take (pending -> running) the unexpired requests of these devices whose lease is still
+    ``worker_id``'s; returns their (id, device_id, action), oldest first."""
+    device_ids = list(device_ids)
+    if not device_ids:
+        return []
+    ours = select(Lease.device_id).where(Lease.owner == worker_id, Lease.device_id.in_(device_ids))
+    rows = session.execute(
+        update(LearnerRequest).where(LearnerRequest.state == "pending", LearnerRequest.expires_at > now,
+                                     LearnerRequest.device_id.in_(ours.scalar_subquery()))
+        .values(state="running", worker_id=worker_id)
+        .returning(LearnerRequest.id, LearnerRequest.device_id, LearnerRequest.action)
+        .execution_options(synchronize_session=False)).all()
+    return sorted((request_id, device_id, action) for request_id, device_id, action in rows)
+
+
+def finish_request(session: Session, request_id: int, worker_id: str, now: datetime,
+                   result: dict | None = None, error: str | None = None) -> bool:
+    """Write a running request's result (done) or error (failed); whether it was still this worker's to finish."""
+    return session.execute(
+        update(LearnerRequest).where(LearnerRequest.id == request_id, LearnerRequest.state == "running",
+                                     LearnerRequest.worker_id == worker_id)
+        .values(state="failed" if error is not None else "done", result=null() if result is None else result,
+                error=error, finished_at=now)
+        .execution_options(synchronize_session=False)).rowcount == 1
+
+
+def forget_requests(session: Session, before: datetime) -> int:
+    """Delete the requests created before ``before`` (long answered, expired or abandoned)."""
+    return session.execute(delete(LearnerRequest).where(LearnerRequest.created_at < before)).rowcount or 0
 
 
 # --------------------------------------------------------------------------- workers, balance

@@ -16,12 +16,23 @@ parallel), then the leases are released and the heartbeat row deleted: the other
 claim the devices at their next poll. The whole is bounded by ``worker_stop_seconds``: a
 learner still running then is abandoned, and anything it writes later is refused.
 
+Requests that need a device's live learner (a checkpoint now, a baseline capture or reset:
+``learner_requests`` rows a server inserted, see :mod:`app.learning.service`) are taken at each
+poll, and at once on a Postgres ``NOTIFY`` (:data:`app.fleet.service.REQUESTS_CHANNEL`): the
+pending, unexpired ones of the devices this worker holds whose learner has restored, each with
+one conditional ``UPDATE`` (so two workers never run one). Each runs on the learner's thread by
+the same learner methods as in a server with its own learners; its answer or error is written
+from a small thread when the learner's future completes, never in the lease loop. A learner that
+lost its lease fails the request (its own write is refused); one that stopped before serving it
+fails it as a stopped learner refuses a request.
+
 Learners find new readings by polling the log (a caught-up learner looks once a second):
 the server's log writer notifies only its own process's learners.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import logging
 import os
 import signal
@@ -30,7 +41,9 @@ import sys
 import threading
 import time
 import uuid
+from datetime import timedelta
 
+from fastapi import HTTPException
 from sqlalchemy import event, select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -40,9 +53,14 @@ from app.config import Settings
 from app.database import make_engine, make_session_factory
 from app.devices.models import Device
 from app.fleet import service
+from app.learning import service as learning
+from app.learning.learner import DeviceLearner
 from app.learning.pool import LearnerPool, warm_up_engine
 
 log = logging.getLogger("hordewatch.worker")
+
+#: Request rows older than this are deleted (they were answered, withdrawn or abandoned long ago).
+REQUESTS_KEPT_SECONDS = 24 * 3600.0
 
 
 def new_worker_id() -> str:
@@ -78,6 +96,11 @@ class FleetWorker:
         self.stopping = threading.Event()
         self._wake = threading.Event()
         self._listener: threading.Thread | None = None
+        # Requests taken and not yet answered: request id -> (device id, action, learner, its future).
+        self._in_flight: dict[int, tuple[int, str, DeviceLearner, concurrent.futures.Future]] = {}
+        self._in_flight_lock = threading.Lock()
+        # Writes the answers (off the learner threads and the lease loop).
+        self._answers = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="worker-answers")
 
     # ------------------------------------------------------------------ one poll
     def step(self) -> None:
@@ -88,6 +111,7 @@ class FleetWorker:
             service.ensure_leases(session)
             lost = service.renew(session, self.worker_id, self.held, now, settings.lease_seconds)
             service.heartbeat(session, self.worker_id, now, settings.lease_seconds)
+            service.forget_requests(session, now - timedelta(seconds=REQUESTS_KEPT_SECONDS))
             session.commit()
         for device_id in lost:
             log.warning("worker %s lost the lease of device %s (epoch %s): its learner stops",
@@ -105,6 +129,8 @@ class FleetWorker:
             self.hand_back(sorted(self.held)[share:], min(settings.worker_stop_seconds, settings.lease_seconds / 2))
         elif len(self.held) < share:
             self._claim(share - len(self.held))
+        self._fail_unserved()
+        self._take_requests()
 
     def _claim(self, wanted: int) -> None:
         with self.session_factory() as session:
@@ -139,6 +165,71 @@ class FleetWorker:
             service.release(session, self.worker_id, handed)
             session.commit()
         log.info("worker %s handed back devices %s", self.worker_id, sorted(handed))
+
+    # ------------------------------------------------------------------ learner requests
+    def _take_requests(self) -> None:
+        """Take the pending requests of the held devices whose learner has restored (or has
+        ended: it refuses them as the server's own would), and hand each to its learner."""
+        ready = [device_id for device_id in self.held
+                 if (learner := self.pool.get(device_id)) is not None
+                 and (learner.monitor is not None or not learner.is_alive())]
+        if not ready:
+            return
+        with self.session_factory() as session:
+            taken = service.take_requests(session, self.worker_id, ready, service.database_now(session))
+            session.commit()
+        for request_id, device_id, action in taken:
+            log.info("worker %s runs request %s of device %s: %s", self.worker_id, request_id, device_id, action)
+            try:
+                learner, future = learning.ask_learner(self.pool, device_id, action)
+            except HTTPException as refused:
+                self._answers.submit(self._finish, request_id, None, refused.detail)
+                continue
+            with self._in_flight_lock:
+                self._in_flight[request_id] = (device_id, action, learner, future)
+            future.add_done_callback(lambda _done, request_id=request_id: self._answer_soon(request_id))
+
+    def _answer_soon(self, request_id: int, future: concurrent.futures.Future | None = None) -> None:
+        try:
+            self._answers.submit(self._answer, request_id, future)
+        except RuntimeError:  # shut down: the worker has stopped, and answered what it could
+            pass
+
+    def _answer(self, request_id: int, future: concurrent.futures.Future | None = None) -> None:
+        """Write a taken request's answer: its learner's (``future``: instead of the learner's own)."""
+        with self._in_flight_lock:
+            taken = self._in_flight.pop(request_id, None)
+        if taken is None:  # answered already
+            return
+        device_id, action, _learner, learned = taken
+        try:
+            answer = learning.learner_answer(self.pool, device_id, action, learned if future is None else future)
+        except HTTPException as refused:
+            return self._finish(request_id, None, refused.detail)
+        self._finish(request_id, learning.encode_answer(action, answer), None)
+
+    def _finish(self, request_id: int, result: dict | None, error: str | None) -> None:
+        try:
+            with self.session_factory() as session:
+                service.finish_request(session, request_id, self.worker_id, service.database_now(session),
+                                       result=result, error=error)
+                session.commit()
+        except Exception:  # the server waiting for it answers 504 at its bound
+            log.exception("worker %s could not write the answer of request %s", self.worker_id, request_id)
+
+    def _fail_unserved(self, stopping: bool = False) -> None:
+        """Answer the requests whose learner ended without serving them (stopped, handed back,
+        abandoned) as that learner refuses a request; ``stopping``: every one still unanswered."""
+        with self._in_flight_lock:
+            unserved = [(request_id, learner) for request_id, (_device_id, _action, learner, future)
+                        in self._in_flight.items() if not future.done() and (stopping or not learner.is_alive())]
+        for request_id, learner in unserved:
+            if learner.is_alive():
+                refusal: concurrent.futures.Future = concurrent.futures.Future()
+                refusal.set_exception(RuntimeError(f"worker {self.worker_id} stopped before the learner served it"))
+            else:
+                refusal = learner.request(lambda: None)  # a stopped learner's refusal: "learner is stopped: ..."
+            self._answer_soon(request_id, refusal)
 
     # ------------------------------------------------------------------ the process
     def run(self) -> None:
@@ -179,6 +270,8 @@ class FleetWorker:
         started = time.monotonic()
         try:
             self.hand_back(list(self.held), self.settings.worker_stop_seconds)
+            self._fail_unserved(stopping=True)
+            self._answers.shutdown(wait=True)
             with self.session_factory() as session:
                 service.forget_worker(session, self.worker_id)
                 session.commit()
@@ -188,7 +281,8 @@ class FleetWorker:
         log.info("worker %s stopped in %.2f s", self.worker_id, time.monotonic() - started)
 
     def _listen(self) -> None:
-        """Postgres LISTEN on :data:`app.fleet.service.DEVICES_CHANNEL`: a new device wakes the lease loop at once."""
+        """Postgres LISTEN on :data:`app.fleet.service.DEVICES_CHANNEL` and
+        :data:`~app.fleet.service.REQUESTS_CHANNEL`: a new device or request wakes the lease loop at once."""
         import psycopg
 
         url = self.engine.url.set(drivername="postgresql").render_as_string(hide_password=False)
@@ -196,6 +290,7 @@ class FleetWorker:
             try:
                 with psycopg.connect(url, autocommit=True) as connection:
                     connection.execute(f"LISTEN {service.DEVICES_CHANNEL}")
+                    connection.execute(f"LISTEN {service.REQUESTS_CHANNEL}")
                     while not self.stopping.is_set():
                         for _notice in connection.notifies(timeout=1.0):
                             self._wake.set()

@@ -5,20 +5,30 @@ Narrow dependencies: the learner pool, the ingest hub (for the top of the log) a
 With HORDEWATCH_LEARNERS=external the server holds no learner: reads (the model, device
 status, baseline status) answer from what the workers stored (:func:`stored_learning`), with
 ``learned_by`` "worker"; requests that need the live learner (a checkpoint now, a baseline
-capture or reset) answer 409 saying so.
+capture or reset) become ``learner_requests`` rows that the worker holding the device's lease
+runs on its learner (:func:`ask_worker`): the same learner methods, the same answer
+(:func:`ask_learner`, :func:`learner_answer`, run by the worker), the same 409s; a request no
+worker took in :data:`REQUEST_TAKE_SECONDS` is withdrawn (503), one taken and not finished in
+:data:`REQUEST_TIMEOUT_SECONDS` answers 504.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import logging
+import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
+from typing import Any
 
 from fastapi import HTTPException, status
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.database import utc_now
 from app.devices.models import Device
+from app.fleet import service as fleet
 from app.fleet.models import Lease
 from app.fleet.service import database_now
 from app.ingest.models import Reading
@@ -32,8 +42,21 @@ from app.monitoring import service as monitoring
 from app.monitoring.models import Baseline, Prediction, StepSizeSnapshot
 from app.monitoring.schemas import BaselineRead, BaselineStatus
 
-#: How long a REST request waits for its learner to serve it.
+log = logging.getLogger("hordewatch.learning")
+
+#: How long a REST request waits for its learner to serve it; with external workers, for a
+#: request a worker took, counted from when it was asked.
 REQUEST_TIMEOUT_SECONDS = 120
+#: With external workers, how long a request waits for a worker to take it before it is withdrawn
+#: (503, and it never runs). A worker takes its devices' requests at each lease poll
+#: (HORDEWATCH_WORKER_POLL_SECONDS, 1 s; at once on a Postgres NOTIFY) once the device's learner has
+#: restored, and a dead worker's devices move within the lease plus a poll (10 + 1 s by default,
+#: 11 to 13 s measured): 30 s covers such a takeover and the new learner's restore on a loaded
+#: machine, and is still a wait an operator sits through. A constant, not a setting: a longer wait
+#: helps no one (a device nobody learns for 30 s has a bigger problem than its request).
+REQUEST_TAKE_SECONDS = 30.0
+#: How often a server waiting for a worker reads its request's row.
+REQUEST_POLL_SECONDS = 0.1
 
 
 def external(learners: LearnerPool) -> bool:
@@ -41,13 +64,8 @@ def external(learners: LearnerPool) -> bool:
     return getattr(getattr(learners, "settings", None), "learners", None) == "external"
 
 
-def running_learner(learners: LearnerPool, device_id: int, action: str = "this request") -> DeviceLearner:
+def running_learner(learners: LearnerPool, device_id: int) -> DeviceLearner:
     learner = learners.get(device_id)
-    if learner is None and external(learners):
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=(
-            f"{action} needs device {device_id}'s live learner, and a `hordewatch worker` learns it "
-            "(HORDEWATCH_LEARNERS=external): this server holds no learner to ask. Reads (GET .../model, "
-            ".../checkpoints, .../baseline-status) answer from what the workers stored."))
     if learner is None or learner.monitor is None:
         raise HTTPException(status.HTTP_409_CONFLICT, detail=f"the learner of device {device_id} is not running yet")
     return learner
@@ -133,14 +151,7 @@ def model_state(session: Session, learners: LearnerPool, hub: IngestHub, device:
 
 
 def checkpoint_now(learners: LearnerPool, device: Device) -> CheckpointRead:
-    try:
-        info = running_learner(learners, device.id, "a checkpoint on request").request_checkpoint().result(
-            timeout=REQUEST_TIMEOUT_SECONDS)
-    except HTTPException:
-        raise
-    except Exception as error:
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"checkpoint failed: {error}")
-    return CheckpointRead(**vars(info))
+    return on_learner(learners, device.id, "checkpoint")
 
 
 def list_checkpoints(session: Session, device: Device) -> list[CheckpointRead]:
@@ -172,21 +183,136 @@ def stored_baseline_status(learners: LearnerPool, device_id: int) -> BaselineSta
                           steps=steps or 0, capture_at_step=None)
 
 
-def _on_learner(learners: LearnerPool, device_id: int, action_name: str):
-    learner = running_learner(learners, device_id, f"a baseline {action_name.split('_')[0]}")
+# ------------------------------------------------------------------ requests to the live learner
+# action (a fleet.models.REQUEST_ACTIONS name) -> what its failure's 409 says before the error.
+_FAILED = {"checkpoint": "checkpoint failed", "capture_baseline": "capture baseline failed",
+           "reset_baseline": "reset baseline failed"}
+_ASKED = {"checkpoint": "a checkpoint on request", "capture_baseline": "a baseline capture",
+          "reset_baseline": "a baseline reset"}
+
+
+def ask_learner(learners: LearnerPool, device_id: int, action: str) -> tuple[DeviceLearner, concurrent.futures.Future]:
+    """Hand ``action`` to the device's running learner (it runs on the learner's thread, between
+    chunks); the 409 if the learner is not running. The server's own learners and a worker's alike."""
+    learner = running_learner(learners, device_id)
+    if action == "checkpoint":
+        return learner, learner.request_checkpoint()
+    return learner, learner.request(getattr(learner, action))  # capture_baseline, reset_baseline
+
+
+def learner_answer(learners: LearnerPool, device_id: int, action: str, future: concurrent.futures.Future):
+    """What the learner's answer makes of the response: the new checkpoint (CheckpointRead), the
+    captured baseline's version, or the baseline status after a reset; its error as the 409."""
     try:
-        return learner.request(getattr(learner, action_name)).result(timeout=REQUEST_TIMEOUT_SECONDS)
+        value = future.result(timeout=REQUEST_TIMEOUT_SECONDS)
     except BaselineUnavailable as error:
         raise HTTPException(status.HTTP_409_CONFLICT, detail=str(error))
     except Exception as error:
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"{action_name.replace('_', ' ')} failed: {error}")
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"{_FAILED[action]}: {error}")
+    if action == "checkpoint":
+        return CheckpointRead(**vars(value))
+    if action == "reset_baseline":
+        return baseline_status(learners, device_id)
+    return value
+
+
+def encode_answer(action: str, answer) -> dict:
+    """:func:`learner_answer`'s value as a request row's ``result`` (JSON)."""
+    return {"version": answer} if action == "capture_baseline" else answer.model_dump(mode="json")
+
+
+def _decode_answer(action: str, result: dict):
+    if action == "checkpoint":
+        return CheckpointRead.model_validate(result)
+    if action == "reset_baseline":
+        return BaselineStatus.model_validate(result)
+    return result["version"]
+
+
+def on_learner(learners: LearnerPool, device_id: int, action: str):
+    """Run ``action`` on the device's live learner, this server's or (external) a worker's."""
+    if external(learners):
+        return _decode_answer(action, ask_worker(learners.session_factory, device_id, action))
+    _learner, future = ask_learner(learners, device_id, action)
+    return learner_answer(learners, device_id, action, future)
+
+
+def _no_device(device_id: int) -> HTTPException:
+    return HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no device with id {device_id}")
+
+
+def ask_worker(session_factory: sessionmaker[Session], device_id: int, action: str) -> dict[str, Any]:
+    """Hand ``action`` to the worker holding the device's lease (HORDEWATCH_LEARNERS=external)
+    through a ``learner_requests`` row, and wait for its answer (the row's ``result``).
+
+    Its error is the 409 the server's own learner would have given; a device deleted meanwhile
+    (its request goes with it) is a 404; a request no worker took in :data:`REQUEST_TAKE_SECONDS`
+    is withdrawn (a conditional ``UPDATE`` to expired: no worker takes it later) and answers 503;
+    one a worker took and did not finish by :data:`REQUEST_TIMEOUT_SECONDS` answers 504 (it may
+    still complete)."""
+    try:
+        with session_factory() as session:
+            request_id = fleet.add_request(session, device_id, action, database_now(session), REQUEST_TAKE_SECONDS)
+            session.commit()
+    except IntegrityError:  # the device was deleted since the route found it
+        raise _no_device(device_id) from None
+    asked = time.monotonic()
+    taken_by = None
+    while True:
+        time.sleep(REQUEST_POLL_SECONDS)
+        with session_factory() as session:
+            outcome = fleet.request_outcome(session, request_id)
+        waited = time.monotonic() - asked
+        if outcome is None:
+            raise _no_device(device_id)
+        if outcome.state == "done":
+            return outcome.result
+        if outcome.state == "failed":
+            raise HTTPException(status.HTTP_409_CONFLICT, detail=outcome.error)
+        if outcome.state == "running":
+            taken_by = outcome.worker_id
+            if waited >= REQUEST_TIMEOUT_SECONDS:
+                log.warning("device %s: worker %s did not finish request %s (%s) in %s s", device_id, taken_by,
+                            request_id, action, REQUEST_TIMEOUT_SECONDS)
+                raise HTTPException(status.HTTP_504_GATEWAY_TIMEOUT, detail=(
+                    f"device {device_id}: worker {taken_by} took {_ASKED[action]} but did not finish it within "
+                    f"{REQUEST_TIMEOUT_SECONDS} s of the request; it may still complete (GET "
+                    f".../checkpoints and .../baseline-status show what the workers stored)"))
+        elif outcome.state == "expired" or (outcome.state == "pending" and waited >= REQUEST_TAKE_SECONDS):
+            with session_factory() as session:
+                withdrawn = (fleet.expire_request(session, request_id, database_now(session))
+                             or outcome.state == "expired")
+                holder = _lease_holder(session, device_id)
+                session.commit()
+            if withdrawn:
+                log.warning("device %s: no worker took request %s (%s) in %s s: %s", device_id, request_id, action,
+                            REQUEST_TAKE_SECONDS, holder)
+                raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail=(
+                    f"device {device_id}: no worker took {_ASKED[action]} within {REQUEST_TAKE_SECONDS:g} s, so it "
+                    f"was withdrawn and will not run; {holder}"))
+            # else a worker took it at the last moment (or the device went): read it again
+
+
+def _lease_holder(session: Session, device_id: int) -> str:
+    """Who holds the device's lease, for a 503's detail."""
+    now = database_now(session)
+    lease = session.execute(select(Lease.owner, Lease.epoch, Lease.expires_at)
+                            .where(Lease.device_id == device_id)).first()
+    live = fleet.live_workers(session, now)
+    workers = f"{live} live worker{'' if live == 1 else 's'}"
+    if lease is None or lease.owner is None:
+        return f"no worker holds the device's lease ({workers})"
+    if lease.expires_at is None or lease.expires_at < now:
+        return (f"no worker holds the device's lease: worker {lease.owner}'s expired at "
+                f"{lease.expires_at.isoformat() if lease.expires_at else 'an unknown time'} ({workers})")
+    return (f"worker {lease.owner} holds the device's lease (epoch {lease.epoch}) but its learner did not take the "
+            f"request (still restoring, or the worker is stalled; {workers})")
 
 
 def capture_baseline(session: Session, learners: LearnerPool, device: Device) -> BaselineRead:
-    version = _on_learner(learners, device.id, "capture_baseline")
+    version = on_learner(learners, device.id, "capture_baseline")
     return monitoring.active_baseline(session, device, version)
 
 
 def reset_baseline(learners: LearnerPool, device: Device) -> BaselineStatus:
-    _on_learner(learners, device.id, "reset_baseline")
-    return baseline_status(learners, device.id)
+    return on_learner(learners, device.id, "reset_baseline")
