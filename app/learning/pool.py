@@ -16,6 +16,7 @@ from app.learning.learner import DeviceLearner
 from engine.coding import SelectiveKanervaCoder
 from engine.horde import Horde
 from engine.profile import EngineProfile
+from engine.reading_checks import ReadingChecks
 
 
 class DeviceLike(Protocol):
@@ -30,9 +31,13 @@ def warm_up_engine() -> None:
     """Run one tiny Horde step and one tiny encoding, so that the engine's compiled kernels
     (numba, when present) are loaded at server start, not while the first device's readings
     wait: a first compilation holds the interpreter for seconds."""
-    horde = Horde(n_gvfs=2, n_features=4, learner="tidbd", n_active=2)
-    horde.update(np.array([0, 1]), np.array([1, 2]), [0.5, 0.5])
-    horde.step_sizes()
+    for dtype in (np.float64, np.float32):  # a profile may choose either; each compiles its own kernels
+        horde = Horde(n_gvfs=2, n_features=4, learner="tidbd", n_active=2, dtype=dtype)
+        horde.update(np.array([0, 1]), np.array([1, 2]), [0.5, 0.5])
+        horde.predict(np.array([1, 2]))
+        horde.step_sizes(np.array([0, 1]))
+    # The reading checks' per-reading update is compiled too (engine.reading_checks).
+    ReadingChecks(["a", "b", "c"], [0.0] * 3, [1.0] * 3).update(0.0, [0.5, float("nan"), 0.5])
     # 4,000 prototypes: past the size where every key is computed exactly, so that the
     # quantised scan and the proven selection (the paths every real device takes) compile.
     coder = SelectiveKanervaCoder(n_dims=3, n_prototypes=4000, n_active=8, seed=0)
