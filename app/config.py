@@ -175,9 +175,7 @@ class Settings(EngineSettings):
         0.0, ge=0, allow_inf_nan=False, description="> 0: the learners of one process commit their derived rows "
         "(predictions, snapshots, baselines, alerts) together: the process's derived writer gathers them for up "
         "to this long, then commits them in one transaction, each device's write still checked against its "
-        "lease. 0 (the default): each learner commits its own chunk's rows (with the group commits on, a "
-        "SIGTERM's final checkpoint missed the last acknowledged readings in 1 of 4 runs of "
-        "tests/test_faults_under_load.py: not yet understood).")
+        "lease. 0 (the default): each learner commits its own chunk's rows.")
     max_gap_seconds: float = Field(
         60.0, gt=0, description="The floor of the gap limit: a reading more than max(this, 10 x the device's "
         "measured sample period) seconds (device time) after the previous learned one starts a new episode: no "
