@@ -279,6 +279,20 @@ def test_sigkill_fails_over_within_15_s_and_sigterm_hands_over_within_5_s_all_bi
     assert "write refused" not in logs, "no worker here should have been fenced"
 
 
+def settled(read, quiet_s: float, timeout: float):
+    """``read()`` once two reads ``quiet_s`` apart agree (nothing is being written any more)."""
+    deadline = time.monotonic() + timeout
+    previous = read()
+    while True:
+        time.sleep(quiet_s)
+        current = read()
+        if current == previous:
+            return current
+        if time.monotonic() > deadline:
+            pytest.fail(f"the writes did not settle within {timeout} s")
+        previous = current
+
+
 def test_a_paused_worker_whose_lease_was_taken_has_every_write_refused(server, fleet, mpl_session, tmp_path):
     with server.http() as http:  # every other device goes (with its lease): one device, no rebalancing
         listed = http.get("/api/devices")
@@ -315,7 +329,10 @@ def test_a_paused_worker_whose_lease_was_taken_has_every_write_refused(server, f
         other_id, epoch = fleet.owners()[device_id]
         assert epoch == first_epoch + 1
         wait_until(lambda: fleet.top_prediction(device_id) == frames[-1].seq, 60, "the new owner to learn all")
-        before = (fleet.predictions(device_id), fleet.checkpoints(device_id), fleet.alerts(device_id))
+        # The new owner's writes after its last predictions (a checkpoint that fell due with them
+        # lands after their commit) are its own: "before" is what it wrote once it went quiet.
+        before = settled(lambda: (fleet.predictions(device_id), fleet.checkpoints(device_id),
+                                  fleet.alerts(device_id)), quiet_s=1.0, timeout=30)
 
         paused.signal(signal.SIGCONT)
         resumed = time.monotonic()
