@@ -245,6 +245,11 @@ class DeviceLearner:
             if self._final_checkpoint and self.steps > self._last_checkpoint_steps:
                 self._write_checkpoint()
             self.state = "stopped"
+            # A request queued after the last chunk's turn would otherwise wait for its caller's
+            # timeout (120 s) and answer with an empty error.
+            while not self._requests.empty():
+                self._requests.get()[1].set_exception(RuntimeError(f"learner is stopped: device {self.device_id}'s "
+                                                                   "learner stopped before it could serve this"))
         except LeaseLost as error:  # another worker has the device: stop, write nothing more
             self.writes_refused += 1
             self.state = "fenced"
