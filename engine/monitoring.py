@@ -207,6 +207,11 @@ def _jsonable(value):
     if isinstance(value, (list, tuple)):
         return [_jsonable(item) for item in value]
     if isinstance(value, np.ndarray):
+        if value.dtype.kind in "biu" or (value.dtype.kind == "f" and np.isfinite(value).all()):
+            # Plain numbers already (tolist gives Python floats, ints, bools): the common case,
+            # without visiting each number in Python (a checkpoint's residual window and records
+            # are tens of thousands; this was a fifth of a fleet worker's CPU, py-spy).
+            return value.tolist()
         return _jsonable(value.tolist())
     if isinstance(value, (np.bool_, bool)):
         return bool(value)
