@@ -172,10 +172,11 @@ class Settings(EngineSettings):
         0.5, ge=0, description="Pause of a caught-up learner before it reads the log again (batches "
         "its database writes; predictions lag by up to this much, acks not at all).")
     derived_gather_seconds: float = Field(
-        0.1, ge=0, allow_inf_nan=False, description="> 0: the learners of one process commit their derived rows "
+        0.0, ge=0, allow_inf_nan=False, description="> 0: the learners of one process commit their derived rows "
         "(predictions, snapshots, baselines, alerts) together: the process's derived writer gathers them for up "
         "to this long, then commits them in one transaction, each device's write still checked against its "
-        "lease (6 to 8 x less CPU for the derived writes, measured). 0: each learner commits its own chunk's rows.")
+        "lease (6 to 8 x less CPU for the derived writes, measured; each chunk then waits up to this long). 0 (the "
+        "default): each learner commits its own chunk's rows.")
     max_gap_seconds: float = Field(
         60.0, gt=0, description="The floor of the gap limit: a reading more than max(this, 10 x the device's "
         "measured sample period) seconds (device time) after the previous learned one starts a new episode: no "
