@@ -158,7 +158,15 @@ class ServerProcess:
     def wait_learned(self, device_id: int, seq: int, timeout: float = 60) -> dict:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            model = self.model(device_id)
+            with self.http() as http:
+                response = http.get(f"/api/devices/{device_id}/model")
+            # 409 while a (re)started server's learner is still restoring its checkpoint and replay:
+            # /health answers before the learners are up, so a restart is followed by a short wait.
+            if response.status_code == 409 and "not running yet" in response.text:
+                time.sleep(0.05)
+                continue
+            assert response.status_code == 200, response.text
+            model = response.json()
             if model["learned_seq"] is not None and model["learned_seq"] >= seq:
                 return model
             time.sleep(0.05)
