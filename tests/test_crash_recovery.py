@@ -109,7 +109,7 @@ def test_clean_stop_checkpoints_and_restart_continues_exactly(server, mpl_sessio
     server.stop()  # SIGTERM: a final checkpoint at the last learned reading
     assert newest_checkpoint_seq(server.database_url, device["id"]) == 169
     server.start()
-    assert server.model(device["id"])["state_sha256"] == reference_run(device, frames[:170]).digest()
+    assert server.wait_learned(device["id"], 169)["state_sha256"] == reference_run(device, frames[:170]).digest()
     stream_frames(server, device["id"], token, frames[170:])
     model = server.wait_learned(device["id"], frames[-1].seq)
     assert model["state_sha256"] == reference_run(device, frames).digest()

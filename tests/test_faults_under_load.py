@@ -135,7 +135,7 @@ def test_sigterm_finishes_acknowledges_checkpoints_and_exits_in_bounded_time(dat
         # Restart from that checkpoint: the same Horde as an uninterrupted run.
         server.start()
         resent = frames[:client.acked_seq + 1]
-        assert server.model(device["id"])["state_sha256"] == reference_run(device, resent).digest()
+        assert server.wait_learned(device["id"], client.acked_seq)["state_sha256"] == reference_run(device, resent).digest()
         assert stop_seconds < 60  # bounded: the drain (10 s) plus uvicorn's graceful timeout (30 s)
     finally:
         server.stop()
