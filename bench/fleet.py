@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.engine import make_url
+from websockets.exceptions import ConnectionClosed
 
 REPO = Path(__file__).resolve().parent.parent
 # Not bench/ itself first on the path: bench/engine.py would shadow the engine package.
@@ -148,7 +149,7 @@ async def bench_workers(args, n_workers: int, stream) -> int:
             try:
                 result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate,
                                          stats_dir)
-            except (OSError, TimeoutError) as error:  # a server too busy to accept every socket
+            except (OSError, TimeoutError, ConnectionClosed) as error:  # a server too busy to accept or keep every socket
                 print(f"{level:>4} {level * args.rate:>9.0f}  connection failed: {type(error).__name__}: {error}  "
                       "BEHIND", flush=True)
                 break
