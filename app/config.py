@@ -209,6 +209,11 @@ class Settings(EngineSettings):
         "supervises (restarted when one dies, stopped with the server); the server then learns nothing itself. "
         "'auto': one per core; 0: none, the server's own learner threads learn. Not used on Postgres, where "
         "workers are started on their own (any number, any host).")
+    request_take_seconds: float = Field(
+        30.0, gt=0, le=120, allow_inf_nan=False, description="With external workers, how long a checkpoint or "
+        "baseline request waits for the worker holding the device's lease to take it before it is withdrawn "
+        "(503; it never runs later). 30 s covers a dead worker's takeover (lease plus poll) and the new "
+        "learner's restore on a loaded machine; at most 120, the wait for a taken request's answer.")
     worker_stop_seconds: float = Field(
         4.0, gt=0, description="On SIGTERM, longest wait for a worker's final checkpoints before its leases "
         "are released anyway.")

@@ -23,13 +23,14 @@ import time
 from datetime import timedelta
 
 import httpx
+import pydantic
 import pytest
 from sqlalchemy import create_engine, delete, select, update
 from sqlalchemy.orm import sessionmaker
 
+from app.config import Settings
 from app.fleet import service as fleet
 from app.fleet.models import LearnerRequest, Lease
-from app.learning import service as learning
 from app.learning.models import Checkpoint
 from app.monitoring.models import Baseline
 from conftest import ServerProcess, fresh_postgres_database, stream_frames
@@ -40,7 +41,11 @@ from test_fleet_workers import FLEET, START_S, WorkerProcess, wait_until
 # automatic baseline during the test (the warm-up is far off): only the requests change it.
 DETECTION = {"HORDEWATCH_BASELINE_WARMUP_STEPS": "100000", "HORDEWATCH_BASELINE_SPAN_STEPS": "600",
              "HORDEWATCH_DETECTION_WINDOW_SNAPSHOTS": "5"}
-EXTERNAL = {"HORDEWATCH_LEARNERS": "external", **FLEET, **DETECTION}
+# The take bound shortened from its 30 s default, so that the withdrawal test waits less: a
+# worker here takes a request within a poll (FLEET) of its learner's restore.
+TAKE_SECONDS = 8
+EXTERNAL = {"HORDEWATCH_LEARNERS": "external", "HORDEWATCH_REQUEST_TAKE_SECONDS": str(TAKE_SECONDS), **FLEET,
+            **DETECTION}
 N_FRAMES = 600
 REQUESTS = (("POST", "checkpoints", "checkpoint"), ("POST", "baseline", "capture_baseline"),
             ("DELETE", "baseline", "reset_baseline"))
@@ -113,7 +118,7 @@ def test_a_device_deleted_while_its_request_waits_is_a_404(server, database):
         asked = time.monotonic()
         with server.http() as http:
             assert http.delete(f"/api/devices/{device_id}").status_code == 204
-        answer = waiting.result(timeout=learning.REQUEST_TAKE_SECONDS)
+        answer = waiting.result(timeout=TAKE_SECONDS)
     assert time.monotonic() - asked < 5, "answered at the deletion, not at the bound"
     assert answer.status_code == 404, answer.text
     assert answer.json() == {"detail": f"no device with id {device_id}"}
@@ -129,11 +134,11 @@ def test_with_no_worker_a_request_is_withdrawn_after_the_bound_and_never_runs(se
     with concurrent.futures.ThreadPoolExecutor(len(REQUESTS)) as pool:
         answers = list(pool.map(lambda spec: ask(server, spec[0], spec[1], device_id), REQUESTS))
     waited = time.monotonic() - started
-    assert learning.REQUEST_TAKE_SECONDS <= waited < learning.REQUEST_TAKE_SECONDS + 5, waited
+    assert TAKE_SECONDS <= waited < TAKE_SECONDS + 5, waited
     for answer in answers:
         assert answer.status_code == 503, answer.text
         detail = answer.json()["detail"]
-        assert detail.startswith(f"device {device_id}: no worker took a ") and "within 30 s" in detail, detail
+        assert detail.startswith(f"device {device_id}: no worker took a ") and f"within {TAKE_SECONDS} s" in detail, detail
         assert "will not run" in detail and "no worker holds the device's lease (0 live workers)" in detail, detail
     assert sorted(request_rows(database, device_id)) == sorted(
         (action, "expired", None, None, True) for _method, _path, action in REQUESTS)
@@ -323,3 +328,13 @@ def test_0008_adds_the_requests_table_with_its_checks_and_goes_back(database_url
             {"ix_learner_requests_state_device_id"}
         downgrade(url, "0007")
         assert "learner_requests" not in inspect(engine).get_table_names()
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "121", "nan", "inf"])
+def test_a_take_bound_outside_0_to_120_s_is_refused_naming_the_setting(value, monkeypatch):
+    """Above 120 s a pending request would outwait the answer's own bound (REQUEST_TIMEOUT_SECONDS)."""
+    monkeypatch.setenv("HORDEWATCH_REQUEST_TAKE_SECONDS", value)
+    with pytest.raises(pydantic.ValidationError, match="request_take_seconds"):
+        Settings()
+    monkeypatch.setenv("HORDEWATCH_REQUEST_TAKE_SECONDS", "120")
+    assert Settings().request_take_seconds == 120

@@ -8,7 +8,7 @@ status, baseline status) answer from what the workers stored (:func:`stored_lear
 capture or reset) become ``learner_requests`` rows that the worker holding the device's lease
 runs on its learner (:func:`ask_worker`): the same learner methods, the same answer
 (:func:`ask_learner`, :func:`learner_answer`, run by the worker), the same 409s; a request no
-worker took in :data:`REQUEST_TAKE_SECONDS` is withdrawn (503), one taken and not finished in
+worker took in ``HORDEWATCH_REQUEST_TAKE_SECONDS`` is withdrawn (503), one taken and not finished in
 :data:`REQUEST_TIMEOUT_SECONDS` answers 504.
 """
 
@@ -47,14 +47,6 @@ log = logging.getLogger("hordewatch.learning")
 #: How long a REST request waits for its learner to serve it; with external workers, for a
 #: request a worker took, counted from when it was asked.
 REQUEST_TIMEOUT_SECONDS = 120
-#: With external workers, how long a request waits for a worker to take it before it is withdrawn
-#: (503, and it never runs). A worker takes its devices' requests at each lease poll
-#: (HORDEWATCH_WORKER_POLL_SECONDS, 1 s; at once on a Postgres NOTIFY) once the device's learner has
-#: restored, and a dead worker's devices move within the lease plus a poll (10 + 1 s by default,
-#: 11 to 13 s measured): 30 s covers such a takeover and the new learner's restore on a loaded
-#: machine, and is still a wait an operator sits through. A constant, not a setting: a longer wait
-#: helps no one (a device nobody learns for 30 s has a bigger problem than its request).
-REQUEST_TAKE_SECONDS = 30.0
 #: How often a server waiting for a worker reads its request's row.
 REQUEST_POLL_SECONDS = 0.1
 
@@ -232,7 +224,8 @@ def _decode_answer(action: str, result: dict):
 def on_learner(learners: LearnerPool, device_id: int, action: str):
     """Run ``action`` on the device's live learner, this server's or (external) a worker's."""
     if external(learners):
-        return _decode_answer(action, ask_worker(learners.session_factory, device_id, action))
+        return _decode_answer(action, ask_worker(learners.session_factory, device_id, action,
+                                                   learners.settings.request_take_seconds))
     _learner, future = ask_learner(learners, device_id, action)
     return learner_answer(learners, device_id, action, future)
 
@@ -241,18 +234,19 @@ def _no_device(device_id: int) -> HTTPException:
     return HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no device with id {device_id}")
 
 
-def ask_worker(session_factory: sessionmaker[Session], device_id: int, action: str) -> dict[str, Any]:
+def ask_worker(session_factory: sessionmaker[Session], device_id: int, action: str,
+               take_seconds: float) -> dict[str, Any]:
     """Hand ``action`` to the worker holding the device's lease (HORDEWATCH_LEARNERS=external)
     through a ``learner_requests`` row, and wait for its answer (the row's ``result``).
 
     Its error is the 409 the server's own learner would have given; a device deleted meanwhile
-    (its request goes with it) is a 404; a request no worker took in :data:`REQUEST_TAKE_SECONDS`
+    (its request goes with it) is a 404; a request no worker took in ``take_seconds`` (HORDEWATCH_REQUEST_TAKE_SECONDS)
     is withdrawn (a conditional ``UPDATE`` to expired: no worker takes it later) and answers 503;
     one a worker took and did not finish by :data:`REQUEST_TIMEOUT_SECONDS` answers 504 (it may
     still complete)."""
     try:
         with session_factory() as session:
-            request_id = fleet.add_request(session, device_id, action, database_now(session), REQUEST_TAKE_SECONDS)
+            request_id = fleet.add_request(session, device_id, action, database_now(session), take_seconds)
             session.commit()
     except IntegrityError:  # the device was deleted since the route found it
         raise _no_device(device_id) from None
@@ -278,7 +272,7 @@ def ask_worker(session_factory: sessionmaker[Session], device_id: int, action: s
                     f"device {device_id}: worker {taken_by} took {_ASKED[action]} but did not finish it within "
                     f"{REQUEST_TIMEOUT_SECONDS} s of the request; it may still complete (GET "
                     f".../checkpoints and .../baseline-status show what the workers stored)"))
-        elif outcome.state == "expired" or (outcome.state == "pending" and waited >= REQUEST_TAKE_SECONDS):
+        elif outcome.state == "expired" or (outcome.state == "pending" and waited >= take_seconds):
             with session_factory() as session:
                 withdrawn = (fleet.expire_request(session, request_id, database_now(session))
                              or outcome.state == "expired")
@@ -286,9 +280,9 @@ def ask_worker(session_factory: sessionmaker[Session], device_id: int, action: s
                 session.commit()
             if withdrawn:
                 log.warning("device %s: no worker took request %s (%s) in %s s: %s", device_id, request_id, action,
-                            REQUEST_TAKE_SECONDS, holder)
+                            take_seconds, holder)
                 raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail=(
-                    f"device {device_id}: no worker took {_ASKED[action]} within {REQUEST_TAKE_SECONDS:g} s, so it "
+                    f"device {device_id}: no worker took {_ASKED[action]} within {take_seconds:g} s, so it "
                     f"was withdrawn and will not run; {holder}"))
             # else a worker took it at the last moment (or the device went): read it again
 
