@@ -337,3 +337,70 @@ def test_0006_down_and_up_again(database_url, db):
     upgrade(database_url)
     with session_factory() as session:
         assert session.scalar(select(func.count()).select_from(Lease)) == 0
+
+
+class CountingSlots:
+    """A semaphore that remembers how many holders it had at most, and how often it was taken."""
+
+    def __init__(self, slots: int):
+        self._semaphore = threading.Semaphore(slots)
+        self._lock = threading.Lock()
+        self.holders = self.most_holders = self.acquisitions = 0
+
+    def acquire(self):
+        self._semaphore.acquire()
+        with self._lock:
+            self.holders += 1
+            self.acquisitions += 1
+            self.most_holders = max(self.most_holders, self.holders)
+        time.sleep(0.002)  # widen the window a second holder would be seen in
+
+    def release(self):
+        with self._lock:
+            self.holders -= 1
+        self._semaphore.release()
+
+
+@pytest.mark.parametrize("gather_seconds", [0.0, 0.05], ids=["own-commits", "group-commits"])
+def test_learners_sharing_one_chunk_slot_learn_one_at_a_time_and_exactly(db, sessions, mpl_session, gather_seconds):
+    """HORDEWATCH_LEARNER_SLOTS (LearnerPool's chunk slots, the learner's invariant 7): with one
+    slot, three learners with a backlog each are never in a chunk together, and each ends with
+    the model of an uninterrupted run; with group commits a learner gives its slot up while it
+    waits for the commit (else the three would take turns of one gather time each)."""
+    from app.learning.derived import DerivedWriter
+
+    settings, _ = db
+    frames = mpl_session.frames(0, 300)
+    device_ids = add_devices(sessions, 3, settings)
+    slots = CountingSlots(1)
+    writer = DerivedWriter(sessions, gather_seconds) if gather_seconds > 0 else None
+    learners = []
+    for device_id in device_ids:
+        add_readings(sessions, device_id, frames)
+        with sessions() as session:
+            device = session.get(Device, device_id)
+            sensors, profile = device.sensors, device.engine_profile
+        learners.append(DeviceLearner(device_id, sensors, profile, settings, sessions, derived_writer=writer,
+                                      chunk_slots=slots))
+    try:
+        for learner in learners:
+            learner.start()
+        for learner in learners:
+            wait_for(lambda: learner.learned_seq == frames[-1].seq, what=f"device {learner.device_id} to learn")
+    finally:
+        for learner in learners:
+            learner.stop(timeout=30)
+        if writer is not None:
+            writer.stop()
+    assert slots.most_holders == 1 and slots.holders == 0
+    assert slots.acquisitions >= 3 * -(-len(frames) // settings.learn_chunk_readings)
+    for learner in learners:
+        reference = reference_run({"sensors": learner.sensors, "engine_profile": learner.profile}, frames)
+        assert learner.snapshot().state_sha256 == reference.digest(), learner.device_id
+
+
+def test_the_learner_slots_setting_is_bounded():
+    assert Settings(learner_slots=0).learner_slots == 0  # no bound
+    for value in (-1, 1025):
+        with pytest.raises(ValueError, match="learner_slots"):
+            Settings(learner_slots=value)

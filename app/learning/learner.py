@@ -22,6 +22,12 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
    learner stops ("fenced"), writing nothing more: another worker has the device and
    continues from the last committed checkpoint. Without a fence (the server's own learners)
    nothing is checked.
+7. At most ``learner_slots`` learners of one process are in a chunk at once (reading the log,
+   learning, writing what was derived, a due checkpoint): the pool's semaphore. It orders
+   nothing (each learner's readings are still learned in seq order, by its own thread) and so
+   changes no model; it keeps a hundred threads from all asking for the interpreter at once,
+   which made every chunk wait 25 to 30 x its CPU time and a learner holding SQLite's write
+   lock wait with it. A learner waiting for a group commit gives its slot up meanwhile.
 
 Each learner drives one :class:`engine.monitoring.HordeMonitor` (the engine's
 :class:`~engine.pipeline.HordePipeline`, :class:`~engine.monitoring.BaselinePolicy` and, unless
@@ -35,6 +41,7 @@ every checkpoint.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import logging
 import queue
 import threading
@@ -98,10 +105,14 @@ class DeviceLearner:
     def __init__(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict,
                  settings: Settings, session_factory: sessionmaker[Session],
                  on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None,
-                 fence: Callable[[Session], None] | None = None, derived_writer: DerivedWriter | None = None):
+                 fence: Callable[[Session], None] | None = None, derived_writer: DerivedWriter | None = None,
+                 chunk_slots: threading.Semaphore | None = None):
         self.device_id = device_id
         # Commits the derived rows of each chunk with other learners' (None: in a transaction of its own).
         self.derived_writer = derived_writer
+        # Shared by the pool's learners: held for a chunk (invariant 7); None: no bound.
+        self.chunk_slots = chunk_slots
+        self._holds_slot = False
         # Called inside every writing transaction, before it writes (invariant 6); None: no check.
         self.fence = fence
         self.writes_refused = 0
@@ -210,7 +221,8 @@ class DeviceLearner:
                 stop_seen = self._stopping.is_set()
                 self._new_readings.clear()
                 try:
-                    learned_any = self._learn_chunk()
+                    with self._chunk_slot():
+                        learned_any = self._learn_chunk()
                     self._serve_requests()
                 except DBAPIError as error:
                     self._recover_from(error)
@@ -282,6 +294,35 @@ class DeviceLearner:
                     self.device_id, error)
         time.sleep(1.0)
         self._restore_when_database_answers()
+
+    @contextlib.contextmanager
+    def _chunk_slot(self):
+        """Hold one of the pool's chunk slots (invariant 7) while the block runs."""
+        if self.chunk_slots is None:
+            yield
+            return
+        self.chunk_slots.acquire()
+        self._holds_slot = True
+        try:
+            yield
+        finally:
+            if self._holds_slot:
+                self._holds_slot = False
+                self.chunk_slots.release()
+
+    @contextlib.contextmanager
+    def _slot_given_up(self):
+        """Give this learner's chunk slot up while the block waits, and take one again after."""
+        if self.chunk_slots is None or not self._holds_slot:
+            yield
+            return
+        self._holds_slot = False
+        self.chunk_slots.release()
+        try:
+            yield
+        finally:
+            self.chunk_slots.acquire()
+            self._holds_slot = True
 
     def _check_fence(self, session: Session) -> None:
         if self.fence is not None:
@@ -393,8 +434,11 @@ class DeviceLearner:
                 pass  # nothing derived (every reading skipped, or predictions thinned out): no transaction
             elif self.derived_writer is not None:
                 # Committed with the other learners' derived writes (app.learning.derived), fenced per device.
-                transitions = self.derived_writer.submit(self.fence, write_judged if judged else None, len(rows),
-                                                         predictions, snapshots)
+                # Not in a chunk slot meanwhile: the group commit waits up to the gather time for the
+                # other learners' chunks, which need the slots to come.
+                with self._slot_given_up():
+                    transitions = self.derived_writer.submit(self.fence, write_judged if judged else None,
+                                                             len(rows), predictions, snapshots)
             else:
                 writing = clock()
                 with self.session_factory() as session:

@@ -57,6 +57,8 @@ class LearnerPool:
         self._lock = threading.Lock()
         # Every learner of this pool commits its derived rows through this one writer (group commits).
         self.derived_writer = DerivedWriter(session_factory, settings.derived_gather_seconds)
+        # At most settings.learner_slots of these learners in a chunk at once (DeviceLearner, invariant 7).
+        self.chunk_slots = threading.Semaphore(settings.learner_slots) if settings.learner_slots > 0 else None
 
     def start(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict,
               fence: Callable[[Session], None] | None = None) -> DeviceLearner:
@@ -64,7 +66,8 @@ class LearnerPool:
         with self._lock:
             learner = DeviceLearner(device_id, sensors, profile, self.settings, self.session_factory,
                                     self.on_alert_transitions, fence=fence,
-                                    derived_writer=self.derived_writer if self.settings.derived_gather_seconds > 0 else None)
+                                    derived_writer=self.derived_writer if self.settings.derived_gather_seconds > 0 else None,
+                                    chunk_slots=self.chunk_slots)
             self._learners[device_id] = learner
         learner.start()
         return learner
