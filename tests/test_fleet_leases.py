@@ -360,6 +360,13 @@ class CountingSlots:
             self.holders -= 1
         self._semaphore.release()
 
+    def __enter__(self):
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc_info):
+        self.release()
+
 
 @pytest.mark.parametrize("gather_seconds", [0.0, 0.05], ids=["own-commits", "group-commits"])
 def test_learners_sharing_one_chunk_slot_learn_one_at_a_time_and_exactly(db, sessions, mpl_session, gather_seconds):

@@ -112,7 +112,6 @@ class DeviceLearner:
         self.derived_writer = derived_writer
         # Shared by the pool's learners: held for a chunk (invariant 7); None: no bound.
         self.chunk_slots = chunk_slots
-        self._holds_slot = False
         # Called inside every writing transaction, before it writes (invariant 6); None: no check.
         self.fence = fence
         self.writes_refused = 0
@@ -295,34 +294,24 @@ class DeviceLearner:
         time.sleep(1.0)
         self._restore_when_database_answers()
 
-    @contextlib.contextmanager
     def _chunk_slot(self):
-        """Hold one of the pool's chunk slots (invariant 7) while the block runs."""
-        if self.chunk_slots is None:
-            yield
-            return
-        self.chunk_slots.acquire()
-        self._holds_slot = True
-        try:
-            yield
-        finally:
-            if self._holds_slot:
-                self._holds_slot = False
-                self.chunk_slots.release()
+        """One of the pool's chunk slots (invariant 7), held while the ``with`` block runs."""
+        return self.chunk_slots if self.chunk_slots is not None else contextlib.nullcontext()
 
     @contextlib.contextmanager
     def _slot_given_up(self):
-        """Give this learner's chunk slot up while the block waits, and take one again after."""
-        if self.chunk_slots is None or not self._holds_slot:
+        """Give this learner's chunk slot up while the block waits, and take one again after.
+
+        Only called inside ``_learn_chunk``, which runs inside ``_chunk_slot``: the slot is held here.
+        """
+        if self.chunk_slots is None:
             yield
             return
-        self._holds_slot = False
         self.chunk_slots.release()
         try:
             yield
         finally:
             self.chunk_slots.acquire()
-            self._holds_slot = True
 
     def _check_fence(self, session: Session) -> None:
         if self.fence is not None:
