@@ -133,7 +133,8 @@ async def bench_workers(args, n_workers: int, stream) -> int:
     engine = create_engine(database_url)
     devices, best = [], 0
     print(f"--- {n_workers} worker(s); engine {env['HORDEWATCH_ENGINE_PROTOTYPES']} prototypes; database "
-          f"{make_url(database_url).get_backend_name()}; {args.seconds:.0f} s per level at {args.rate:g} Hz; "
+          f"{make_url(database_url).get_backend_name()}; {'binary' if args.binary else 'JSON'} frames; "
+          f"{args.seconds:.0f} s per level at {args.rate:g} Hz; "
           f"cores {os.cpu_count()}", flush=True)
     print(f"{'D':>4} {'offered/s':>9} {'acked/s':>8} {'p50 ms':>7} {'p99 ms':>7} {'lost':>5} {'errors':>6} "
           f"{'lag s':>6} {'cpu srv':>7} {'cpu wrk':>7} {'cpu cli':>7} {'load':>5}  verdict", flush=True)
@@ -141,7 +142,8 @@ async def bench_workers(args, n_workers: int, stream) -> int:
         for level in args.devices:
             while len(devices) < level:
                 created, token = server.create_device()
-                devices.append(ingest.SimulatedDevice(server, created, token, stream, offset=len(devices) * 997))
+                devices.append(ingest.SimulatedDevice(server, created, token, stream, offset=len(devices) * 997,
+                                                      binary=args.binary))
             deadline = time.monotonic() + 60
             while not all_leased(engine, level, n_workers) and time.monotonic() < deadline:
                 await asyncio.sleep(0.2)
@@ -193,6 +195,8 @@ def main() -> None:
     parser.add_argument("--prototypes", type=int, default=4000)
     parser.add_argument("--database", help="a Postgres URL (a fresh database is made in it); default SQLite")
     parser.add_argument("--keep-going", action="store_true", help="run every level even when behind")
+    parser.add_argument("--binary", action="store_true",
+                        help="devices send binary records (int64 seq, float64 t, float64 values) instead of JSON")
     parser.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
                         help="an extra setting for the server and workers (repeatable)")
     asyncio.run(bench(parser.parse_args()))

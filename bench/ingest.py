@@ -66,15 +66,18 @@ def cpu_seconds(pid: int) -> float:
 
 
 class SimulatedDevice:
-    def __init__(self, server: ServerProcess, device: dict, token: str, stream, offset: int):
-        self.client = IngestClient(server.ws_url(device["id"]), token)
+    def __init__(self, server: ServerProcess, device: dict, token: str, stream, offset: int, binary: bool = False):
+        """``binary``: send the protocol's binary records (``app.ingest.protocol.encode_binary``)
+        instead of JSON frames."""
+        self.client = IngestClient(server.ws_url(device["id"]), token, binary=binary)
         self.device_id = device["id"]
         self.stream, self.offset = stream, offset
         self.next_seq = 0
 
     def frame(self) -> Frame:
         row = (self.offset + self.next_seq) % len(self.stream.values)
-        frame = Frame(self.next_seq, self.next_seq * 0.25, self.stream.values[row].tolist())
+        values = self.stream.values[row]  # encode_binary takes the array as it is; JSON needs a list
+        frame = Frame(self.next_seq, self.next_seq * 0.25, values if self.client.binary else values.tolist())
         self.next_seq += 1
         return frame
 
@@ -201,7 +204,8 @@ async def bench(args) -> None:
     server.start()
     stream = MPLSession(duration_s=1800.0, seed=11).generate()
     print(f"engine: {env['HORDEWATCH_ENGINE_PROTOTYPES']} prototypes, active ratio 0.032; "
-          f"database: {make_url(database_url).get_backend_name()}; {args.seconds:.0f} s per level at "
+          f"database: {make_url(database_url).get_backend_name()}; {'binary' if args.binary else 'JSON'} frames; "
+          f"{args.seconds:.0f} s per level at "
           f"{args.rate:g} Hz per device; cores: {os.cpu_count()}", flush=True)
     print(f"{'D':>4} {'offered/s':>9} {'sustained/s':>11} {'ratio':>6} {'p50 ms':>7} {'p99 ms':>7} "
           f"{'lost':>5} {'errors':>6} {'backlog':>7} {'cpu':>5}  verdict", flush=True)
@@ -210,7 +214,8 @@ async def bench(args) -> None:
         for level in args.devices:
             while len(devices) < level:
                 created, token = server.create_device()
-                devices.append(SimulatedDevice(server, created, token, stream, offset=len(devices) * 997))
+                devices.append(SimulatedDevice(server, created, token, stream, offset=len(devices) * 997,
+                                               binary=args.binary))
             result = await run_level(server, devices[:level], args.seconds, args.rate, stats_dir)
             behind = (result["p99"] > args.p99_limit_ms / 1e3 or result["lost"] > 0
                       or result["max_backlog"] > BACKLOG_LIMIT_S * args.rate)
@@ -239,6 +244,8 @@ def main() -> None:
     parser.add_argument("--database", help="a Postgres URL (a fresh database is made in it); default SQLite")
     parser.add_argument("--checkpoint-every-seconds", type=float, help="server checkpoint cadence (default 300)")
     parser.add_argument("--keep-going", action="store_true", help="run every level even when behind")
+    parser.add_argument("--binary", action="store_true",
+                        help="devices send binary records (int64 seq, float64 t, float64 values) instead of JSON")
     parser.add_argument("--p99-limit-ms", type=float, default=P99_LIMIT_S * 1e3,
                         help="p99 ack above this is behind (default 250; issue 13's bar is 100)")
     parser.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
