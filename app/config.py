@@ -221,6 +221,12 @@ class Settings(EngineSettings):
         "baseline request waits for the worker holding the device's lease to take it before it is withdrawn "
         "(503; it never runs later). 30 s covers a dead worker's takeover (lease plus poll) and the new "
         "learner's restore on a loaded machine; at most 120, the wait for a taken request's answer.")
+    worker_niceness: int = Field(
+        0, ge=0, le=19, description="The CPU niceness a `hordewatch worker` process takes at start (at least "
+        "this; 0 (the default): the one it was started with). Where workers share cores with a server (local "
+        "workers, one host) a higher one lets the kernel run the server first: acknowledgements come sooner, "
+        "learning lags more (bench/fleet.py --binary at 10: SQLite, 2 workers, 300 devices p99 ack 54 ms against "
+        "109 ms at 0; 1 worker, learner lag 14.5 s against 4.5 s).")
     worker_stop_seconds: float = Field(
         4.0, gt=0, description="On SIGTERM, longest wait for a worker's final checkpoints before its leases "
         "are released anyway.")

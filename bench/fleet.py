@@ -90,27 +90,50 @@ def all_leased(engine, n: int, n_workers: int = 1) -> bool:
     return sum(held.values()) >= n and max(held.values(), default=0) <= -(-n // n_workers)
 
 
-async def run_level(server, workers, engine, devices, seconds: float, rate_hz: float, stats_dir: Path) -> dict:
+async def connect_all(devices, at_once: int = 25) -> None:
+    """Open every device's socket before the level (a fleet connects once, then streams): 25
+    handshakes at a time, outside the measured window."""
+    waiting = [d for d in devices if not d.client.connected]
+    for first in range(0, len(waiting), at_once):
+        await asyncio.gather(*[d.client.connect() for d in waiting[first:first + at_once]])
+
+
+async def run_level(server, workers, engine, devices, seconds: float, rate_hz: float, stats_dir: Path,
+                    warmup_s: float = 0.0) -> dict:
+    """Stream ``warmup_s`` + ``seconds`` at ``rate_hz`` from every device without a pause; measure
+    the last ``seconds``: the acknowledgements of the frames sent in them, the CPU, the stage
+    totals and the learner lag at their end. Lost: every frame sent (warm-up included) less
+    every frame acknowledged."""
+    await connect_all(devices)
     for device in devices:
         device.client.stats.ack_latencies_s.clear()
         device.client.stats.frames_acked = 0
-    stages_before = await asyncio.to_thread(ingest.fresh_stage_totals, stats_dir)
     pids = [server.process.pid] + [worker.process.pid for worker in workers]
+    start_at = time.perf_counter() + 0.5
+    window_at = start_at + warmup_s
+    streaming = asyncio.gather(*[d.run(start_at + i / (rate_hz * len(devices)), warmup_s + seconds, rate_hz)
+                                 for i, d in enumerate(devices)])
+    # The window opens once the stage totals written after the warm-up are read (they are
+    # written every second): the CPU clocks start then too.
+    await asyncio.sleep(max(0.0, window_at - 1.5 - time.perf_counter()))
+    stages_before = await asyncio.to_thread(ingest.fresh_stage_totals, stats_dir)
+    first_ack = [len(d.client.stats.ack_latencies_s) for d in devices]
     cpu_before, wall_before = [ingest.cpu_seconds(pid) for pid in pids], time.perf_counter()
     own_before = os.times()
-    start_at = time.perf_counter() + 0.5
-    sent = await asyncio.gather(*[d.run(start_at + i / (rate_hz * len(devices)), seconds, rate_hz)
-                                  for i, d in enumerate(devices)])
+    sent = await streaming
     wall = time.perf_counter() - wall_before
     own = os.times()
     clients_cpu = (own.user + own.system - own_before.user - own_before.system) / wall
     cpu = [(ingest.cpu_seconds(pid) - before) / wall for pid, before in zip(pids, cpu_before)]
     lag = await asyncio.to_thread(learner_lag, engine, [d.device_id for d in devices])
-    latencies, acked = await ingest.settled_acks(devices)
+    _, acked_total = await ingest.settled_acks(devices)
+    latencies = [s for d, first in zip(devices, first_ack) for s in d.client.stats.ack_latencies_s[first:]]
+    acked = len(latencies)  # one frame per message: the window's acknowledged frames
     stages_after = await asyncio.to_thread(ingest.fresh_stage_totals, stats_dir)
-    return {"stage_lines": ingest.stage_lines(stages_before, stages_after, acked), "sustained": acked / seconds, "p50": statistics.median(latencies) if latencies else float("nan"),
+    return {"stage_lines": ingest.stage_lines(stages_before, stages_after, acked), "sustained": acked / wall,
+            "p50": statistics.median(latencies) if latencies else float("nan"),
             "p99": float(np.percentile(latencies, 99)) if latencies else float("nan"),
-            "lost": sum(sent) - acked, "errors": sum(len(d.client.stats.errors) for d in devices),
+            "lost": sum(sent) - acked_total, "errors": sum(len(d.client.stats.errors) for d in devices),
             "lag_s": lag / rate_hz, "cpu_server": cpu[0], "cpu_workers": sum(cpu[1:]), "cpu_clients": clients_cpu,
             "load": os.getloadavg()[0]}
 
@@ -134,7 +157,7 @@ async def bench_workers(args, n_workers: int, stream) -> int:
     devices, best = [], 0
     print(f"--- {n_workers} worker(s); engine {env['HORDEWATCH_ENGINE_PROTOTYPES']} prototypes; database "
           f"{make_url(database_url).get_backend_name()}; {'binary' if args.binary else 'JSON'} frames; "
-          f"{args.seconds:.0f} s per level at {args.rate:g} Hz; "
+          f"{args.warmup_seconds:.0f} s warm-up + {args.seconds:.0f} s per level at {args.rate:g} Hz; "
           f"cores {os.cpu_count()}", flush=True)
     print(f"{'D':>4} {'offered/s':>9} {'acked/s':>8} {'p50 ms':>7} {'p99 ms':>7} {'lost':>5} {'errors':>6} "
           f"{'lag s':>6} {'cpu srv':>7} {'cpu wrk':>7} {'cpu cli':>7} {'load':>5}  verdict", flush=True)
@@ -150,7 +173,7 @@ async def bench_workers(args, n_workers: int, stream) -> int:
             await asyncio.sleep(2.0)  # the new learners' restore and first chunks, outside the window
             try:
                 result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate,
-                                         stats_dir)
+                                         stats_dir, args.warmup_seconds)
             except (OSError, TimeoutError, ConnectionClosed) as error:  # a server too busy to accept or keep every socket
                 print(f"{level:>4} {level * args.rate:>9.0f}  connection failed: {type(error).__name__}: {error}  "
                       "BEHIND", flush=True)
@@ -190,6 +213,8 @@ def main() -> None:
     parser.add_argument("--devices", type=lambda s: [int(x) for x in s.split(",")], default=[25, 50, 100, 200, 400])
     parser.add_argument("--workers", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2])
     parser.add_argument("--seconds", type=float, default=20.0, help="measured window per level")
+    parser.add_argument("--warmup-seconds", type=float, default=10.0,
+                        help="streaming before each window, at the same rate and without a pause, not measured")
     parser.add_argument("--rate", type=float, default=4.0, help="readings per second per device")
     parser.add_argument("--paper", action="store_true", help="the paper's engine: 30,000 prototypes")
     parser.add_argument("--prototypes", type=int, default=4000)

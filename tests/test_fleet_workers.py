@@ -28,6 +28,7 @@ from sqlalchemy import create_engine, func, select, text
 from sqlalchemy.engine import make_url
 
 from app.alerts.models import Alert
+from app.config import Settings
 from app.fleet.models import Lease, Worker
 from app.ingest.client import IngestClient
 from app.ingest.models import Reading
@@ -161,6 +162,17 @@ def fleet(server):
     database = Fleet(server.database_url)
     yield database
     database.engine.dispose()
+
+
+def thread_niceness(pid: int) -> dict[int, int]:
+    """The niceness of each thread of a process (field 19 of /proc/<pid>/task/<tid>/stat)."""
+    found = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            found[int(task.name)] = int((task / "stat").read_text().rsplit(")", 1)[1].split()[16])
+        except (FileNotFoundError, ProcessLookupError):  # a thread that ended meanwhile
+            pass
+    return found
 
 
 def wait_until(condition, timeout: float, what: str, every: float = 0.05) -> float:
@@ -358,3 +370,33 @@ def test_a_paused_worker_whose_lease_was_taken_has_every_write_refused(server, f
     assert fleet.predictions(device_id) == {seq: values.astype("<f8").tobytes()
                                             for seq, values in reference.predictions.items()}
     assert "write refused" not in other.log()
+
+
+def test_a_worker_takes_the_niceness_it_is_given_on_every_thread(server, fleet, tmp_path):
+    """HORDEWATCH_WORKER_NICENESS: every thread of a worker (learners, derived writer, lease polls,
+    LISTEN) runs at that niceness, or at the one it was started with if that is higher."""
+    device, _token = server.create_device()
+    worker = WorkerProcess(server.database_url, tmp_path, "nice")
+    worker.env["HORDEWATCH_WORKER_NICENESS"] = "7"
+    worker.start()
+    try:
+        wait_until(lambda: worker.pid in fleet.worker_ids(), START_S, "the worker to heartbeat")
+        ids_of = fleet.worker_ids()
+        wait_until(lambda: device["id"] in held_by(fleet, ids_of[worker.pid]), 30, "the worker to lease the device")
+        # the lease is written before the learner's thread starts
+        wait_until(lambda: len(thread_niceness(worker.pid)) > 1, 30, "the device's learner thread to start")
+        found = thread_niceness(worker.pid)
+        assert set(found.values()) == {max(os.getpriority(os.PRIO_PROCESS, 0), 7)}, found
+    finally:
+        worker.stop()
+    assert Settings().worker_niceness == 0  # by default a worker keeps the niceness it was started with
+
+
+def test_the_worker_niceness_setting_is_bounded():
+    """0 to 19, the range of a Linux niceness a process may take without privileges."""
+    import pydantic
+
+    for refused in (-1, 20):
+        with pytest.raises(pydantic.ValidationError, match="worker_niceness"):
+            Settings(worker_niceness=refused)
+    assert Settings(worker_niceness=19).worker_niceness == 19

@@ -299,6 +299,15 @@ class FleetWorker:
                 self.stopping.wait(self.settings.worker_poll_seconds)
 
 
+def lower_priority(niceness: int) -> int:
+    """Take at least ``niceness`` for this thread and those it starts (never a higher priority:
+    that needs privileges); returns the niceness now."""
+    current = os.getpriority(os.PRIO_PROCESS, 0)
+    if niceness > current:
+        os.setpriority(os.PRIO_PROCESS, 0, niceness)
+    return os.getpriority(os.PRIO_PROCESS, 0)
+
+
 def run_worker(settings: Settings) -> None:
     """Run a worker until SIGTERM or SIGINT (``hordewatch worker``), then end the process at once.
 
@@ -306,6 +315,8 @@ def run_worker(settings: Settings) -> None:
     interpreter's teardown (the engine's compiled code, abandoned learner threads) is skipped,
     so that the process is gone soon after its leases are.
     """
+    # Before any thread starts: on Linux a niceness is per thread, and threads inherit it.
+    lower_priority(settings.worker_niceness)
     worker = FleetWorker(settings)
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: worker.stop())
