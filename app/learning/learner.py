@@ -59,6 +59,7 @@ from app.config import Settings
 from app.database import utc_now
 from app.fleet.service import LeaseLost
 from app.ingest.models import VALUES_DTYPE, Reading
+from app.ingest.service import log_after
 from app.learning import checkpoints
 from app.learning.checkpoints import ChainPosition, CheckpointInfo
 from app.learning.derived import DerivedWriter
@@ -362,12 +363,7 @@ class DeviceLearner:
         if self.derived_writer is not None:
             self.derived_writer.wait_quiet()  # not while the process's derived writes hold the write lock
         reading_started = clock()
-        with self.session_factory() as session:
-            rows = session.execute(
-                select(Reading.seq, Reading.t, Reading.values)
-                .where(Reading.device_id == self.device_id, Reading.seq > after)
-                .order_by(Reading.seq).limit(self.settings.learn_chunk_readings)
-            ).all()
+        rows = log_after(self.session_factory.kw["bind"], self.device_id, after, self.settings.learn_chunk_readings)
         learn_started = STAGES.since("read_log", reading_started, len(rows))
         if not rows:
             if self.state == "replaying":
