@@ -31,6 +31,8 @@ lower index. Every path returns exactly that:
 
 from __future__ import annotations
 
+import threading
+import weakref
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -136,6 +138,102 @@ class _Scan(NamedTuple):
         return largest + 4.0 * shift + 3.5 * bound + 0.002 * (largest - low)
 
 
+class _PrototypeLayout:
+    """Prototypes and what the search derives from them, computed once and then only read.
+
+    :meth:`shared` gives every coder of the same ``(n_dims, n_prototypes, seed)`` the same
+    layout (their prototypes are the same draw), for as long as one of them holds it. The
+    prototypes are read-only; a coder whose prototypes are changed (a test's ties) makes a
+    layout of its own (``SelectiveKanervaCoder._derive``). The lazily built parts are made
+    under a lock: the learners of one process encode on several threads.
+    """
+
+    _shared: "weakref.WeakValueDictionary[tuple[int, int, int], _PrototypeLayout]" = weakref.WeakValueDictionary()
+    _shared_lock = threading.Lock()
+
+    def __init__(self, prototypes: np.ndarray):
+        self.prototypes = prototypes
+        # |p - x|^2 = |p|^2 - 2 p.x + |x|^2; the last term is the same for every
+        # prototype, so the ranking needs only the first two: one matrix-vector product.
+        self.half_squared_norms = 0.5 * np.einsum("ij,ij->i", prototypes, prototypes)
+        self.max_half_squared_norm = float(self.half_squared_norms.max())
+        self.zeros = np.zeros(prototypes.shape[0])
+        self.every_index = np.arange(prototypes.shape[0], dtype=np.int64)
+        self.max_prototype_norm = float(np.sqrt(2.0 * self.max_half_squared_norm)) * (1.0 + 1e-12)
+        for array in (self.half_squared_norms, self.zeros, self.every_index):
+            array.flags.writeable = False
+        self._quantised = None  # blocked uint8 prototypes and their error norm, on first use
+        self._prototypes32 = None
+        self._lock = threading.Lock()
+        self.key: tuple[int, int, int] | None = None  # (n_dims, n_prototypes, seed) of a shared draw
+
+    @classmethod
+    def shared(cls, n_dims: int, n_prototypes: int, seed: int) -> "_PrototypeLayout":
+        key = (n_dims, n_prototypes, seed)
+        with cls._shared_lock:
+            layout = cls._shared.get(key)
+            if layout is None:
+                prototypes = np.random.default_rng(seed).random((n_prototypes, n_dims))
+                prototypes.flags.writeable = False
+                layout = cls(prototypes)
+                layout.key = key
+                cls._shared[key] = layout
+            return layout
+
+    def __deepcopy__(self, memo):
+        # Never changed once made: a copied coder (a copied monitor) shares it, and the arrays
+        # its coder points at, as the original does.
+        for array in (self.prototypes, self.half_squared_norms, self.zeros, self.every_index):
+            memo[id(array)] = array
+        return self
+
+    def __reduce__(self):
+        if self.key is not None:
+            return type(self).shared, self.key
+        return type(self), (self.prototypes,)
+
+    def prototypes32(self) -> np.ndarray:
+        """float32 prototypes, for the batched (matrix-product) stage; made on first use."""
+        if self._prototypes32 is None:
+            with self._lock:
+                if self._prototypes32 is None:
+                    self._prototypes32 = self.prototypes.astype(np.float32)
+        return self._prototypes32
+
+    def quantisation(self):
+        """uint8 prototypes ``q = round(255 p)`` blocked for the scan, the bound E, sum(e_i).
+
+        With ``e_i = p_i - q_i / 255``: ``e_i . x = mean(x) sum(e_i) + (e_i - mean(e_i)) . (x - mean(x))``
+        (the cross terms vanish), so E is the largest ``|e_i - mean(e_i)|_2``.
+        """
+        if self._quantised is None:
+            with self._lock:
+                if self._quantised is None:
+                    self._quantised = self._quantise()
+        return self._quantised
+
+    @property
+    def max_abs_centring(self) -> float:
+        """A constant of the bound (computed per reading it was a third of ``_bounds``)."""
+        return self.quantisation()[3]
+
+    def _quantise(self):
+        lanes = kernels.SCAN_LANES
+        n_prototypes, n_dims = self.prototypes.shape
+        q = np.rint(self.prototypes * _LEVELS)
+        residual = self.prototypes - q / _LEVELS
+        # p.x = q.x / 255 + e.x, and e.x = mean(x) sum(e) + e.(x - mean(x)): the first
+        # term is computed (``centring`` = sum(e)), the second bounded.
+        centring = residual.sum(axis=1)
+        residual -= residual.mean(axis=1, keepdims=True)
+        error = float(np.sqrt((residual**2).sum(axis=1)).max())
+        n_blocks = -(-n_prototypes // lanes)
+        padded = np.zeros((n_blocks * lanes, n_dims), dtype=np.uint8)
+        padded[:n_prototypes] = q.astype(np.uint8)
+        blocks = np.ascontiguousarray(padded.reshape(n_blocks, lanes, n_dims).transpose(0, 2, 1))
+        return blocks, error * (1.0 + 1e-9), centring, float(np.abs(centring).max())
+
+
 class SelectiveKanervaCoder:
     """Binary features from the ``n_active`` prototypes nearest to an observation.
 
@@ -225,21 +323,26 @@ class SelectiveKanervaCoder:
         self.bias = bool(bias)
         self.input_margin = float(input_margin)
         self.out_of_range = out_of_range
-        self.prototypes = np.random.default_rng(self.seed).random((self.n_prototypes, self.n_dims))
+        # The same draw for every coder of these sizes and seed (every device of a profile), so
+        # one read-only copy and what the search derives from it serve them all: at 300 devices of
+        # the default engine 1 GB of prototypes less per worker, and a scan that finds them cached.
+        self._layout = _PrototypeLayout.shared(self.n_dims, self.n_prototypes, self.seed)
+        self.prototypes = self._layout.prototypes
         self.n_features = self.n_prototypes + int(self.bias)
         self._derive()
 
     def _derive(self) -> None:
-        """Everything computed from ``prototypes`` (call again after changing them)."""
-        # |p - x|^2 = |p|^2 - 2 p.x + |x|^2; the last term is the same for every
-        # prototype, so the ranking needs only the first two: one matrix-vector product.
-        self._half_squared_norms = 0.5 * np.einsum("ij,ij->i", self.prototypes, self.prototypes)
-        self._max_half_squared_norm = float(self._half_squared_norms.max())
-        self._quantised = None  # blocked uint8 prototypes and their error norm, on first use
-        self._prototypes32_cache = None
-        self._zeros = np.zeros(self.n_prototypes)
-        self._every_index = np.arange(self.n_prototypes, dtype=np.int64)
-        self._max_prototype_norm = float(np.sqrt(2.0 * self._max_half_squared_norm)) * (1.0 + 1e-12)
+        """Everything computed from ``prototypes`` (call again after changing them: changed
+        prototypes get a layout of their own, the shared one is left as it was)."""
+        if self._layout is None or self._layout.prototypes is not self.prototypes:
+            self._layout = _PrototypeLayout(self.prototypes)
+        layout = self._layout
+        self._half_squared_norms = layout.half_squared_norms
+        self._max_half_squared_norm = layout.max_half_squared_norm
+        self._prototypes32_cache = None  # this coder's own float32 prototypes (a test spoils them); else the layout's
+        self._zeros = layout.zeros
+        self._every_index = layout.every_index
+        self._max_prototype_norm = layout.max_prototype_norm
         # The last quantised scan (observation, scores, their min and max, bound), reused while
         # the observation stays close to it (``_nearest_one``); a cache, never state.
         self._last_scan = None
@@ -251,7 +354,7 @@ class SelectiveKanervaCoder:
     def _prototypes32(self) -> np.ndarray:
         """float32 prototypes, for the batched (matrix-product) stage; made on first use."""
         if self._prototypes32_cache is None:
-            self._prototypes32_cache = self.prototypes.astype(np.float32)
+            return self._layout.prototypes32()
         return self._prototypes32_cache
 
     @_prototypes32.setter
@@ -259,28 +362,13 @@ class SelectiveKanervaCoder:
         self._prototypes32_cache = np.asarray(value, dtype=np.float32)
 
     def _quantisation(self):
-        """uint8 prototypes ``q = round(255 p)`` blocked for the scan, the bound E, sum(e_i).
+        """uint8 prototypes ``q = round(255 p)`` blocked for the scan, the bound E, sum(e_i)
+        (:meth:`_PrototypeLayout.quantisation`)."""
+        return self._layout.quantisation()[:3]
 
-        With ``e_i = p_i - q_i / 255``: ``e_i . x = mean(x) sum(e_i) + (e_i - mean(e_i)) . (x - mean(x))``
-        (the cross terms vanish), so E is the largest ``|e_i - mean(e_i)|_2``.
-        """
-        if self._quantised is None:
-            lanes = kernels.SCAN_LANES
-            q = np.rint(self.prototypes * _LEVELS)
-            residual = self.prototypes - q / _LEVELS
-            # p.x = q.x / 255 + e.x, and e.x = mean(x) sum(e) + e.(x - mean(x)): the first
-            # term is computed (``centring`` = sum(e)), the second bounded.
-            centring = residual.sum(axis=1)
-            residual -= residual.mean(axis=1, keepdims=True)
-            error = float(np.sqrt((residual**2).sum(axis=1)).max())
-            n_blocks = -(-self.n_prototypes // lanes)
-            padded = np.zeros((n_blocks * lanes, self.n_dims), dtype=np.uint8)
-            padded[: self.n_prototypes] = q.astype(np.uint8)
-            blocks = np.ascontiguousarray(padded.reshape(n_blocks, lanes, self.n_dims).transpose(0, 2, 1))
-            self._quantised = (blocks, error * (1.0 + 1e-9), centring)
-            # a constant of the bound: computed per reading it was a third of ``_bounds``
-            self._max_abs_centring = float(np.abs(centring).max())
-        return self._quantised
+    @property
+    def _max_abs_centring(self) -> float:
+        return self._layout.max_abs_centring
 
     def state_dict(self) -> dict:
         """The settings that rebuild this coder exactly (the prototypes come from the seed)."""
@@ -316,8 +404,18 @@ class SelectiveKanervaCoder:
         Exactly the reference: the ``n_active`` smallest float64 keys of ``exact_keys``
         (ties to the lower index), whatever the path that found them.
         """
+        last_scan = self._last_scan  # read once: another thread may replace it meanwhile
+        if (kernels.AVAILABLE and self.n_prototypes > _EXACT_UP_TO and not self.input_margin
+                and type(observation) is np.ndarray and observation.dtype == np.float64
+                and observation.shape == (self.n_dims,)):
+            # One compiled pass checks the observation and sums what the bounds need (the
+            # pipeline's readings: finite and in [0, 1]); anything else is checked below.
+            sums = np.empty(4)
+            if kernels.observation_sums(observation, observation if last_scan is None else last_scan.observation,
+                                        sums):
+                return self._finish(self._nearest_one(observation, last_scan, sums)[None, :])[0]
         observation = self._validated(observation, batch=False)
-        return self._finish(self._nearest_one(observation)[None, :])[0]
+        return self._finish(self._nearest_one(observation, last_scan)[None, :])[0]
 
     def encode_batch(self, observations) -> np.ndarray:
         """Active feature indices for many observations: ``n_obs x n_active(+bias)``.
@@ -412,14 +510,22 @@ class SelectiveKanervaCoder:
         Both sides' float64 terms are bounded together, generously, and the whole is
         widened by 1e-6 relative.
         """
+        abs_sum = np.abs(observations).sum(axis=-1)
+        if not quantised:
+            return self._bound_of(abs_sum, None)
+        centred = observations - observations.mean(axis=-1, keepdims=True)
+        return self._bound_of(abs_sum, np.sqrt((centred**2).sum(axis=-1)))
+
+    def _bound_of(self, abs_sum, centred_norm):
+        """:meth:`_bounds` from ``|x|_1`` and ``|x - mean(x)|_2`` (None: the float32 product's
+        bound), each a float or one per row, summed in any order (the factors below cover it)."""
         d = self.n_dims
-        x1 = np.abs(observations).sum(axis=-1) * (1.0 + 4 * _U32)
+        x1 = abs_sum * (1.0 + 4 * _U32)
         float64_terms = 4.0 * _gamma(d + 4, _U64) * (self._max_half_squared_norm + x1 + 1.0)
         float32_sum = _gamma(d, _U32) * (1.0 + _U32) * x1
-        if quantised:
+        if centred_norm is not None:
             error, max_centring = self._quantisation()[1], self._max_abs_centring
-            centred = observations - observations.mean(axis=-1, keepdims=True)
-            x2 = np.sqrt((centred**2).sum(axis=-1)) * (1.0 + 4 * d * _U64)
+            x2 = centred_norm * (1.0 + 4 * d * _U64)
             # the float64 centring term: |mean(x) sum(e_i)| <= |x|_1 max|sum(e_i)| / d
             centring_terms = 4 * _gamma(d + 4, _U64) * x1 * (max_centring + 1.0)
             bound = error * x2 + _U32 * x1 + float32_sum + float64_terms + centring_terms
@@ -427,7 +533,8 @@ class SelectiveKanervaCoder:
             bound = 2.0 * _U32 * x1 + float32_sum + float64_terms
         return bound * (1.0 + 1e-6)
 
-    def _nearest_one(self, observation: np.ndarray) -> np.ndarray:
+    def _nearest_one(self, observation: np.ndarray, last_scan: "_Scan | None" = None,
+                     sums: np.ndarray | None = None) -> np.ndarray:
         """The exact nearest prototypes of one observation, by a proven approximate scan.
 
         The scan reads the prototypes quantised to uint8 (a quarter of float32's memory
@@ -442,6 +549,9 @@ class SelectiveKanervaCoder:
         its threshold stays below the cutoff (every prototype outside scores above it, so
         the proof is the same), and on every score otherwise: the guess costs time when
         wrong, never exactness.
+
+        ``last_scan``: the scan to reuse (the caller read ``_last_scan`` once); ``sums``: what
+        ``coding_kernels.observation_sums`` gave for this observation and that scan's.
         """
         if self.n_prototypes <= _EXACT_UP_TO:
             return self._nearest_reference(observation)
@@ -449,10 +559,13 @@ class SelectiveKanervaCoder:
             return self._nearest_many(observation[None, :])[0]
         out = np.empty(self.n_active, dtype=np.int64)
         acc, approx, candidates, keys, counts = self._buffers()
-        last_scan = self._last_scan  # read once: another thread may replace it meanwhile
+        if sums is None:
+            sums = np.empty(4)
+            kernels.observation_sums(observation, observation if last_scan is None else last_scan.observation, sums)
+        abs_sum, mean, centred_norm, step_norm = (float(value) for value in sums)
         cutoff = -np.inf
         if last_scan is not None:
-            drift = self._drift_bound(observation, last_scan.observation)
+            drift = self._drift_of(step_norm, abs_sum)
             if drift <= _RESCAN_AT * last_scan.bound:
                 shortlisted = kernels.select_exact(
                     last_scan.scores, last_scan.low, last_scan.high, last_scan.shortlist, last_scan.shortlist.size,
@@ -462,12 +575,12 @@ class SelectiveKanervaCoder:
                 self.selections_shortlisted += shortlisted
                 return out
         blocks, _, centring = self._quantisation()
-        bound = float(self._bounds(observation, quantised=True))
+        bound = float(self._bound_of(abs_sum, centred_norm))
         if last_scan is not None:
             cutoff = last_scan.next_cutoff(bound)
         shortlist = np.empty(self.n_prototypes, dtype=np.int64)
         low, high, n_short = kernels.scan_scores(blocks, observation.astype(np.float32), 1.0 / _LEVELS,
-                                                 self._half_squared_norms, centring, float(observation.mean()),
+                                                 self._half_squared_norms, centring, mean,
                                                  approx, cutoff, shortlist)
         largest, shortlisted = kernels.select_exact(
             approx, low, high, shortlist, n_short, cutoff, self._every_index, self._half_squared_norms,
@@ -492,8 +605,9 @@ class SelectiveKanervaCoder:
                                 largest, shift)
         return out
 
-    def _drift_bound(self, observation: np.ndarray, scanned_at: np.ndarray) -> float:
-        """A bound on how far every exact key moved from ``scanned_at`` to ``observation``.
+    def _drift_of(self, step_norm: float, abs_sum: float) -> float:
+        """A bound on how far every exact key moved from a scan's observation ``s`` to ``x``,
+        from ``|x - s|_2`` and ``|x|_1`` (summed in any order).
 
         ``k_i(x') - k_i(x) = -p_i . (x' - x)``, at most ``max_i |p_i|_2 |x' - x|_2``
         (Cauchy-Schwarz), plus the rounding of both float64 keys; widened by 1e-6 relative.
@@ -501,9 +615,8 @@ class SelectiveKanervaCoder:
         ``observation`` as the scan's own bound does its own: the proven selection applies
         unchanged, and the features are exactly the reference's.
         """
-        step = float(np.sqrt(np.square(observation - scanned_at).sum())) * (1.0 + 4 * self.n_dims * _U64)
-        rounding = 4.0 * _gamma(self.n_dims + 4, _U64) * (
-            self._max_half_squared_norm + float(np.abs(observation).sum()) + 1.0)
+        step = step_norm * (1.0 + 4 * self.n_dims * _U64)
+        rounding = 4.0 * _gamma(self.n_dims + 4, _U64) * (self._max_half_squared_norm + abs_sum + 1.0)
         return (self._max_prototype_norm * step + rounding) * (1.0 + 1e-6)
 
     def _nearest_many(self, observations: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ import numpy as np
 
 from engine.kernels import AVAILABLE, _prefetch_row, numba
 
-__all__ = ["SCAN_LANES", "scan_scores", "select_exact", "select_rows", "select_scored", "shortlist"]
+__all__ = ["SCAN_LANES", "observation_sums", "scan_scores", "select_exact", "select_rows", "select_scored", "shortlist"]
 
 
 #: Prototypes per block of the quantised layout (``engine.coding``).
@@ -406,8 +406,42 @@ def _select_rows(acc, scale, half_squared_norms, centring, prototypes, observati
                             counts, out[r])
 
 
+def _observation_sums(x, previous, out):
+    """Whether one observation is finite and within [0, 1]; and, in ``out``, the sums the
+    coder's bounds need: ``|x|_1``, ``mean(x)``, ``|x - mean(x)|_2`` and ``|x - previous|_2``.
+
+    Each sum in index order: ``engine.coding``'s bounds hold for any summation order (their
+    slack is far above the difference), so they need not be numpy's pairwise bits; the
+    features do not depend on the bounds' bits either (every selection is proven exact).
+    """
+    n = x.shape[0]
+    ok = True
+    abs_sum = 0.0
+    total = 0.0
+    drift = 0.0
+    for j in range(n):
+        value = x[j]
+        if not (0.0 <= value <= 1.0):  # NaN fails too
+            ok = False
+        abs_sum += abs(value)
+        total += value
+        step = value - previous[j]
+        drift += step * step
+    mean = total / n
+    centred = 0.0
+    for j in range(n):
+        deviation = x[j] - mean
+        centred += deviation * deviation
+    out[0] = abs_sum
+    out[1] = mean
+    out[2] = np.sqrt(centred)
+    out[3] = np.sqrt(drift)
+    return ok
+
+
 if AVAILABLE:
     _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+    observation_sums = _jit(_observation_sums)
     _exact_key = _jit(_exact_key)
     _exact_key4 = _jit(_exact_key4)
     _exact_keys_of = _jit(_exact_keys_of)
@@ -422,4 +456,4 @@ if AVAILABLE:
     select_rows = _jit(_select_rows)
     scan_scores, select_scored, select_exact, shortlist = _scan_scores, _select_scored, _select_exact, _shortlist
 else:  # pragma: no cover - exercised where numba is not installed
-    select_rows = scan_scores = select_scored = select_exact = shortlist = None
+    select_rows = scan_scores = select_scored = select_exact = shortlist = observation_sums = None

@@ -426,7 +426,8 @@ class Horde:
                 self.visited, scale, self.gamma, self.theta, self.tau, support, kind, td_errors,
                 trace_row, kernels.taylor_degree(self.theta),
             )
-        self._rescale(overshoot)
+        if kernels.rescale_due(overshoot, self.log_step_size_scale, _SCALE_FOLD_LIMIT):
+            self._rescale(overshoot)
         return td_errors.astype(self.dtype)
 
     def _advance_traces(self, active, next_active):
@@ -551,7 +552,7 @@ class Horde:
             raise ValueError(
                 f"expected {self.n_gvfs} cumulants (one per GVF), got shape {cumulants.shape}"
             )
-        if not np.all(np.isfinite(cumulants)):
+        if not kernels.all_finite(cumulants):
             raise ValueError(f"cumulant {int(np.argmin(np.isfinite(cumulants)))} is not finite")
         return cumulants
 

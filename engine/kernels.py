@@ -60,8 +60,8 @@ try:
 except ImportError:  # pragma: no cover - exercised where numba is not installed
     numba = None
 
-__all__ = ["AVAILABLE", "POLYNOMIAL_EXP_LIMIT", "advance_traces", "merge_support", "sum_rows", "taylor_degree",
-           "tidbd_lambda0", "tidbd_traced"]
+__all__ = ["AVAILABLE", "POLYNOMIAL_EXP_LIMIT", "advance_traces", "all_finite", "merge_support", "rescale_due",
+           "sum_rows", "taylor_degree", "tidbd_lambda0", "tidbd_traced"]
 
 AVAILABLE = numba is not None
 # ``numba.literally``: compile a function for the value of an argument (a no-op in Python)
@@ -241,6 +241,27 @@ def _strictly_increasing_below(indices, limit):
             return False
         previous = index
     return previous < limit
+
+
+def _rescale_due(overshoot, log_step_size_scale, fold_limit):
+    """Whether ``Horde._rescale`` has anything to do: an overshoot above 1, or a GVF's log
+    scale beyond the fold limit. One loop instead of numpy's four calls on arrays of one
+    value per GVF (``any``, a comparison, ``abs``, ``flatnonzero``: about 10 us a step);
+    the rescale itself stays numpy (its ``log`` must be numpy's, bit for bit)."""
+    for g in range(overshoot.shape[0]):
+        if overshoot[g] > 1.0 or abs(log_step_size_scale[g]) > fold_limit:
+            return True
+    return False
+
+
+def _all_finite(values):
+    """``numpy.all(numpy.isfinite(values))`` for a 1-D array, in one loop: the checks of a
+    reading's cumulants and TD errors (two numpy calls and a reduction's wrapper, about 3 us,
+    for 108 values)."""
+    for value in values:
+        if not math.isfinite(value):
+            return False
+    return True
 
 
 def _sum_rows(weights, rows, out):
@@ -572,6 +593,8 @@ if AVAILABLE:
     merge_support = _jit(_merge_support)
     strictly_increasing_below = _jit(_strictly_increasing_below)
     sum_rows = _jit(_sum_rows)
+    rescale_due = _jit(_rescale_due)
+    all_finite = _jit(_all_finite)
     _merge_support = merge_support
     _td_errors = _jit(_td_errors)
     _td_errors_and_bound = _jit(_td_errors_and_bound)
@@ -582,4 +605,7 @@ if AVAILABLE:
 else:  # pragma: no cover - exercised where numba is not installed
     merge_support = _merge_support
     strictly_increasing_below = _strictly_increasing_below
-    tidbd_lambda0 = tidbd_traced = advance_traces = sum_rows = None
+    tidbd_lambda0 = tidbd_traced = advance_traces = sum_rows = rescale_due = None
+
+    def all_finite(values):
+        return bool(np.all(np.isfinite(values)))

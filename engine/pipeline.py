@@ -70,7 +70,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from engine.coding import SelectiveKanervaCoder
-from engine.datasets import GAP_FACTOR, MinMaxNormaliser, MissingValueHold
+from engine import reading_kernels
+from engine.datasets import BELOW_ONE, GAP_FACTOR, MinMaxNormaliser, MissingValueHold
 from engine.horde import Horde
 from engine.profile import EngineProfile
 
@@ -283,10 +284,26 @@ class HordePipeline:
         if after_gap:
             self.hold.start_segment()
             self._start_episode()
-        filled, _ = self.hold.fill(raw)
-        observation = self.normalise(filled)
+        observation = self._fill_and_normalise(raw)
         return self._learn_features(t, self.coder.encode(observation),
                                     observation if cumulants is None else cumulants, after_gap)
+
+    def _fill_and_normalise(self, raw: np.ndarray) -> np.ndarray:
+        """One reading through the hold and the normaliser (the clipped values are not counted,
+        as :meth:`normalise` does not): one compiled pass where numba is installed, the same
+        bits as the numpy path (``tests/test_reading_kernels.py``)."""
+        hold, normaliser = self.hold, self.normaliser
+        if not (reading_kernels.AVAILABLE and type(hold) is MissingValueHold
+                and type(normaliser) is MinMaxNormaliser and raw.flags.c_contiguous):
+            filled, _ = hold.fill(raw)
+            return self.normalise(filled)
+        observation, held = np.empty(raw.shape[0]), np.empty(raw.shape[0])
+        n_missing = reading_kernels.fill_and_normalise(
+            raw, hold.held, hold.reported, hold.missing_counts, normaliser.low, normaliser._scale,
+            normaliser._constant, BELOW_ONE, held, observation)
+        hold.held = held
+        hold.skipped_readings += n_missing == raw.shape[0]
+        return observation
 
     def learn_batch(self, times, values, cumulants=None) -> list[LearnedReading]:
         """Learn many readings in order; the same model as :meth:`learn` one at a time.

@@ -31,6 +31,8 @@ from typing import Sequence
 
 import numpy as np
 
+from engine import kernels
+
 __all__ = ["TDResidualMonitor", "FrozenModelResidualMonitor", "drift_groups", "ResidualScore", "RESIDUAL_KINDS",
            "COMPONENTS"]
 
@@ -280,7 +282,7 @@ class TDResidualMonitor:
         errors = np.array(td_errors, dtype=np.float64).reshape(-1)
         if errors.size != self.n_sensors:
             raise ValueError(f"expected {self.n_sensors} TD errors, got {errors.size}")
-        if not np.all(np.isfinite(errors)):
+        if not kernels.all_finite(errors):
             raise ValueError(f"TD errors must be finite; not at sensors {np.flatnonzero(~np.isfinite(errors)).tolist()}")
         self._times.append(t)
         self._errors.append(errors)

@@ -1,3 +1,6 @@
+import copy
+import pickle
+
 import numpy as np
 import pytest
 
@@ -136,6 +139,7 @@ def test_exact_keys_are_the_compiled_keys_bit_for_bit():
 def coder_with_ties_at_the_boundary(observation, kind, n_dims=40, n_prototypes=5000, n_active=50):
     """A coder whose prototypes around the n_active-th nearest are exact or near ties."""
     coder = SelectiveKanervaCoder(n_dims, n_prototypes, n_active, seed=11)
+    coder.prototypes = coder.prototypes.copy()  # the shared draw is read-only: changed ones are the coder's own
     keys = exact_keys(coder.prototypes, coder._half_squared_norms, observation)
     order = np.lexsort((np.arange(n_prototypes), keys))
     boundary = order[n_active - 1]
@@ -195,8 +199,8 @@ def test_the_quantised_scan_is_checked_and_ranked_again_where_its_choice_is_not_
     assert kernels.AVAILABLE, "numba is not installed, but it is a dependency of hordewatch"
     # Make the proof's first threshold fail: a bound far too small for the uint8 scan.
     coder = SelectiveKanervaCoder(20, 4000, 30, seed=5)
-    original = coder._bounds
-    coder._bounds = lambda observations, quantised: original(observations, quantised) * 1e-6
+    original = coder._bound_of  # what the scan's bound and the batched one are computed by
+    coder._bound_of = lambda abs_sum, centred_norm: original(abs_sum, centred_norm) * 1e-6
     for observation in np.random.default_rng(2).random((20, 20)):
         np.testing.assert_array_equal(coder.encode(observation), reference_nearest(coder, observation))
 
@@ -271,6 +275,7 @@ def test_the_reused_scan_stays_exact_at_near_ties():
     first = reference_nearest(coder, observation)
     keys = exact_keys(coder.prototypes, coder._half_squared_norms, observation)
     outside = np.argsort(keys)[30]
+    coder.prototypes = coder.prototypes.copy()  # the shared draw is read-only
     coder.prototypes[outside] = coder.prototypes[first[-1]]
     coder.prototypes[first[0]] = np.nextafter(coder.prototypes[first[-1]], 1.0)
     coder._derive()  # also forgets the last scan
@@ -316,3 +321,27 @@ def test_a_shortlist_that_cannot_prove_the_choice_falls_back_to_every_score():
         coder._last_scan = scan._replace(largest=scan.largest - 1e3, shift=0.0)  # a guess far too low
         np.testing.assert_array_equal(coder.encode(observation), reference_nearest(coder, observation))
     assert coder.selections_shortlisted == 0
+
+
+def test_coders_of_one_draw_share_their_prototypes_and_a_changed_one_gets_its_own():
+    """Every device of a profile has the same draw: one read-only copy serves them all (at 300
+    devices of the default engine, 1 GB less per worker), and changing one coder's prototypes
+    leaves the others' as they were."""
+    a, b = SelectiveKanervaCoder(12, 3000, 20, seed=4), SelectiveKanervaCoder(12, 3000, 20, seed=4)
+    other = SelectiveKanervaCoder(12, 3000, 20, seed=5)
+    assert a.prototypes is b.prototypes and a._quantisation()[0] is b._quantisation()[0]
+    assert other.prototypes is not a.prototypes
+    assert np.array_equal(a.prototypes, np.random.default_rng(4).random((3000, 12)))
+    with pytest.raises(ValueError, match="read-only"):
+        a.prototypes[0, 0] = 0.5
+    x = np.random.default_rng(1).random(12)
+    before = b.encode(x)
+    for copied in (copy.deepcopy(a), pickle.loads(pickle.dumps(a))):  # a copied monitor's coder
+        assert copied._layout is a._layout and np.array_equal(copied.encode(x), before)
+    assert copy.deepcopy(a).prototypes is a.prototypes
+    a.prototypes = a.prototypes.copy()
+    a.prototypes[before[0]] = 1.0 - a.prototypes[before[0]]  # far from x now
+    a._derive()
+    assert a._half_squared_norms is not b._half_squared_norms
+    assert before[0] not in a.encode(x) and np.array_equal(b.encode(x), before)
+    np.testing.assert_array_equal(a.encode(x), reference_nearest(a, x))

@@ -12,9 +12,11 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.alerts.service import AlertTransition
 from app.config import Settings
 from app.learning.derived import DerivedWriter
+from app.ingest.models import VALUES_DTYPE
 from app.learning.learner import DeviceLearner
 from engine.coding import SelectiveKanervaCoder
 from engine.horde import Horde
+from engine.pipeline import HordePipeline
 from engine.profile import EngineProfile
 from engine.reading_checks import ReadingChecks
 
@@ -36,6 +38,11 @@ def warm_up_engine() -> None:
         horde.update(np.array([0, 1]), np.array([1, 2]), [0.5, 0.5])
         horde.predict(np.array([1, 2]))
         horde.step_sizes(np.array([0, 1]))
+    # A reading's preparation (engine.reading_kernels), for the read-only arrays a learner
+    # hands over (np.frombuffer of the log's bytes: numba compiles those apart).
+    pipeline = HordePipeline([0.0] * 3, [1.0] * 3, EngineProfile(prototypes=50))
+    for t in (0.0, 1.0):
+        pipeline.learn(t, np.frombuffer(np.array([0.5, np.nan, 0.25]).tobytes(), dtype=VALUES_DTYPE))
     # The reading checks' per-reading update is compiled too (engine.reading_checks).
     ReadingChecks(["a", "b", "c"], [0.0] * 3, [1.0] * 3).update(0.0, [0.5, float("nan"), 0.5])
     # 4,000 prototypes: past the size where every key is computed exactly, so that the
