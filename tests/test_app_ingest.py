@@ -247,8 +247,10 @@ def test_a_message_beyond_the_protocol_limit_closes_with_1009(server, streaming_
     async def scenario():
         async with connect(server.ws_url(device["id"]), additional_headers=auth(token), max_size=None) as socket:
             await socket.recv()
-            await socket.send("[" + " " * (4 * MAX_MESSAGE_BYTES + 10) + "]")
+            # The server may close while the 4 MB are still going out: then send raises, with the
+            # close frame received all the same.
             with pytest.raises(ConnectionClosed) as closed:
+                await socket.send("[" + " " * (4 * MAX_MESSAGE_BYTES + 10) + "]")
                 await socket.recv()
             return closed.value.rcvd
 

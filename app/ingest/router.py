@@ -163,7 +163,8 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
             consecutive_errors = 0
             metrics.readings_accepted.inc(accepted.new_frames)
             sending = clock()
-            await websocket.send_json({"type": "ack", "seq": accepted.last_seq, "new": accepted.new_frames})
+            # send_json's bytes (compact separators), without a json.dumps per reading
+            await websocket.send_text(f'{{"type":"ack","seq":{accepted.last_seq},"new":{accepted.new_frames}}}')
             acked_at = STAGES.since("ack", sending, accepted.new_frames)
             metrics.ack_latency.observe(acked_at[0] - received_at)
             hub.busy.discard(websocket)

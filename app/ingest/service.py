@@ -42,16 +42,23 @@ class _PendingAppend:
     done: asyncio.Future
 
 
-def _resolve(pending: _PendingAppend, error: BaseException | None) -> None:
-    def settle() -> None:
-        if pending.done.done():  # the connection went away meanwhile
-            return
-        if error is None:
-            pending.done.set_result(None)
-        else:
-            pending.done.set_exception(error)
+def _resolve(settled: list[tuple[_PendingAppend, BaseException | None]]) -> None:
+    """Settle a group commit's appends on their event loops: one wake-up of each loop for the
+    whole group, not one per append (each is a write to the loop's self-pipe and a turn of it)."""
+    def settle(group) -> None:
+        for pending, error in group:
+            if pending.done.done():  # the connection went away meanwhile
+                continue
+            if error is None:
+                pending.done.set_result(None)
+            else:
+                pending.done.set_exception(error)
 
-    pending.loop.call_soon_threadsafe(settle)
+    by_loop: dict[int, list] = {}
+    for pending, error in settled:
+        by_loop.setdefault(id(pending.loop), []).append((pending, error))
+    for group in by_loop.values():
+        group[0][0].loop.call_soon_threadsafe(settle, group)
 
 
 _READINGS_INSERT = insert(Reading.__table__)
@@ -130,7 +137,7 @@ class ReadingLogWriter:
         for pending in batch:
             if errors[id(pending)] is not None:
                 log.warning("readings of device %s not stored: %s", pending.device_id, errors[id(pending)])
-            _resolve(pending, errors[id(pending)])
+        _resolve([(pending, errors[id(pending)]) for pending in batch])
 
     def _insert(self, rows: list[dict]) -> None:
         started = clock()
