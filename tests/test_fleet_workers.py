@@ -392,6 +392,40 @@ def test_a_worker_takes_the_niceness_it_is_given_on_every_thread(server, fleet, 
     assert Settings().worker_niceness == 0  # by default a worker keeps the niceness it was started with
 
 
+def test_a_worker_stops_cleanly_however_many_sigterms_arrive_and_on_whichever_thread(server, fleet, tmp_path):
+    """The supervisor's SIGTERM and the kernel's (PR_SET_PDEATHSIG, when the thread that started a
+    local worker ends) can come a moment apart. A handler that set an Event deadlocked when the
+    second one ran inside the first, which held that Event's lock: the worker never stopped
+    (seen in tests/test_local_workers.py: 2 of 18 runs under load; here the burst deadlocked the
+    worker before the handler took no lock). Here: a burst of SIGTERMs, and
+    one given to a thread other than the main one (the handler runs on the main thread, which must
+    wake from its sleep at once)."""
+    device, _token = server.create_device()
+    for burst in (True, False):
+        worker = WorkerProcess(server.database_url, tmp_path, f"burst-{burst}").start()
+        try:
+            wait_until(lambda: worker.pid in fleet.worker_ids(), START_S, "the worker to heartbeat")
+            worker_id = fleet.worker_ids()[worker.pid]
+            wait_until(lambda: device["id"] in held_by(fleet, worker_id), 30, "the worker to lease the device")
+            if burst:  # as fast as they can be sent for half a second: each handler is run into by the next
+                until = time.monotonic() + 0.5
+                while time.monotonic() < until:
+                    os.kill(worker.pid, signal.SIGTERM)
+            else:  # the lease row is written before the learner's thread starts
+                wait_until(lambda: len(thread_niceness(worker.pid)) > 1, 30, "the device's learner thread to start")
+                other = sorted(tid for tid in thread_niceness(worker.pid) if tid != worker.pid)[0]
+                tgkill = {"x86_64": 234, "aarch64": 131}[os.uname().machine]
+                libc = __import__("ctypes").CDLL(None, use_errno=True)
+                assert libc.syscall(tgkill, worker.pid, other, signal.SIGTERM) == 0
+            started = time.monotonic()
+            assert worker.process.wait(15) == 0, worker.log()[-3000:]
+            assert time.monotonic() - started < 6  # the final checkpoint within worker_stop_seconds (4)
+            assert worker.pid not in fleet.worker_ids()  # it said goodbye
+            assert device["id"] not in held_by(fleet, worker_id)  # and released the lease
+        finally:
+            worker.stop()
+
+
 def test_the_worker_niceness_setting_is_bounded():
     """0 to 19, the range of a Linux niceness a process may take without privileges."""
     import pydantic

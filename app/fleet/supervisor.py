@@ -35,6 +35,9 @@ RESTART_PAUSE_S = 1.0
 RESTART_PAUSE_MAX_S = 30.0
 #: Alive this long, a worker's restart pause is back to the first one.
 HEALTHY_AFTER_S = 60.0
+#: A worker writes every thread's stack to its stderr on this signal (``app.fleet.worker``); the
+#: supervisor sends it to one that did not stop in time, before killing it.
+DUMP_STACKS_SIGNAL = signal.SIGUSR1
 
 
 def _terminate_with_parent() -> None:
@@ -124,8 +127,13 @@ class LocalWorkers:
                 try:
                     process.wait(max(0.0, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    log.warning("local worker %s did not stop in %.1f s: killed", process.pid,
-                                self.stop_seconds + 5.0)
+                    log.warning("local worker %s did not stop in %.1f s: its threads' stacks follow, then it is "
+                                "killed", process.pid, self.stop_seconds + 5.0)
+                    try:
+                        process.send_signal(DUMP_STACKS_SIGNAL)
+                        process.wait(1.0)  # the dump is written from a signal handler: at once
+                    except (ProcessLookupError, subprocess.TimeoutExpired):
+                        pass
                     process.kill()
                     process.wait()
 

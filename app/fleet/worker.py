@@ -33,8 +33,10 @@ the server's log writer notifies only its own process's learners.
 from __future__ import annotations
 
 import concurrent.futures
+import faulthandler
 import logging
 import os
+import select as fd_select  # sqlalchemy.select is "select" here
 import signal
 import socket
 import sys
@@ -53,6 +55,7 @@ from app.config import Settings
 from app.database import make_engine, make_session_factory
 from app.devices.models import Device
 from app.fleet import service
+from app.fleet.supervisor import DUMP_STACKS_SIGNAL
 from app.learning import service as learning
 from app.learning.learner import DeviceLearner
 from app.learning.pool import LearnerPool, warm_up_engine
@@ -94,7 +97,16 @@ class FleetWorker:
         self.pool = LearnerPool(settings, self.session_factory, on_alert_transitions=self.silence_filter.notify)
         self.held: dict[int, int] = {}  # device_id -> epoch
         self.stopping = threading.Event()
-        self._wake = threading.Event()
+        # Wake-ups of the lease loop (a stop, a NOTIFY, a signal) are bytes on a pipe it selects on,
+        # not an Event: a signal handler runs on the main thread between two bytecodes, and one
+        # that set an Event while the loop's own wait held that Event's lock deadlocked the worker
+        # (the handler waited for a lock its own thread held: a local worker that never stopped,
+        # seen in tests/test_local_workers.py). The pipe needs no lock; ``run_worker`` also makes it
+        # the interpreter's wakeup fd, so a signal received by any thread ends the select at once.
+        self._wake_read, self._wake_write = os.pipe()
+        os.set_blocking(self._wake_read, False)
+        os.set_blocking(self._wake_write, False)
+        self._stop_requested = False  # set by the signal handler: a plain assignment, no lock
         self._listener: threading.Thread | None = None
         # Requests taken and not yet answered: request id -> (device id, action, learner, its future).
         self._in_flight: dict[int, tuple[int, str, DeviceLearner, concurrent.futures.Future]] = {}
@@ -251,20 +263,45 @@ class FleetWorker:
                 session.commit()
         except Exception as error:
             log.warning("worker %s: first heartbeat failed: %s", self.worker_id, error)
-        self._wake.wait(self.settings.worker_poll_seconds)
-        self._wake.clear()
-        while not self.stopping.is_set():
+        self._sleep(self.settings.worker_poll_seconds)
+        while not self._stopped():
             try:
                 self.step()
             except Exception as error:  # the database may be away for a while: try again next poll
                 log.warning("worker %s: lease poll failed: %s", self.worker_id, error)
-            self._wake.wait(self.settings.worker_poll_seconds)
-            self._wake.clear()
+            self._sleep(self.settings.worker_poll_seconds)
+        self.stopping.set()  # here, not in the signal handler: the listener thread waits on it
         self.shutdown()
 
     def stop(self) -> None:
+        """Stop the lease loop (from any thread; not from a signal handler: :meth:`request_stop`)."""
         self.stopping.set()
-        self._wake.set()
+        self.wake()
+
+    def request_stop(self) -> None:
+        """:meth:`stop` for a signal handler: takes no lock (the loop's thread may hold any)."""
+        self._stop_requested = True
+        self.wake()
+
+    def wake(self) -> None:
+        """End the lease loop's current sleep (a byte on its pipe; a full pipe is a wake-up already)."""
+        try:
+            os.write(self._wake_write, b"\0")
+        except BlockingIOError:
+            pass
+
+    def _stopped(self) -> bool:
+        return self._stop_requested or self.stopping.is_set()
+
+    def _sleep(self, seconds: float) -> None:
+        """Wait up to ``seconds`` for a wake-up, then take every byte waiting."""
+        if not self._stopped():
+            fd_select.select([self._wake_read], [], [], seconds)
+        try:
+            while os.read(self._wake_read, 4096):
+                pass
+        except BlockingIOError:
+            pass
 
     def shutdown(self) -> None:
         started = time.monotonic()
@@ -293,7 +330,7 @@ class FleetWorker:
                     connection.execute(f"LISTEN {service.REQUESTS_CHANNEL}")
                     while not self.stopping.is_set():
                         for _notice in connection.notifies(timeout=1.0):
-                            self._wake.set()
+                            self.wake()
             except Exception as error:  # reconnect after a pause; polling goes on meanwhile
                 log.warning("worker %s: LISTEN failed: %s", self.worker_id, error)
                 self.stopping.wait(self.settings.worker_poll_seconds)
@@ -317,9 +354,15 @@ def run_worker(settings: Settings) -> None:
     """
     # Before any thread starts: on Linux a niceness is per thread, and threads inherit it.
     lower_priority(settings.worker_niceness)
+    # ``kill -USR1 <pid>`` writes every thread's stack to stderr, even with the interpreter stuck
+    # (a C-level handler): what a worker that does not stop was doing (the supervisor asks for it).
+    faulthandler.register(DUMP_STACKS_SIGNAL, all_threads=True)
     worker = FleetWorker(settings)
+    # The handler takes no lock (see FleetWorker.__init__); the wakeup fd ends the loop's select
+    # even when the kernel gives the signal to another thread than the one that runs the handler.
+    signal.set_wakeup_fd(worker._wake_write, warn_on_full_buffer=False)
     for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: worker.stop())
+        signal.signal(signum, lambda *_: worker.request_stop())
     try:
         worker.run()
     except BaseException:
