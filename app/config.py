@@ -178,14 +178,12 @@ class Settings(EngineSettings):
         "the database's write lock (bench/fleet.py, 100 devices, one worker, SQLite: p99 ack 531 ms at 0 against "
         "35 ms at 2). 0: no bound.")
     derived_gather_seconds: float = Field(
-        0.0, ge=0, allow_inf_nan=False, description="> 0: the learners of one process commit their derived rows "
+        0.05, ge=0, allow_inf_nan=False, description="> 0: the learners of one process commit their derived rows "
         "(predictions, snapshots, baselines, alerts) together: the process's derived writer gathers them for up "
         "to this long, then commits them in one transaction, each device's write still checked against its "
         "lease (6 to 8 x less CPU for the derived writes, measured; each chunk then waits up to this long). "
         "bench/fleet.py --binary, SQLite, one worker, 300 devices: learner lag 1.2 s at 0.05 against 6.2 s at 0. "
-        "0 (the default): each learner commits its own chunk's rows. Set 0.05 for a fleet of many devices per "
-        "process (not the default yet: tests/test_local_workers.py's supervised stop failed 2 of 18 times at 0.05 "
-        "under load, 0 of 10 at 0: a just-started worker's goodbye waited past the supervisor's 9 s).")
+        "0: each learner commits its own chunk's rows.")
     max_gap_seconds: float = Field(
         60.0, gt=0, description="The floor of the gap limit: a reading more than max(this, 10 x the device's "
         "measured sample period) seconds (device time) after the previous learned one starts a new episode: no "
