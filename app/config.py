@@ -263,6 +263,12 @@ class Settings(EngineSettings):
     log_write_batch: int = Field(
         2000, ge=1, description="Most readings in one group commit of the readings log."
     )
+    log_gather_seconds: float = Field(
+        0.005, ge=0, le=1.0, allow_inf_nan=False,
+        description="While readings keep arriving (the last group commit of the log held more than one "
+        "message), the log writer waits up to this long for more before it commits: a commit's CPU is mostly "
+        "per commit (SQLite here: 165 us for one row, 20 us a row at ten). A lone device's reading is "
+        "committed at once. 0: never wait.")
     # Per-device limits (helper C, hardening). A device over its rate gets an error frame
     # "rate_limited" naming the limit; a device whose readings waiting for the log writer
     # reach max_queued_readings_per_device is not read from until they are stored

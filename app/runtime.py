@@ -58,7 +58,8 @@ class Runtime:
                                              settings.no_data_check_seconds)
         self.learners = LearnerPool(settings, self.session_factory, on_alert_transitions=self.silence_filter.notify)
         self.log_writer = ReadingLogWriter(self.session_factory, settings.log_write_batch,
-                                           on_committed=self.learners.notify)
+                                           on_committed=self.learners.notify,
+                                           gather_seconds=settings.log_gather_seconds)
         self.ingest = IngestHub(self.session_factory, self.log_writer)
         self.ingest.metrics.collect_state(StateCollector(
             self.session_factory, self.learners.all, self._stored_top,

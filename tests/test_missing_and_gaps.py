@@ -244,6 +244,32 @@ def test_protocol_null_and_binary_nan_are_missing_other_non_finite_values_refuse
     assert Frame(0, 1.0, [float("nan"), 2.0]).as_json()["values"] == [None, 2.0]
 
 
+def test_a_one_record_binary_message_parses_as_the_same_record_in_a_longer_message():
+    """The one-record path (struct, no structured array) gives the general path's frames bit for
+    bit, and refuses what it refuses with the same error."""
+    names = ["a", "b", "c", "d"]
+    rng = np.random.default_rng(3)
+    odd_nan = np.array([0xFFF4000000000123], dtype="<u8").view("<f8")[0]
+    specials = [np.nan, odd_nan, -0.0, 0.0, 5e-324, 1e308, -1e308, np.inf, -np.inf]
+    outcomes = set()
+    for case in range(300):
+        values = rng.normal(size=4)
+        values[rng.random(4) < 0.4] = rng.choice(specials)
+        seq, t = int(rng.choice([-3, -1, 0, 7, 10**12])), float(rng.choice([0.0, 1.5, 1e10, 2e10, -1.0, rng.random()]))
+        one, two = encode_binary([seq], [t], [values]), encode_binary([seq, seq + 1], [t, t], [values, values])
+        results = []
+        for message in (one, two):
+            try:
+                frames = parse_message(message, names, 10_000, 10)
+                results.append(("ok", frames.seqs[:1].tolist(), frames.times[:1].view("<u8").tolist(),
+                                frames.values[:1].view("<u8").tolist(), frames.values.flags.writeable))
+            except FrameError as error:
+                results.append(("refused", error.code, error.seq, error.detail))
+        assert results[0] == results[1], (case, seq, t, values)
+        outcomes.add(results[0][0] if results[0][0] == "ok" else results[0][1])
+    assert {"ok", ErrorCode.NON_FINITE_VALUE, ErrorCode.INVALID_FRAME, ErrorCode.T_OUT_OF_RANGE} <= outcomes
+
+
 # ---------------------------------------------------------------------------- a real server
 def reference(device: dict, frames: list[Frame], max_gap_s: float | None = SERVER_MAX_GAP_S) -> HordePipeline:
     """The uninterrupted run, with the server's gap limit (conftest's reference_run has none)."""

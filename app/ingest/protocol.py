@@ -23,8 +23,10 @@ message, and (the service checks) not below the device's last stored ``t``.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,8 +82,12 @@ class Frames:
     values: np.ndarray  # float64, n_frames x n_sensors
 
 
+@functools.lru_cache(maxsize=256)
 def binary_record_dtype(n_sensors: int) -> np.dtype:
     return np.dtype([("seq", "<i8"), ("t", "<f8"), ("values", "<f8", (n_sensors,))])
+
+
+_RECORD_HEAD = struct.Struct("<qd")  # a binary record's seq and t
 
 
 def encode_binary(seqs, times, values) -> bytes:
@@ -139,6 +145,14 @@ def _parse_binary(message: bytes, n_sensors: int) -> Frames:
         raise FrameError(ErrorCode.MALFORMED_BINARY,
                          f"binary message of {len(message)} bytes is not a whole number of {dtype.itemsize}-byte "
                          f"records (little-endian int64 seq, float64 t, {n_sensors} float64 values)")
+    if len(message) == dtype.itemsize:  # one record (a device at its pace): the same frames, fewer numpy calls
+        seq, t = _RECORD_HEAD.unpack_from(message)
+        if seq < 0:
+            raise FrameError(ErrorCode.INVALID_FRAME, "frame 0: seq must be a non-negative integer", seq)
+        values = np.frombuffer(message, dtype="<f8", count=n_sensors, offset=_RECORD_HEAD.size).astype(np.float64)
+        if not math.isfinite(values.sum()):  # a missing value or an infinity somewhere: as below
+            values[np.isnan(values)] = MISSING
+        return Frames(np.array([seq], dtype=np.int64), np.array([t]), values.reshape(1, n_sensors))
     records = np.frombuffer(message, dtype=dtype)
     if np.any(records["seq"] < 0):
         bad = int(np.argmax(records["seq"] < 0))
@@ -295,7 +309,11 @@ def _check_frame(index: int, frame, sensor_names: list[str]):
 
 
 def _check_finite(frames: Frames, sensor_names: list[str]) -> None:
-    times_fine = math.isfinite(frames.times.sum()) and 0 <= frames.times.min() and frames.times.max() <= MAX_T
+    if len(frames.times) == 1:  # one frame: Python floats, not three reductions
+        t = float(frames.times[0])
+        times_fine = math.isfinite(t) and 0 <= t <= MAX_T
+    else:
+        times_fine = math.isfinite(frames.times.sum()) and 0 <= frames.times.min() and frames.times.max() <= MAX_T
     bad_times = ~np.isfinite(frames.times) if not times_fine else None
     if bad_times is not None and bad_times.any():
         index = int(np.argmax(bad_times))

@@ -10,6 +10,7 @@ import asyncio
 import logging
 import queue
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -72,9 +73,12 @@ class ReadingLogWriter:
     """
 
     def __init__(self, session_factory: sessionmaker[Session], max_batch_rows: int,
-                 on_committed: Callable[[set[int]], None]):
+                 on_committed: Callable[[set[int]], None], gather_seconds: float = 0.0):
         self.session_factory = session_factory
         self.max_batch_rows = max_batch_rows
+        # Under load, wait up to this long for more appends before committing (see _run).
+        self.gather_seconds = gather_seconds
+        self._last_batch_appends = 0
         self.on_committed = on_committed
         self._queue: queue.SimpleQueue[_PendingAppend | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="readings-log-writer", daemon=True)
@@ -103,9 +107,15 @@ class ReadingLogWriter:
             if first is None:
                 break
             batch, n_rows = [first], len(first.rows)
+            # A commit's CPU is mostly per commit, not per row (SQLite, this machine: 165 us for one
+            # row, 20 us a row at ten): while appends keep coming (the last commit took more than one)
+            # wait a moment for more; a lone device's append is committed at once.
+            gather = self.gather_seconds if self._last_batch_appends > 1 else 0.0
+            deadline = time.monotonic() + gather
             while n_rows < self.max_batch_rows:
                 try:
-                    pending = self._queue.get_nowait()
+                    wait = deadline - time.monotonic()
+                    pending = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
                 except queue.Empty:
                     break
                 if pending is None:
@@ -113,6 +123,7 @@ class ReadingLogWriter:
                     break
                 batch.append(pending)
                 n_rows += len(pending.rows)
+            self._last_batch_appends = len(batch)
             self._commit(batch)
 
     def _commit(self, batch: list[_PendingAppend]) -> None:
@@ -188,6 +199,7 @@ class DeviceIngest:
     max_queued_readings: int = 10_000
     queued_readings: int = 0
     room: asyncio.Condition = field(default_factory=asyncio.Condition)
+    waiting_for_room: int = 0  # tasks in reserve's slow path (release notifies only then)
 
 
 @dataclass
@@ -260,19 +272,27 @@ class IngestHub:
         def full() -> bool:
             return bool(state.queued_readings) and state.queued_readings + n_readings > state.max_queued_readings
 
-        if full() and on_wait is not None:  # outside the condition: a slow send must not block release()
-            await on_wait(state.queued_readings, state.max_queued_readings)
-        async with state.room:
-            if full():
-                await state.room.wait_for(
-                    lambda: not state.queued_readings
-                    or state.queued_readings + n_readings <= state.max_queued_readings)
+        if not full():  # the usual case: no await between the test and the count (one task runs at a time)
             state.queued_readings += n_readings
+            return
+        if on_wait is not None:  # outside the condition: a slow send must not block release()
+            await on_wait(state.queued_readings, state.max_queued_readings)
+        state.waiting_for_room += 1
+        try:
+            async with state.room:
+                if full():
+                    await state.room.wait_for(
+                        lambda: not state.queued_readings
+                        or state.queued_readings + n_readings <= state.max_queued_readings)
+                state.queued_readings += n_readings
+        finally:
+            state.waiting_for_room -= 1
 
     async def release(self, state: DeviceIngest, n_readings: int) -> None:
-        async with state.room:
-            state.queued_readings -= n_readings
-            state.room.notify_all()
+        state.queued_readings -= n_readings
+        if state.waiting_for_room:  # a waiter tests its condition under the lock before it sleeps
+            async with state.room:
+                state.room.notify_all()
 
     def open_sockets(self) -> list:
         return [websocket for state in list(self._devices.values()) for websocket in list(state.connections)]
