@@ -17,6 +17,9 @@ the Python around them costs. Run on a quiet machine:
 
     python bench/reading.py                  # default engine (4,000 prototypes), 1 and 300 devices
     python bench/reading.py --paper          # the paper's 30,000 prototypes
+
+Last, the same devices on ``--threads`` threads at once (both cores, as a process with that many
+learner slots): CPU and wall time per reading against one thread's.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ for variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "
 
 import argparse  # noqa: E402
 import sys  # noqa: E402
+import threading  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -61,6 +65,29 @@ def whole(monitors, stream, start: int, steps: int) -> float:
         for monitor in monitors:
             monitor.learn(t, values)
     return 1e6 * (time.thread_time() - started) / (steps * len(monitors))
+
+
+def threaded(monitors, stream, start: int, steps: int, n_threads: int) -> tuple[float, float]:
+    """The monitors split over ``n_threads`` threads learning at once (numba's kernels release the
+    GIL): CPU us per reading (all threads) and wall us per reading."""
+    cpu = []
+
+    def learn(group):
+        started = time.thread_time()
+        for k in range(start, start + steps):
+            t, values = float(stream.times[k]), stream.values[k]
+            for monitor in group:
+                monitor.learn(t, values)
+        cpu.append(time.thread_time() - started)
+
+    threads = [threading.Thread(target=learn, args=(monitors[i::n_threads],)) for i in range(n_threads)]
+    started = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    n = steps * len(monitors)
+    return 1e6 * sum(cpu) / n, 1e6 * (time.perf_counter() - started) / n
 
 
 def stages(monitor, stream, start: int, steps: int, repeats: int) -> dict[str, float]:
@@ -113,9 +140,12 @@ def main(argv=None) -> None:
     parser.add_argument("--devices", type=int, default=300, help="monitors learning round-robin")
     parser.add_argument("--steps", type=int, default=2000, help="readings timed for one device")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2,
+                        help="then the devices on this many threads at once (unpinned: both cores)")
     args = parser.parse_args(argv)
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if cores:
+        os.sched_setaffinity(0, {min(cores)})
     settings = Settings()
     profile = EngineProfile(prototypes=30_000) if args.paper else settings.engine_profile()
     stream = MPLSession(duration_s=3600.0, seed=11).generate()
@@ -142,6 +172,14 @@ def main(argv=None) -> None:
         many = min(whole(monitors, stream, 50 + k * steps, steps) for k in range(args.repeats))
         print(f"\n{args.devices} devices round-robin ({steps} readings each): {many:.1f} us per reading, "
               f"{many / alone:.2f}x one device's")
+        if args.threads > 1:
+            if cores:
+                os.sched_setaffinity(0, cores)
+            start = 50 + args.repeats * steps
+            cpu, wall = threaded(monitors, stream, start, steps, args.threads)
+            print(f"the same devices on {args.threads} threads (as {args.threads} learner slots): {cpu:.1f} us of CPU "
+                  f"per reading ({cpu / many:.2f}x one thread's), {wall:.1f} us of wall time per reading "
+                  f"({many / wall:.2f}x one thread's readings per second)")
     print(f"load average at the end: {os.getloadavg()[0]:.1f}")
 
 
