@@ -171,14 +171,16 @@ class Settings(EngineSettings):
     learn_interval_seconds: float = Field(
         0.5, ge=0, description="Pause of a caught-up learner before it reads the log again (batches "
         "its database writes; predictions lag by up to this much, acks not at all).")
-    learner_slots: int = Field(
-        1, ge=0, le=1024, description="How many of a process's learners learn a chunk at once (reading it from "
+    learner_slots: Annotated[int, Field(ge=0, le=1024)] | Literal["auto"] = Field(
+        "auto", description="How many of a process's learners learn a chunk at once (reading it from "
         "the log, learning it, writing what it derived); the others wait their turn. Python runs one thread at a "
         "time: a hundred learner threads all at once made each chunk take 25 to 30 x its CPU time and starved "
         "the database's write lock (bench/fleet.py, 100 devices, one worker, SQLite: p99 ack 531 ms at 0 against "
-        "35 ms at 2). Two learners at once cost 1.7 x the CPU per reading of one for the same readings per "
-        "second on this machine's two vCPUs, so 1 (bench/fleet.py --binary, SQLite, 300 devices, one worker: lag "
-        "4.2 s against 14 s at 2). 0: no bound.")
+        "35 ms at 2). 'auto' (the default): 1 for an engine profile of fewer than 10,000 prototypes, 2 from there "
+        "(learner_slots_for). Measured on this machine's two vCPUs: at the default 4,000 two learners at once cost "
+        "2.1 x the CPU per reading of one and learn 0.68 x as many readings per second (bench/reading.py); at "
+        "the paper's 30,000 the compiled kernels are most of a reading and two run side by side (bench/fleet.py "
+        "--paper, one worker, 60 devices: lag 13.8 s with 1, within 5 s with 2). 0: no bound.")
     derived_gather_seconds: float = Field(
         0.05, ge=0, allow_inf_nan=False, description="> 0: the learners of one process commit their derived rows "
         "(predictions, snapshots, baselines, alerts) together: the process's derived writer gathers them for up "

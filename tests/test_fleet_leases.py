@@ -407,7 +407,14 @@ def test_learners_sharing_one_chunk_slot_learn_one_at_a_time_and_exactly(db, ses
 
 
 def test_the_learner_slots_setting_is_bounded():
+    from app.learning.pool import learner_slots_for
+
     assert Settings(learner_slots=0).learner_slots == 0  # no bound
-    for value in (-1, 1025):
+    for value in (-1, 1025, "two"):
         with pytest.raises(ValueError, match="learner_slots"):
             Settings(learner_slots=value)
+    # 'auto', the default: one slot for a small engine, two for the paper's
+    assert Settings().learner_slots == "auto" and learner_slots_for(Settings()) == 1
+    assert learner_slots_for(Settings(engine_prototypes=30_000)) == 2
+    assert learner_slots_for(Settings(engine_prototypes=30_000, learner_slots=1)) == 1
+    assert learner_slots_for(Settings(learner_slots=3)) == 3

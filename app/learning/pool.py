@@ -52,6 +52,21 @@ def warm_up_engine() -> None:
     coder.encode_batch(np.full((2, 3), 0.25))
 
 
+#: From this many prototypes on, ``HORDEWATCH_LEARNER_SLOTS=auto`` lets two learners learn at once.
+AUTO_TWO_SLOTS_FROM_PROTOTYPES = 10_000
+
+
+def learner_slots_for(settings: Settings) -> int:
+    """The chunk slots of a process's learners: the setting, or for 'auto' 1 below
+    :data:`AUTO_TWO_SLOTS_FROM_PROTOTYPES` prototypes of the service's engine profile and 2 from
+    there. Between the two sizes measured (4,000: one is faster; 30,000: two are needed), a
+    small engine's reading is half Python, which two threads only take turns at; a large one's is
+    mostly compiled kernels that release the interpreter."""
+    if settings.learner_slots != "auto":
+        return settings.learner_slots
+    return 2 if settings.engine_profile().prototypes >= AUTO_TWO_SLOTS_FROM_PROTOTYPES else 1
+
+
 class LearnerPool:
     """The learners of all devices, by device id."""
 
@@ -64,8 +79,9 @@ class LearnerPool:
         self._lock = threading.Lock()
         # Every learner of this pool commits its derived rows through this one writer (group commits).
         self.derived_writer = DerivedWriter(session_factory, settings.derived_gather_seconds)
-        # At most settings.learner_slots of these learners in a chunk at once (DeviceLearner, invariant 7).
-        self.chunk_slots = threading.Semaphore(settings.learner_slots) if settings.learner_slots > 0 else None
+        # At most learner_slots_for(settings) of these learners in a chunk at once (DeviceLearner, invariant 7).
+        slots = learner_slots_for(settings)
+        self.chunk_slots = threading.Semaphore(slots) if slots > 0 else None
 
     def start(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict,
               fence: Callable[[Session], None] | None = None) -> DeviceLearner:
