@@ -45,6 +45,7 @@ from conftest import SMALL_ENGINE, ServerProcess  # noqa: E402  (the tests' serv
 from app.fleet.models import Lease  # noqa: E402
 from app.ingest.models import Reading  # noqa: E402
 from app.monitoring.models import Prediction  # noqa: E402
+from bench.machine import speed_line  # noqa: E402
 from engine.mpl import MPLSession  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location("bench_ingest", REPO / "bench" / "ingest.py")
@@ -204,7 +205,9 @@ async def bench_workers(args, n_workers: int, stream) -> int:
 
 async def bench(args) -> None:
     stream = MPLSession(duration_s=1800.0, seed=11).generate()
+    print(speed_line(), flush=True)
     results = {n: await bench_workers(args, n, stream) for n in args.workers}
+    print(speed_line(), flush=True)
     print("summary: " + ", ".join(f"{n} worker(s): {best} devices" for n, best in results.items()), flush=True)
 
 
@@ -224,7 +227,7 @@ def main() -> None:
                         help="devices send binary records (int64 seq, float64 t, float64 values) instead of JSON")
     parser.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
                         help="an extra setting for the server and workers (repeatable)")
-    asyncio.run(bench(parser.parse_args()))
+    ingest.run(bench(parser.parse_args()))
 
 
 if __name__ == "__main__":

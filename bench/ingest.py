@@ -38,6 +38,7 @@ from conftest import SMALL_ENGINE, ServerProcess  # noqa: E402  (the same server
 
 from app.ingest.client import Frame, IngestClient  # noqa: E402
 from app.ops.stages import STAGES, STATS_DIR_VARIABLE, read_dumps  # noqa: E402
+from bench.machine import speed_line  # noqa: E402
 from engine.mpl import MPLSession  # noqa: E402
 
 P99_LIMIT_S = 0.250
@@ -203,6 +204,7 @@ async def bench(args) -> None:
     server.env.update(env)
     server.start()
     stream = MPLSession(duration_s=1800.0, seed=11).generate()
+    print(speed_line(), flush=True)
     print(f"engine: {env['HORDEWATCH_ENGINE_PROTOTYPES']} prototypes, active ratio 0.032; "
           f"database: {make_url(database_url).get_backend_name()}; {'binary' if args.binary else 'JSON'} frames; "
           f"{args.seconds:.0f} s per level at "
@@ -232,6 +234,17 @@ async def bench(args) -> None:
             await device.client.close()
         server.stop()
         drop()
+    print(speed_line(), flush=True)
+
+
+def run(main) -> None:
+    """Run the benchmark's clients on uvloop (uvicorn[standard]'s loop, the one the server runs):
+    the simulated devices share this machine's two cores with what they measure, and on the
+    standard loop their sockets cost about as much CPU as the server's."""
+    import uvloop
+
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        runner.run(main)
 
 
 def main() -> None:
@@ -250,7 +263,7 @@ def main() -> None:
                         help="p99 ack above this is behind (default 250; issue 13's bar is 100)")
     parser.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
                         help="an extra setting for the server (repeatable), e.g. HORDEWATCH_LEARN_INTERVAL_SECONDS=1")
-    asyncio.run(bench(parser.parse_args()))
+    run(bench(parser.parse_args()))
 
 
 if __name__ == "__main__":

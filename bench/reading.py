@@ -40,6 +40,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.config import Settings  # noqa: E402
+from bench.machine import speed_line  # noqa: E402
 from app.monitoring.detection import monitor_for  # noqa: E402
 from engine.mpl import MPL_SENSORS, MPLSession  # noqa: E402
 from engine.pipeline import LearnedReading  # noqa: E402
@@ -180,7 +181,7 @@ def main(argv=None) -> None:
             print(f"the same devices on {args.threads} threads (as {args.threads} learner slots): {cpu:.1f} us of CPU "
                   f"per reading ({cpu / many:.2f}x one thread's), {wall:.1f} us of wall time per reading "
                   f"({many / wall:.2f}x one thread's readings per second)")
-    print(f"load average at the end: {os.getloadavg()[0]:.1f}")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f}; {speed_line()}")
 
 
 if __name__ == "__main__":

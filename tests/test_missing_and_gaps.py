@@ -16,7 +16,7 @@ from websockets.asyncio.client import connect
 
 from app.ingest.client import Frame, IngestClient
 from app.ingest.models import Reading
-from app.ingest.protocol import MISSING, ErrorCode, FrameError, encode_binary, parse_message
+from app.ingest.protocol import MISSING, ErrorCode, FrameError, encode_binary, encode_one_binary, parse_message
 from app.learning import checkpoints
 from app.learning.models import Checkpoint
 from conftest import run, stream_frames
@@ -257,6 +257,8 @@ def test_a_one_record_binary_message_parses_as_the_same_record_in_a_longer_messa
         values[rng.random(4) < 0.4] = rng.choice(specials)
         seq, t = int(rng.choice([-3, -1, 0, 7, 10**12])), float(rng.choice([0.0, 1.5, 1e10, 2e10, -1.0, rng.random()]))
         one, two = encode_binary([seq], [t], [values]), encode_binary([seq, seq + 1], [t, t], [values, values])
+        # the client's one-record encoder: the same bytes (NaN payloads too), from an array or a list
+        assert encode_one_binary(seq, t, values) == one == encode_one_binary(seq, t, values.tolist()), case
         results = []
         for message in (one, two):
             try:

@@ -15,7 +15,7 @@ import numpy as np
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
-from app.ingest.protocol import encode_binary
+from app.ingest.protocol import encode_binary, encode_one_binary
 
 
 @dataclass
@@ -54,6 +54,9 @@ class IngestClient:
         self._socket: ClientConnection | None = None
         self._receiver: asyncio.Task | None = None
         self.acked = asyncio.Condition()
+        # Callers inside wait_acked: the receiver takes the Condition's lock to wake them only
+        # while there are some (a streaming device that never waits pays nothing per ack).
+        self._waiting = 0
 
     async def connect(self) -> dict:
         self._socket = await connect(self.url, additional_headers=self.headers, max_size=None,
@@ -68,7 +71,9 @@ class IngestClient:
 
     async def send(self, frames: list[Frame]) -> None:
         self._pending[frames[-1].seq] = _Sent(frames, time.perf_counter())
-        if self.binary:
+        if self.binary and len(frames) == 1:
+            message = encode_one_binary(frames[0].seq, frames[0].t, frames[0].values)
+        elif self.binary:
             message = encode_binary([f.seq for f in frames], [f.t for f in frames], [f.values for f in frames])
         elif len(frames) == 1:
             message = json.dumps(frames[0].as_json())
@@ -86,9 +91,13 @@ class IngestClient:
             await self.send(sent.frames)
 
     async def wait_acked(self, seq: int, timeout: float) -> None:
-        async with self.acked:
-            await asyncio.wait_for(
-                self.acked.wait_for(lambda: (-1 if self.acked_seq is None else self.acked_seq) >= seq or not self.connected), timeout)
+        self._waiting += 1
+        try:
+            async with self.acked:
+                await asyncio.wait_for(self.acked.wait_for(
+                    lambda: (-1 if self.acked_seq is None else self.acked_seq) >= seq or not self.connected), timeout)
+        finally:
+            self._waiting -= 1
 
     async def _receive(self) -> None:
         try:
@@ -103,8 +112,9 @@ class IngestClient:
                     self.acked_seq = message["seq"]
                 elif message.get("type") == "error":
                     self.stats.errors.append(message)
-                async with self.acked:
-                    self.acked.notify_all()
+                if self._waiting:
+                    async with self.acked:
+                        self.acked.notify_all()
         except ConnectionClosed:
             pass
         finally:

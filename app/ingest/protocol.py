@@ -98,6 +98,15 @@ def encode_binary(seqs, times, values) -> bytes:
     return records.tobytes()
 
 
+_SEQ_AND_T = struct.Struct("<qd")
+
+
+def encode_one_binary(seq: int, t: float, values) -> bytes:
+    """``encode_binary([seq], [t], [values])``, the same bytes, without a structured array
+    (a streaming client sends one record per message)."""
+    return _SEQ_AND_T.pack(seq, t) + np.asarray(values, dtype="<f8").tobytes()
+
+
 def parse_message(message: str | bytes, sensor_names: list[str], max_bytes: int, max_frames: int,
                   max_seq_gap: int | None = None) -> Frames:
     if isinstance(message, str):  # the UTF-8 size (an ASCII text's is its length; isascii() is O(1))
