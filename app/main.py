@@ -6,9 +6,10 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 import fastapi_offline
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request, status
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
-from fastapi.responses import HTMLResponse
+from fastapi.responses import HTMLResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from app.alerts.router import router as alerts_router
@@ -16,6 +17,7 @@ from app.config import Settings, get_settings
 from app.dashboard.router import mount_static
 from app.dashboard.router import router as dashboard_router
 from app.devices.router import router as devices_router
+from app.errors import Conflict, NotFound, ServiceError, TimedOut, Unavailable
 from app.ingest.router import router as ingest_router
 from app.learning.router import router as learning_router
 from app.monitoring.router import router as monitoring_router
@@ -67,7 +69,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     mount_static(app, settings)  # after the dashboard router: its plotly.js route comes first
     app.include_router(ops_router)
     install_error_handlers(app)
+    app.add_exception_handler(ServiceError, service_error_response)
     return app
+
+
+#: The HTTP status of each domain error the services raise (app/errors.py): decided here only.
+SERVICE_ERROR_STATUS: dict[type[ServiceError], int] = {
+    NotFound: status.HTTP_404_NOT_FOUND,
+    Conflict: status.HTTP_409_CONFLICT,
+    Unavailable: status.HTTP_503_SERVICE_UNAVAILABLE,
+    TimedOut: status.HTTP_504_GATEWAY_TIMEOUT,
+}
+
+
+async def service_error_response(request: Request, error: ServiceError) -> Response:
+    """A service's refusal as its status and ``{"detail": ...}``: FastAPI's own answer to an
+    HTTPException of that status and detail. An error with no status here is a 500 (re-raised)."""
+    for kind in type(error).__mro__:
+        if kind in SERVICE_ERROR_STATUS:
+            return await http_exception_handler(request, HTTPException(SERVICE_ERROR_STATUS[kind], detail=error.detail))
+    raise error
 
 
 #: Where /docs and /redoc take their scripts, styles and icon from (this server).
