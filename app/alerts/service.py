@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Iterable
 
-from fastapi import HTTPException, status
 from fastapi.exceptions import RequestValidationError
 from sqlalchemy import case, cast, column, exists, func, select, text
 from sqlalchemy.dialects.postgresql import JSONB
@@ -36,6 +35,7 @@ from app.alerts.schemas import Alert as AlertRead
 from app.alerts.schemas import AlertCounts, AlertsPage, SeverityCounts
 from app.database import utc_now
 from app.devices.models import Device
+from app.errors import NotFound
 from engine.alerting import (SEVERITY_RANK, Condition, OpenAlert, advance, plan_changes, sensors_key,
                              strongest_conditions)
 
@@ -323,7 +323,7 @@ def _invalid_query(name: str, message: str, value: str) -> RequestValidationErro
 
 def _check_device(session: Session, device_id: int) -> None:
     if not 0 < device_id <= MAX_ID or session.get(Device, device_id) is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no device with id {device_id}")
+        raise NotFound(f"no device with id {device_id}")
 
 
 def list_alerts(session: Session, *, device_id: int | None = None, states: list[str] | None = None,
@@ -388,7 +388,7 @@ def alert_counts(session: Session, device_id: int | None = None) -> AlertCounts:
 def get_alert(session: Session, alert_id: int) -> Alert:
     alert = session.get(Alert, alert_id) if 0 < alert_id <= MAX_ID else None
     if alert is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no alert with id {alert_id}")
+        raise NotFound(f"no alert with id {alert_id}")
     return alert
 
 

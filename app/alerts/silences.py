@@ -26,7 +26,6 @@ import threading
 from collections.abc import Iterable
 from datetime import datetime, timedelta
 
-from fastapi import HTTPException, status
 from fastapi.exceptions import RequestValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
@@ -38,6 +37,7 @@ from app.alerts.service import MAX_ID, AlertTransition
 from app.alerts.webhooks import FiringAlerts, notified
 from app.database import utc_now
 from app.devices.models import Device
+from app.errors import NotFound
 
 log = logging.getLogger("hordewatch.alerts.silences")
 
@@ -226,7 +226,7 @@ def list_silences(session: Session, state: str | None = None, now: datetime | No
 def _get(session: Session, silence_id: int) -> Silence:
     silence = session.get(Silence, silence_id) if 0 < silence_id <= MAX_ID else None
     if silence is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no silence with id {silence_id}")
+        raise NotFound(f"no silence with id {silence_id}")
     return silence
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from fastapi import HTTPException, status
 from fastapi.exceptions import RequestValidationError
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
@@ -21,6 +20,7 @@ from app.config import Settings
 from app.devices.models import Device
 from app.devices.schemas import DeviceCreate, DeviceCreated, DeviceRead, DeviceStatus
 from app.devices.specs import BUILTIN_SENSOR_SPECS
+from app.errors import Conflict, NotFound
 from app.security import new_token, token_sha256, tokens_equal
 from engine.profile import EngineProfile, ProfileError, state_bytes
 
@@ -47,7 +47,7 @@ class LearnerPoolView(Protocol):
 def get_device(session: Session, device_id: int) -> Device:
     device = session.get(Device, device_id)
     if device is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no device with id {device_id}")
+        raise NotFound(f"no device with id {device_id}")
     return device
 
 
@@ -132,7 +132,7 @@ def create_device(session: Session, settings: Settings, request: DeviceCreate,
         session.commit()
     except IntegrityError:
         session.rollback()
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"a device named {request.name!r} already exists")
+        raise Conflict(f"a device named {request.name!r} already exists")
     start_learner(device)
     return device, token
 
@@ -153,7 +153,7 @@ def rotate_ingest_token(session: Session, device_id: int) -> str:
     """A new ingest token for the device (shown once); the old one opens nothing from now on.
     The device's readings, model and alerts are untouched."""
     if not 0 < device_id <= 2**31 - 1:  # a 32-bit id column: a larger id names nothing
-        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no device with id {device_id}")
+        raise NotFound(f"no device with id {device_id}")
     device = get_device(session, device_id)
     token = new_token()
     device.ingest_token_sha256 = token_sha256(token)

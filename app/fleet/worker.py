@@ -45,7 +45,6 @@ import time
 import uuid
 from datetime import timedelta
 
-from fastapi import HTTPException
 from sqlalchemy import event, select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -54,6 +53,7 @@ from app.alerts.webhooks import WebhookNotifier
 from app.config import Settings
 from app.database import make_engine, make_session_factory
 from app.devices.models import Device
+from app.errors import ServiceError
 from app.fleet import service
 from app.fleet.supervisor import DUMP_STACKS_SIGNAL
 from app.learning import service as learning
@@ -194,7 +194,7 @@ class FleetWorker:
             log.info("worker %s runs request %s of device %s: %s", self.worker_id, request_id, device_id, action)
             try:
                 learner, future = learning.ask_learner(self.pool, device_id, action)
-            except HTTPException as refused:
+            except ServiceError as refused:
                 self._answers.submit(self._finish, request_id, None, refused.detail)
                 continue
             with self._in_flight_lock:
@@ -216,7 +216,7 @@ class FleetWorker:
         device_id, action, _learner, learned = taken
         try:
             answer = learning.learner_answer(self.pool, device_id, action, learned if future is None else future)
-        except HTTPException as refused:
+        except ServiceError as refused:
             return self._finish(request_id, None, refused.detail)
         self._finish(request_id, learning.encode_answer(action, answer), None)
 

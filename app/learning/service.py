@@ -21,13 +21,13 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any
 
-from fastapi import HTTPException, status
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.database import utc_now
 from app.devices.models import Device
+from app.errors import Conflict, NotFound, TimedOut, Unavailable
 from app.fleet import service as fleet
 from app.fleet.models import Lease
 from app.fleet.service import database_now
@@ -59,7 +59,7 @@ def external(learners: LearnerPool) -> bool:
 def running_learner(learners: LearnerPool, device_id: int) -> DeviceLearner:
     learner = learners.get(device_id)
     if learner is None or learner.monitor is None:
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"the learner of device {device_id} is not running yet")
+        raise Conflict(f"the learner of device {device_id} is not running yet")
     return learner
 
 
@@ -198,9 +198,9 @@ def learner_answer(learners: LearnerPool, device_id: int, action: str, future: c
     try:
         value = future.result(timeout=REQUEST_TIMEOUT_SECONDS)
     except BaselineUnavailable as error:
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=str(error))
+        raise Conflict(str(error))
     except Exception as error:
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"{_FAILED[action]}: {error}")
+        raise Conflict(f"{_FAILED[action]}: {error}")
     if action == "checkpoint":
         return CheckpointRead(**vars(value))
     if action == "reset_baseline":
@@ -230,8 +230,8 @@ def on_learner(learners: LearnerPool, device_id: int, action: str):
     return learner_answer(learners, device_id, action, future)
 
 
-def _no_device(device_id: int) -> HTTPException:
-    return HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no device with id {device_id}")
+def _no_device(device_id: int) -> NotFound:
+    return NotFound(f"no device with id {device_id}")
 
 
 def ask_worker(session_factory: sessionmaker[Session], device_id: int, action: str,
@@ -262,16 +262,16 @@ def ask_worker(session_factory: sessionmaker[Session], device_id: int, action: s
         if outcome.state == "done":
             return outcome.result
         if outcome.state == "failed":
-            raise HTTPException(status.HTTP_409_CONFLICT, detail=outcome.error)
+            raise Conflict(outcome.error)
         if outcome.state == "running":
             taken_by = outcome.worker_id
             if waited >= REQUEST_TIMEOUT_SECONDS:
                 log.warning("device %s: worker %s did not finish request %s (%s) in %s s", device_id, taken_by,
                             request_id, action, REQUEST_TIMEOUT_SECONDS)
-                raise HTTPException(status.HTTP_504_GATEWAY_TIMEOUT, detail=(
+                raise TimedOut(
                     f"device {device_id}: worker {taken_by} took {_ASKED[action]} but did not finish it within "
                     f"{REQUEST_TIMEOUT_SECONDS} s of the request; it may still complete (GET "
-                    f".../checkpoints and .../baseline-status show what the workers stored)"))
+                    f".../checkpoints and .../baseline-status show what the workers stored)")
         elif outcome.state == "expired" or (outcome.state == "pending" and waited >= take_seconds):
             with session_factory() as session:
                 withdrawn = (fleet.expire_request(session, request_id, database_now(session))
@@ -281,9 +281,9 @@ def ask_worker(session_factory: sessionmaker[Session], device_id: int, action: s
             if withdrawn:
                 log.warning("device %s: no worker took request %s (%s) in %s s: %s", device_id, request_id, action,
                             take_seconds, holder)
-                raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail=(
+                raise Unavailable(
                     f"device {device_id}: no worker took {_ASKED[action]} within {take_seconds:g} s, so it "
-                    f"was withdrawn and will not run; {holder}"))
+                    f"was withdrawn and will not run; {holder}")
             # else a worker took it at the last moment (or the device went): read it again
 
 

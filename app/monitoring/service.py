@@ -7,12 +7,12 @@ calls the functions at the end of this module; monitoring never imports learning
 from __future__ import annotations
 
 import numpy as np
-from fastapi import HTTPException, status
 from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from app.database import in_range, one_page, utc_now
 from app.devices.models import Device
+from app.errors import NotFound
 from app.ingest.models import VALUES_DTYPE, Reading, values_or_null
 from app.monitoring.histograms import HistogramBins, step_size_histograms
 from app.monitoring.models import Baseline, Prediction, StepSizeSnapshot
@@ -29,8 +29,7 @@ def sensor_indices(device: Device, names: list[str] | None) -> list[int]:
         return list(range(len(all_names)))
     unknown = [name for name in names if name not in all_names]
     if unknown:
-        raise HTTPException(status.HTTP_404_NOT_FOUND,
-                            detail=f"device {device.id} has no sensor(s) {unknown}")
+        raise NotFound(f"device {device.id} has no sensor(s) {unknown}")
     return [all_names.index(name) for name in names]
 
 
@@ -107,8 +106,7 @@ def _histograms(device: Device, counts_blob: bytes, n_bins: int, indices: list[i
 def snapshot_detail(session: Session, device: Device, snapshot_id: int, sensor: str | None) -> SnapshotJudged:
     snapshot = session.get(StepSizeSnapshot, snapshot_id)
     if snapshot is None or snapshot.device_id != device.id:
-        raise HTTPException(status.HTTP_404_NOT_FOUND,
-                            detail=f"device {device.id} has no step-size snapshot {snapshot_id}")
+        raise NotFound(f"device {device.id} has no step-size snapshot {snapshot_id}")
     indices = sensor_indices(device, [sensor] if sensor else None)
     bins = HistogramBins(snapshot.log10_min, snapshot.log10_max, snapshot.n_bins)
     counts = np.frombuffer(snapshot.counts, dtype="<i4").reshape(len(device.sensors), snapshot.n_bins + 2)
@@ -172,7 +170,7 @@ def active_baseline(session: Session, device: Device, version: int | None = None
     baseline = session.scalars(query.order_by(Baseline.version.desc()).limit(1)).first()
     if baseline is None:
         what = f"baseline version {version}" if version is not None else "active baseline (it is still warming up)"
-        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"device {device.id} has no {what}")
+        raise NotFound(f"device {device.id} has no {what}")
     return _baseline_read(device, baseline)
 
 

@@ -9,12 +9,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from fastapi import HTTPException, status
 from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.database import utc_now
+from app.errors import Conflict, NotFound
 from app.security import new_token, token_sha256, tokens_equal
 from app.tokens.models import RESERVED_NAMES, ApiToken
 from app.tokens.schemas import TokenCreate, TokenCreated, TokenRead
@@ -70,8 +70,7 @@ def identify(session_factory, token: str, admin_token: str | None, viewer_token:
 
 def create_token(session: Session, request: TokenCreate) -> TokenCreated:
     if request.name.strip().lower() in RESERVED_NAMES:
-        raise HTTPException(status.HTTP_409_CONFLICT,
-                            detail=f"{request.name!r} is the name of a bootstrap token; choose another")
+        raise Conflict(f"{request.name!r} is the name of a bootstrap token; choose another")
     token = new_token()
     row = ApiToken(name=request.name, role=request.role, token_sha256=token_sha256(token), created_at=utc_now())
     session.add(row)
@@ -79,7 +78,7 @@ def create_token(session: Session, request: TokenCreate) -> TokenCreated:
         session.commit()
     except IntegrityError:
         session.rollback()
-        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"a token named {request.name!r} already exists")
+        raise Conflict(f"a token named {request.name!r} already exists")
     return TokenCreated(id=row.id, name=row.name, role=row.role, created_at=row.created_at, token=token)
 
 
@@ -91,7 +90,7 @@ def revoke_token(session: Session, token_id: int) -> None:
     """Revoke a named token (again: nothing changes); it is refused from the next request on."""
     row = session.get(ApiToken, token_id) if 0 < token_id <= MAX_ID else None
     if row is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no token with id {token_id}")
+        raise NotFound(f"no token with id {token_id}")
     if row.revoked_at is None:
         row.revoked_at = utc_now()
         session.commit()
