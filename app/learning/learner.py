@@ -28,6 +28,11 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
    changes no model; it keeps a hundred threads from all asking for the interpreter at once,
    which made every chunk wait 25 to 30 x its CPU time and a learner holding SQLite's write
    lock wait with it. A learner waiting for a group commit gives its slot up meanwhile.
+8. A request (:meth:`DeviceLearner.request`) is either run by the learner's thread or failed at
+   once, never left waiting for its caller's timeout: ``request`` puts it on the queue under
+   ``_requests_lock``, and the thread's last act (stopped, fenced or failed alike) takes the same
+   lock, marks the learner closed and fails what is queued with the learner's state and error. A
+   request that finds the learner closed (or its thread not running) fails at once with them.
 
 Each learner drives one :class:`engine.monitoring.HordeMonitor` (the engine's
 :class:`~engine.pipeline.HordePipeline`, :class:`~engine.monitoring.BaselinePolicy` and, unless
@@ -136,6 +141,9 @@ class DeviceLearner:
         # Work other threads hand to this one (checkpoints, baseline capture and reset): it
         # runs between chunks, so it never sees the model halfway through a reading.
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
+        # Held by request's put and the thread's last drain; _closed: that drain happened (invariant 8).
+        self._requests_lock = threading.Lock()
+        self._closed = False
         self._last_checkpoint_steps = 0
         self._last_checkpoint_time = time.monotonic()
         # The checkpoint the next delta applies to; None: the next checkpoint is full.
@@ -175,12 +183,17 @@ class DeviceLearner:
     def request(self, action: Callable[[], Any]) -> concurrent.futures.Future:
         """Run ``action`` on the learner thread between chunks; the future gets its result."""
         future: concurrent.futures.Future = concurrent.futures.Future()
-        if not self._thread.is_alive():
-            future.set_exception(RuntimeError(f"learner is {self.state}: {self.error or 'not running'}"))
-            return future
-        self._requests.put((action, future))
+        with self._requests_lock:  # invariant 8: queued before the last drain, or refused here
+            if self._closed or not self._thread.is_alive():
+                future.set_exception(self._refusal())
+                return future
+            self._requests.put((action, future))
         self._new_readings.set()
         return future
+
+    def _refusal(self) -> RuntimeError:
+        """Why a request is not served: the learner's state and error (a fenced learner's: the fence's)."""
+        return RuntimeError(f"learner is {self.state}: {self.error or f'device {self.device_id} is not learning'}")
 
     def request_checkpoint(self) -> concurrent.futures.Future:
         return self.request(self._write_checkpoint)
@@ -257,24 +270,28 @@ class DeviceLearner:
             if self._final_checkpoint and self.steps > self._last_checkpoint_steps:
                 self._write_checkpoint()
             self.state = "stopped"
-            # A request queued after the last chunk's turn would otherwise wait for its caller's
-            # timeout (120 s) and answer with an empty error.
-            while not self._requests.empty():
-                self._requests.get()[1].set_exception(RuntimeError(f"learner is stopped: device {self.device_id}'s "
-                                                                   "learner stopped before it could serve this"))
         except LeaseLost as error:  # another worker has the device: stop, write nothing more
             self.writes_refused += 1
             self.state = "fenced"
             self.error = str(error)
             log.warning("learner of device %s stops: %s", self.device_id, error)
-            while not self._requests.empty():
-                self._requests.get()[1].set_exception(RuntimeError(self.error))
         except Exception as error:  # a learner failure must not take the server down
             self.state = "failed"
             self.error = f"{type(error).__name__}: {error}"
             log.exception("learner of device %s failed", self.device_id)
+        finally:
+            self._close_requests()
+
+    def _close_requests(self) -> None:
+        """The thread's last act (invariant 8): no request is queued after this, and those queued fail
+        now with the learner's state and error (else they would wait for their caller's timeout, 120 s
+        in the learning service, and answer with an empty error)."""
+        with self._requests_lock:
+            self._closed = True
+            if self.state not in ("stopped", "fenced", "failed"):  # pragma: no cover - a BaseException
+                self.state = "failed"
             while not self._requests.empty():
-                self._requests.get()[1].set_exception(RuntimeError(self.error))
+                self._requests.get()[1].set_exception(self._refusal())
 
     def _restore_when_database_answers(self) -> None:
         while True:
