@@ -418,3 +418,28 @@ def test_the_learner_slots_setting_is_bounded():
     assert learner_slots_for(Settings(engine_prototypes=30_000)) == 2
     assert learner_slots_for(Settings(engine_prototypes=30_000, learner_slots=1)) == 1
     assert learner_slots_for(Settings(learner_slots=3)) == 3
+
+
+@pytest.mark.parametrize("variable, refused, accepted", [
+    # The log writer's wait for more appends (app.ingest): 0 to 1 s, finite.
+    ("HORDEWATCH_LOG_GATHER_SECONDS", ["-1", "2", "inf", "nan", "abc"], ["0", "0.005", "1"]),
+    # The derived writer's group commits: 0 or more, finite (no upper bound).
+    ("HORDEWATCH_DERIVED_GATHER_SECONDS", ["-1", "inf", "nan", "abc"], ["0", "0.005", "2"]),
+], ids=["log", "derived"])
+def test_the_gather_settings_are_bounded_and_a_bad_one_is_refused_naming_its_variable(monkeypatch, variable,
+                                                                                       refused, accepted):
+    from pydantic import ValidationError
+
+    from app.config import describe_settings_error
+
+    field = variable.removeprefix("HORDEWATCH_").lower()
+    for value in refused:
+        monkeypatch.setenv(variable, value)
+        with pytest.raises(ValidationError, match=field) as error:
+            Settings(_env_file=None)
+        # What `hordewatch serve` prints before it exits: the variable, the problem, the value.
+        (line,) = describe_settings_error(error.value).splitlines()
+        assert line.startswith(f"{variable}: Input should be ") and line.endswith(f"(got {value!r})"), line
+    for value in accepted:
+        monkeypatch.setenv(variable, value)
+        assert getattr(Settings(_env_file=None), field) == float(value)
