@@ -113,6 +113,12 @@ def _detector_defaults() -> dict[str, Any]:
 DETECTOR_DEFAULTS = _detector_defaults()
 
 
+def _finite(default: float, *, description: str, **bounds: float) -> Any:
+    """A float setting's ``Field`` that refuses inf and NaN besides what its ``bounds`` (ge, gt, le) refuse:
+    without it ``HORDEWATCH_<NAME>=inf`` passes a ``gt=0`` bound (and means "never" where one allows it)."""
+    return Field(default, **bounds, allow_inf_nan=False, description=description)
+
+
 class Settings(EngineSettings):
     """Every setting of the service. The engine block (``engine_*``) is inherited from
     :data:`EngineSettings`, derived from ``engine.profile.PROFILE_FIELDS``."""
@@ -181,8 +187,8 @@ class Settings(EngineSettings):
         "2.1 x the CPU per reading of one and learn 0.68 x as many readings per second (bench/reading.py); at "
         "the paper's 30,000 the compiled kernels are most of a reading and two run side by side (bench/fleet.py "
         "--paper, one worker, 60 devices: lag 13.8 s with 1, within 5 s with 2). 0: no bound.")
-    derived_gather_seconds: float = Field(
-        0.05, ge=0, allow_inf_nan=False, description="> 0: the learners of one process commit their derived rows "
+    derived_gather_seconds: float = _finite(
+        0.05, ge=0, description="> 0: the learners of one process commit their derived rows "
         "(predictions, snapshots, baselines, alerts) together: the process's derived writer gathers them for up "
         "to this long, then commits them in one transaction, each device's write still checked against its "
         "lease (6 to 8 x less CPU for the derived writes, measured; each chunk then waits up to this long). "
@@ -220,8 +226,8 @@ class Settings(EngineSettings):
         "supervises (restarted when one dies, stopped with the server); the server then learns nothing itself. "
         "'auto': one per core; 0: none, the server's own learner threads learn. Not used on Postgres, where "
         "workers are started on their own (any number, any host).")
-    request_take_seconds: float = Field(
-        30.0, gt=0, le=120, allow_inf_nan=False, description="With external workers, how long a checkpoint or "
+    request_take_seconds: float = _finite(
+        30.0, gt=0, le=120, description="With external workers, how long a checkpoint or "
         "baseline request waits for the worker holding the device's lease to take it before it is withdrawn "
         "(503; it never runs later). 30 s covers a dead worker's takeover (lease plus poll) and the new "
         "learner's restore on a loaded machine; at most 120, the wait for a taken request's answer.")
@@ -267,8 +273,8 @@ class Settings(EngineSettings):
     log_write_batch: int = Field(
         2000, ge=1, description="Most readings in one group commit of the readings log."
     )
-    log_gather_seconds: float = Field(
-        0.005, ge=0, le=1.0, allow_inf_nan=False,
+    log_gather_seconds: float = _finite(
+        0.005, ge=0, le=1.0,
         description="While readings keep arriving (the last group commit of the log held more than one "
         "message), the log writer waits up to this long for more before it commits: a commit's CPU is mostly "
         "per commit (SQLite here: 165 us for one row, 20 us a row at ten). A lone device's reading is "
@@ -330,8 +336,8 @@ class Settings(EngineSettings):
         True, description="Judge each GVF's windowed TD errors (prediction-error residuals) against the device's "
         "own healthy data: alerts of kind biased (mean moved), noisy (spread up), flat (spread down). A device "
         "of fewer than three sensors has none (each residual is judged against the median sensor's).")
-    residual_window_seconds: float = Field(
-        DETECTOR_DEFAULTS["residual_window_seconds"], gt=0, allow_inf_nan=False,
+    residual_window_seconds: float = _finite(
+        DETECTOR_DEFAULTS["residual_window_seconds"], gt=0,
         description="The residual window, in seconds of device time.")
     residual_min_coverage: float = Field(
         DETECTOR_DEFAULTS["residual_min_coverage"], gt=0, le=1, description="Fraction of the window it must span "
@@ -339,8 +345,8 @@ class Settings(EngineSettings):
     residual_min_samples: int = Field(
         DETECTOR_DEFAULTS["residual_min_samples"], ge=2, description="TD-error vectors the window must hold to be "
         "judged.")
-    residual_spread_floor: float = Field(
-        DETECTOR_DEFAULTS["residual_spread_floor"], gt=0, allow_inf_nan=False, description="Added to each TD-error "
+    residual_spread_floor: float = _finite(
+        DETECTOR_DEFAULTS["residual_spread_floor"], gt=0, description="Added to each TD-error "
         "standard deviation before its log (normalised TD errors are of order 0.01-0.1; a flat sensor's are 0).")
     residual_min_relative_scale: float = Field(
         DETECTOR_DEFAULTS["residual_min_relative_scale"], ge=0, le=1, description="Each sensor's healthy scale of "
@@ -357,18 +363,18 @@ class Settings(EngineSettings):
     residual_attribution_ratio: float = Field(
         DETECTOR_DEFAULTS["residual_attribution_ratio"], gt=0, le=1, description="A sensor is implicated when its "
         "residual statistic is beyond the threshold and at least this fraction of the strongest's.")
-    residual_threshold_margin: float = Field(
-        DETECTOR_DEFAULTS["residual_threshold_margin"], gt=0, allow_inf_nan=False, description="Each residual "
+    residual_threshold_margin: float = _finite(
+        DETECTOR_DEFAULTS["residual_threshold_margin"], gt=0, description="Each residual "
         "threshold is this many times the largest |z| of the device's own healthy sample (or the floor).")
-    residual_threshold_floor: float = Field(
-        DETECTOR_DEFAULTS["residual_threshold_floor"], gt=0, allow_inf_nan=False, description="The residual "
+    residual_threshold_floor: float = _finite(
+        DETECTOR_DEFAULTS["residual_threshold_floor"], gt=0, description="The residual "
         "thresholds' floor, in healthy standard deviations (a short or quiet healthy sample).")
-    residual_settle_seconds: float = Field(
-        DETECTOR_DEFAULTS["residual_settle_seconds"], ge=0, allow_inf_nan=False, description="Seconds of device "
+    residual_settle_seconds: float = _finite(
+        DETECTOR_DEFAULTS["residual_settle_seconds"], ge=0, description="Seconds of device "
         "time after a time gap (a new episode) during which the residuals are not judged (the Horde catches up "
         "with what changed while the device was away, e.g. joints that warmed up).")
-    residual_calibration_seconds: float = Field(
-        DETECTOR_DEFAULTS["residual_calibration_seconds"], ge=0, allow_inf_nan=False, description="Seconds of "
+    residual_calibration_seconds: float = _finite(
+        DETECTOR_DEFAULTS["residual_calibration_seconds"], ge=0, description="Seconds of "
         "healthy device time after the baseline's sample (gaps and settling not counted) over which the "
         "residuals keep calibrating, not judged, before their level, scale and thresholds are fitted on the "
         "sample and this extension together; 0: from the sample alone.")
@@ -377,19 +383,19 @@ class Settings(EngineSettings):
     reading_checks_enabled: bool = Field(
         True, description="Check the raw readings: stuck (exactly constant for too long), missing (a sensor not "
         "reporting for too long), out_of_range (outside the registered range; needs no calibration).")
-    reading_checks_stuck_floor_seconds: float = Field(
-        DETECTOR_DEFAULTS["reading_checks_stuck_floor_seconds"], gt=0, allow_inf_nan=False,
+    reading_checks_stuck_floor_seconds: float = _finite(
+        DETECTOR_DEFAULTS["reading_checks_stuck_floor_seconds"], gt=0,
         description="A reading is stuck once constant for max(this, stuck factor x its longest constant run in "
         "the healthy sample) seconds of device time.")
-    reading_checks_stuck_factor: float = Field(
-        DETECTOR_DEFAULTS["reading_checks_stuck_factor"], gt=0, allow_inf_nan=False,
+    reading_checks_stuck_factor: float = _finite(
+        DETECTOR_DEFAULTS["reading_checks_stuck_factor"], gt=0,
         description="The stuck limit's factor on the sensor's longest healthy constant run.")
-    reading_checks_missing_floor_seconds: float = Field(
-        DETECTOR_DEFAULTS["reading_checks_missing_floor_seconds"], gt=0, allow_inf_nan=False,
+    reading_checks_missing_floor_seconds: float = _finite(
+        DETECTOR_DEFAULTS["reading_checks_missing_floor_seconds"], gt=0,
         description="A sensor is missing once it has not reported for max(this, missing factor x its longest "
         "healthy missing stretch) seconds of device time.")
-    reading_checks_missing_factor: float = Field(
-        DETECTOR_DEFAULTS["reading_checks_missing_factor"], gt=0, allow_inf_nan=False,
+    reading_checks_missing_factor: float = _finite(
+        DETECTOR_DEFAULTS["reading_checks_missing_factor"], gt=0,
         description="The missing limit's factor on the sensor's longest healthy missing stretch.")
 
     # --- alerts ------------------------------------------------------------------------
