@@ -32,7 +32,8 @@ def special_readings(rng, n=400):
 
 def numpy_path(hold, normaliser, raw):
     filled, _ = hold.fill(raw)
-    return normaliser.transform(filled, count_clipped=False)
+    with np.errstate(invalid="ignore"):  # inf x 0 (an infinite reading, sensor 2's empty range), on purpose
+        return normaliser.transform(filled, count_clipped=False)
 
 
 def compiled_path(pipeline, raw):
