@@ -45,6 +45,10 @@ SMALL_ENGINE = {
     "HORDEWATCH_CHECKPOINT_EVERY_STEPS": "100",
     "HORDEWATCH_LEARN_CHUNK_READINGS": "64",
     "HORDEWATCH_LEARN_INTERVAL_SECONDS": "0.02",
+    # Each learner commits its own derived rows: the default's group commits make every chunk wait
+    # up to 50 ms for other learners' (about 1.5 min of a whole run). The group-commit path has its
+    # own tests (test_faults_under_load.py's group-commits cases, on both databases).
+    "HORDEWATCH_DERIVED_GATHER_SECONDS": "0",
 }
 
 

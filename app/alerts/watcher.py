@@ -13,7 +13,7 @@ import logging
 import threading
 from datetime import datetime
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.alerts.models import OPEN_STATES, Alert
@@ -26,19 +26,30 @@ from app.ingest.models import Reading
 log = logging.getLogger("hordewatch.alerts")
 
 
+def last_readings(session: Session) -> list[tuple[int, float, datetime]]:
+    """(device id, t, received_at) of every device's newest reading by seq, in device order; a
+    device that never streamed (or whose readings were all pruned) is absent.
+
+    One query for the fleet, not one per device (at 400 devices those held the server's GIL for
+    about 0.1 s every check): per device, the top of the primary key's index (``max(seq)`` where
+    ``device_id`` is given: an index lookup on SQLite and Postgres alike, never a scan of the log),
+    then the row it names.
+    """
+    newest_seq = (select(func.max(Reading.seq)).where(Reading.device_id == Device.id)
+                  .correlate(Device).scalar_subquery())
+    return [tuple(row) for row in session.execute(
+        select(Device.id, Reading.t, Reading.received_at)
+        .join(Reading, (Reading.device_id == Device.id) & (Reading.seq == newest_seq))
+        .order_by(Device.id))]
+
+
 def check_no_data(session: Session, now: datetime, no_data_seconds: float,
                   watching_since: datetime) -> list[AlertTransition]:
     """Raise and clear no_data alerts of every device as of ``now``; flush, do not commit."""
     open_since = dict(session.execute(
         select(Alert.device_id, Alert.started_at).where(Alert.kind == "no_data", Alert.state.in_(OPEN_STATES))).all())
     transitions = []
-    for device_id in session.scalars(select(Device.id).order_by(Device.id)):
-        # The newest reading by seq: the primary key's index, not a scan of received_at.
-        last = session.execute(select(Reading.t, Reading.received_at).where(Reading.device_id == device_id)
-                               .order_by(Reading.seq.desc()).limit(1)).first()
-        if last is None:
-            continue  # never streamed (or everything pruned): nothing to miss
-        last_t, last_received_at = last  # (Row.t would be the Row's own deprecated attribute)
+    for device_id, last_t, last_received_at in last_readings(session):
         if device_id in open_since:
             if last_received_at > open_since[device_id]:
                 transition = clear_no_data(session, device_id, now, last_t)
