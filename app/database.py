@@ -87,19 +87,21 @@ class SqliteWriteGate:
 
     def __init__(self, database_path: str):
         self.path = database_path + ".write-gate"
+        # Each thread keeps its own open handle (flock excludes per open file, so two threads'
+        # handles exclude each other as two processes' do); opening and closing it per
+        # transaction cost 26 us of CPU against 5 for the lock and unlock alone. A thread's
+        # handle closes when the thread ends (its thread-local data goes).
         self._local = threading.local()
 
     def __enter__(self):
-        handle = open(self.path, "a+b")
+        handle = getattr(self._local, "handle", None)
+        if handle is None:
+            handle = self._local.handle = open(self.path, "a+b")
         fcntl.flock(handle, fcntl.LOCK_EX)
-        self._local.handle = handle
         return self
 
     def __exit__(self, *exc):
-        handle = self._local.handle
-        self._local.handle = None
-        fcntl.flock(handle, fcntl.LOCK_UN)
-        handle.close()
+        fcntl.flock(self._local.handle, fcntl.LOCK_UN)
         return False
 
 
