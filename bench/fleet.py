@@ -139,6 +139,13 @@ async def run_level(server, workers, engine, devices, seconds: float, rate_hz: f
             "load": os.getloadavg()[0]}
 
 
+def result_line(level: int, rate: float, result: dict, verdict: str) -> str:
+    return (f"{level:>4} {level * rate:>9.0f} {result['sustained']:>8.1f} {result['p50'] * 1e3:>7.1f} "
+            f"{result['p99'] * 1e3:>7.1f} {result['lost']:>5.0f} {result['errors']:>6.0f} {result['lag_s']:>6.1f} "
+            f"{result['cpu_server']:>7.0%} {result['cpu_workers']:>7.0%} {result['cpu_clients']:>7.0%} "
+            f"{result['load']:>5.1f}  {verdict}")
+
+
 async def bench_workers(args, n_workers: int, stream) -> int:
     folder = Path(tempfile.mkdtemp(prefix="hordewatch-fleet-"))
     database_url, drop = ingest.fresh_database(args.database, folder)
@@ -172,22 +179,33 @@ async def bench_workers(args, n_workers: int, stream) -> int:
             while not all_leased(engine, level, n_workers) and time.monotonic() < deadline:
                 await asyncio.sleep(0.2)
             await asyncio.sleep(2.0)  # the new learners' restore and first chunks, outside the window
-            try:
-                result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate,
-                                         stats_dir, args.warmup_seconds)
-            except (OSError, TimeoutError, ConnectionClosed) as error:  # a server too busy to accept or keep every socket
-                print(f"{level:>4} {level * args.rate:>9.0f}  connection failed: {type(error).__name__}: {error}  "
-                      "BEHIND", flush=True)
+            windows = []
+            for window in range(args.repeats):
+                try:
+                    # each window its own warm-up: the stream pauses between windows (the last acks, the
+                    # stage totals), and the learners catch up meanwhile
+                    result = await run_level(server, workers, engine, devices[:level], args.seconds, args.rate,
+                                             stats_dir, args.warmup_seconds)
+                except (OSError, TimeoutError, ConnectionClosed) as error:  # a server too busy to accept or keep every socket
+                    print(f"{level:>4} {level * args.rate:>9.0f}  connection failed: {type(error).__name__}: {error}  "
+                          "BEHIND", flush=True)
+                    windows = []
+                    break
+                result["ok"] = result["p99"] <= P99_LIMIT_S and result["lost"] == 0 and result["lag_s"] <= LAG_LIMIT_S
+                windows.append(result)
+                print(result_line(level, args.rate, result, "ok" if result["ok"] else "BEHIND"), flush=True)
+                for line in result["stage_lines"]:
+                    print(line, flush=True)
+            if not windows:
                 break
-            ok = result["p99"] <= P99_LIMIT_S and result["lost"] == 0 and result["lag_s"] <= LAG_LIMIT_S
+            # A level is ok when most of its windows are (a shared machine has bad minutes).
+            ok = sum(result["ok"] for result in windows) * 2 > len(windows)
+            if len(windows) > 1:
+                median = {key: statistics.median(result[key] for result in windows)
+                          for key in windows[0] if isinstance(windows[0][key], (int, float))}
+                print(result_line(level, args.rate, median, f"{'ok' if ok else 'BEHIND'} (median of {len(windows)} "
+                                  f"windows; {sum(r['ok'] for r in windows)} ok)"), flush=True)
             best = level if ok else best
-            print(f"{level:>4} {level * args.rate:>9.0f} {result['sustained']:>8.1f} {result['p50'] * 1e3:>7.1f} "
-                  f"{result['p99'] * 1e3:>7.1f} {result['lost']:>5} {result['errors']:>6} {result['lag_s']:>6.1f} "
-                  f"{result['cpu_server']:>7.0%} {result['cpu_workers']:>7.0%} {result['cpu_clients']:>7.0%} "
-                  f"{result['load']:>5.1f}  {'ok' if ok else 'BEHIND'}",
-                  flush=True)
-            for line in result["stage_lines"]:
-                print(line, flush=True)
             if not ok and not args.keep_going:
                 break
     finally:
@@ -219,6 +237,9 @@ def main() -> None:
     parser.add_argument("--warmup-seconds", type=float, default=10.0,
                         help="streaming before each window, at the same rate and without a pause, not measured")
     parser.add_argument("--rate", type=float, default=4.0, help="readings per second per device")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="measured windows per level, back to back; the level is ok when most are, and a "
+                             "line of their medians follows")
     parser.add_argument("--paper", action="store_true", help="the paper's engine: 30,000 prototypes")
     parser.add_argument("--prototypes", type=int, default=4000)
     parser.add_argument("--database", help="a Postgres URL (a fresh database is made in it); default SQLite")
