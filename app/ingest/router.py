@@ -13,7 +13,7 @@ from app.devices.service import device_for_token, get_device
 from app.ingest import service
 from app.ingest.protocol import ErrorCode, FrameError, parse_message
 from app.ops.stages import TOTALS as STAGES
-from app.ops.stages import clock
+from app.ops.stages import PER_MESSAGE_CPU_EVERY, clock
 from app.ingest.schemas import ReadingsPage
 from app.runtime import Runtime
 from app.security import bearer_token
@@ -133,7 +133,7 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
             if data is None:
                 data = message.get("bytes") or b""
             try:
-                started = clock()
+                started = clock(PER_MESSAGE_CPU_EVERY)
                 frames = parse_message(data, sensor_names, settings.max_message_bytes,
                                        settings.max_frames_per_message, settings.max_seq_gap)
                 parsed = STAGES.since("parse", started, len(frames.seqs))
@@ -162,7 +162,7 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
                 continue
             consecutive_errors = 0
             metrics.readings_accepted.inc(accepted.new_frames)
-            sending = clock()
+            sending = clock(PER_MESSAGE_CPU_EVERY)
             # send_json's bytes (compact separators), without a json.dumps per reading
             await websocket.send_text(f'{{"type":"ack","seq":{accepted.last_seq},"new":{accepted.new_frames}}}')
             acked_at = STAGES.since("ack", sending, accepted.new_frames)

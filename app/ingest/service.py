@@ -27,7 +27,7 @@ from app.ingest.schemas import ReadingsPage
 from app.ops.limits import TokenBucket
 from app.ops.metrics import IngestMetrics
 from app.ops.stages import TOTALS as STAGES
-from app.ops.stages import clock
+from app.ops.stages import PER_MESSAGE_CPU_EVERY, clock
 
 log = logging.getLogger("hordewatch.ingest")
 
@@ -387,7 +387,7 @@ class IngestHub:
         async with state.lock:
             if state.deleted:
                 raise FrameError(ErrorCode.STORAGE_UNAVAILABLE, "this device was deleted")
-            started = clock()
+            started = clock(PER_MESSAGE_CPU_EVERY)
             last = -1 if state.last_stored_seq is None else state.last_stored_seq
             n_resent = int(np.searchsorted(frames.seqs, last, side="right"))
             if n_resent:

@@ -20,6 +20,7 @@ too) writes it every second to a JSON file in ``$HORDEWATCH_STAGE_STATS_DIR`` wh
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import threading
@@ -33,15 +34,35 @@ STAGES = ("parse", "validate", "store", "ack", "read_log", "learn", "derived", "
 STATS_DIR_VARIABLE = "HORDEWATCH_STAGE_STATS_DIR"
 
 
-def clock() -> tuple[float, float]:
-    """(wall, this thread's CPU) now: ``time.perf_counter()`` and ``time.thread_time()``."""
-    return time.perf_counter(), time.thread_time()
+#: The server's per-message stages read the thread's CPU clock on one message in this many
+#: (``clock(every=...)``): ``time.thread_time()`` is a system call (2-4 us of CPU here, against
+#: 0.3 for ``perf_counter``), and a message's stages read it eight times, about 35 us of CPU
+#: per message on this machine. Stages per chunk or per commit read it every time.
+PER_MESSAGE_CPU_EVERY = 8
+
+_cpu_turns = itertools.count()  # next() on it is atomic under the GIL
+
+
+def clock(every: int = 1) -> tuple[float, float | None, int]:
+    """(wall, this thread's CPU or None, ``every``) now: ``time.perf_counter()``, and
+    ``time.thread_time()`` on one call in ``every`` (always when 1).
+
+    The CPU clock is read again at each :meth:`StageTotals.since` of the chain that starts
+    here (a stage's end is the next one's start), so a chain is measured whole or not at all;
+    a measured interval counts ``every`` times (each is one of ``every`` like it): the CPU
+    totals are an unbiased estimate, exact with ``every`` = 1. Wall time is always exact.
+    """
+    wall = time.perf_counter()
+    if every == 1 or next(_cpu_turns) % every == 0:
+        return wall, time.thread_time(), every
+    return wall, None, every
 
 
 class StageTotals:
     """Per stage: wall seconds (perf_counter: includes waiting for the GIL, a lock or the disk),
-    CPU seconds of the thread (thread_time) and readings. ``add``/``since`` cost about a
-    microsecond (two clock reads and a lock)."""
+    CPU seconds of the thread (thread_time, estimated from a sample where :func:`clock` was
+    given ``every`` > 1) and readings. ``since`` costs about a microsecond without the CPU clock
+    (a clock read and a lock), 3-5 with it."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -55,11 +76,20 @@ class StageTotals:
             self._cpu[stage] += cpu_seconds
             self._readings[stage] += readings
 
-    def since(self, stage: str, started: tuple[float, float], readings: int = 0) -> tuple[float, float]:
-        """Add the time from ``started`` (a :func:`clock`) to now to ``stage``; returns now."""
-        now = clock()
-        self.add(stage, now[0] - started[0], now[1] - started[1], readings)
-        return now
+    def since(self, stage: str, started: tuple[float, float | None, int],
+              readings: int = 0) -> tuple[float, float | None, int]:
+        """Add the time from ``started`` (a :func:`clock`, or what an earlier ``since`` returned)
+        to now to ``stage``; returns now, in the same form (the CPU clock read only if it was
+        read at ``started``)."""
+        wall = time.perf_counter()
+        started_wall, started_cpu, every = started
+        cpu = None if started_cpu is None else time.thread_time()
+        with self._lock:  # (add's body: a call less per stage on the message path)
+            self._seconds[stage] += wall - started_wall
+            if cpu is not None:
+                self._cpu[stage] += (cpu - started_cpu) * every
+            self._readings[stage] += readings
+        return wall, cpu, every
 
     def snapshot(self) -> dict[str, dict[str, float]]:
         with self._lock:
@@ -83,7 +113,8 @@ class StageCollector:
         seconds = CounterMetricFamily("hordewatch_stage_seconds", "Seconds spent in each stage of the reading "
                                       "path in this process (perf_counter sums).", labels=["stage"])
         cpu = CounterMetricFamily("hordewatch_stage_cpu_seconds", "CPU seconds of the threads in each stage "
-                                  "of the reading path in this process (thread_time sums).", labels=["stage"])
+                                  "of the reading path in this process (thread_time sums; the per-message stages parse, validate "
+                                  "and ack estimated from one message in PER_MESSAGE_CPU_EVERY).", labels=["stage"])
         readings = CounterMetricFamily("hordewatch_stage_readings", "Readings that went through each stage in "
                                        "this process; rate(seconds) / rate(readings) is the cost per reading.",
                                        labels=["stage"])
