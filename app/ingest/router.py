@@ -112,15 +112,24 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
             "max_seq_gap": settings.max_seq_gap, "idle_timeout_seconds": settings.ingest_idle_timeout_seconds,
         })
         consecutive_errors = 0
-        idle_timeout = settings.ingest_idle_timeout_seconds or None
+        idle_timeout = settings.ingest_idle_timeout_seconds
+        if idle_timeout:
+            idle = _IdleTimer(asyncio.get_running_loop(), idle_timeout, asyncio.current_task())
         while True:
             try:
-                async with asyncio.timeout(idle_timeout):  # no task per message, unlike wait_for
-                    message = await websocket.receive()
-            except TimeoutError:
+                if idle_timeout:
+                    idle.waiting_since = idle.loop.time()
+                message = await websocket.receive()
+            except asyncio.CancelledError:
+                if not (idle_timeout and idle.fired):
+                    raise
+                asyncio.current_task().uncancel()
                 await websocket.close(IDLE_TIMEOUT, f"idle: no message for {idle_timeout:g} s "
                                                     f"(ingest_idle_timeout_seconds); reconnect to send again")
                 break
+            finally:
+                if idle_timeout:
+                    idle.waiting_since = None
             if message["type"] == "websocket.disconnect":
                 break
             if hub.draining:  # not started: the device resends it after reconnecting
@@ -175,10 +184,42 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
         # RuntimeError: the socket was closed under us (device deleted, server stopping).
         pass
     finally:
+        if idle_timeout:
+            idle.cancel()
         hub.busy.discard(websocket)
         hub.closing.discard(websocket)
         state.connections.discard(websocket)
         metrics.connections.dec()
+
+
+class _IdleTimer:
+    """Cancels the socket's task once it has waited ``seconds`` for a message (the handler then
+    closes with IDLE_TIMEOUT), timing only the waits, as ``asyncio.timeout`` around each receive
+    did; but one timer per socket, re-armed lazily, instead of a timer made and cancelled per
+    message (10-14 us of CPU per message on uvloop here).
+
+    Invariant: ``waiting_since`` is the loop time the current receive began, None while a
+    message is being handled; the timer fires only during a wait, after ``seconds`` of it.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, seconds: float, task: asyncio.Task):
+        self.loop, self.seconds, self.task = loop, seconds, task
+        self.waiting_since: float | None = None
+        self.fired = False
+        self._handle = loop.call_later(seconds, self._check)
+
+    def _check(self) -> None:
+        now = self.loop.time()
+        if self.waiting_since is not None and now >= self.waiting_since + self.seconds:
+            self.fired = True
+            self.task.cancel()
+            return
+        # busy with a message (look again a full period on) or a wait that began later
+        due = now + self.seconds if self.waiting_since is None else self.waiting_since + self.seconds
+        self._handle = self.loop.call_at(due, self._check)
+
+    def cancel(self) -> None:
+        self._handle.cancel()
 
 
 def _authenticate(runtime: Runtime, device_id: int, token: str | None):
