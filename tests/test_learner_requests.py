@@ -11,53 +11,28 @@ import queue
 import sys
 import threading
 import time
-import uuid
 from datetime import timedelta
 
 import pytest
-from sqlalchemy import delete
 
-from app.config import Settings
-from app.database import make_engine, make_session_factory, utc_now
+from app.database import utc_now
 from app.devices.models import Device
-from app.devices.specs import BUILTIN_SENSOR_SPECS
 from app.fleet import service
-from app.fleet.models import Lease, Worker
 from app.fleet.service import LeaseLost
 from app.learning.learner import DeviceLearner
-from app.migrations import upgrade
-from conftest import SMALL_ENGINE
+from test_fleet_leases import LEASE, add_devices, db, sessions  # noqa: F401  (db, sessions: the fixtures)
 
-LEASE = 10.0
 STOPS = 10  # learners stopped under a stream of requests (the loop test)
 
 
-@pytest.fixture(scope="module")
-def db(database_url, tmp_path_factory):
-    upgrade(database_url)
-    engine_settings = {key.removeprefix("HORDEWATCH_").lower(): value for key, value in SMALL_ENGINE.items()}
-    settings = Settings(database_url=database_url, data_dir=tmp_path_factory.mktemp("requests"), **engine_settings)
-    engine = make_engine(settings)
-    yield settings, make_session_factory(engine)
-    engine.dispose()
-
-
 @pytest.fixture
-def device(db):
+def device(db, sessions):
     """A new device (with its free lease) on an empty fleet: its id, sensors and engine profile."""
-    settings, sessions = db
+    settings, _ = db
+    (device_id,) = add_devices(sessions, 1, settings)
     with sessions() as session:
-        session.execute(delete(Worker))
-        session.execute(delete(Lease))
-        session.execute(delete(Device))
-        row = Device(name=f"arm-{uuid.uuid4().hex[:8]}", sensor_spec_name="mpl-v3",
-                     sensors=BUILTIN_SENSOR_SPECS["mpl-v3"](), engine_profile=settings.engine_profile().to_dict(),
-                     ingest_token_sha256=uuid.uuid4().hex)
-        session.add(row)
-        session.flush()
-        service.ensure_leases(session)
-        session.commit()
-        return row.id, row.sensors, row.engine_profile
+        row = session.get(Device, device_id)
+        return device_id, row.sensors, row.engine_profile
 
 
 def learning(db, device, **kwargs) -> DeviceLearner:
