@@ -31,3 +31,13 @@ class Unavailable(ServiceError):
 
 class TimedOut(ServiceError):
     """The request was taken but not finished within its bound; it may still complete."""
+
+
+class Invalid(ServiceError):
+    """What the request says breaks a rule its schema cannot express (a query's sensor name, a
+    silence's matchers, an engine profile): ``errors`` in FastAPI's validation shape, each
+    ``{"type", "loc", "msg", "input"}`` with ``loc`` naming where in the request."""
+
+    def __init__(self, errors: list[dict]):
+        super().__init__("; ".join(str(error["msg"]) for error in errors))
+        self.errors = errors

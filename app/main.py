@@ -8,6 +8,7 @@ from pathlib import Path
 import fastapi_offline
 from fastapi import FastAPI, HTTPException, Request, status
 from fastapi.exception_handlers import http_exception_handler
+from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.responses import HTMLResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -17,11 +18,11 @@ from app.config import Settings, get_settings
 from app.dashboard.router import mount_static
 from app.dashboard.router import router as dashboard_router
 from app.devices.router import router as devices_router
-from app.errors import Conflict, NotFound, ServiceError, TimedOut, Unavailable
+from app.errors import Conflict, Invalid, NotFound, ServiceError, TimedOut, Unavailable
 from app.ingest.router import router as ingest_router
 from app.learning.router import router as learning_router
 from app.monitoring.router import router as monitoring_router
-from app.ops.errors import install_error_handlers
+from app.ops.errors import install_error_handlers, validation_error_response
 from app.ops.logging import configure_logging
 from app.ops.router import router as ops_router
 from app.runtime import Runtime
@@ -79,12 +80,16 @@ SERVICE_ERROR_STATUS: dict[type[ServiceError], int] = {
     Conflict: status.HTTP_409_CONFLICT,
     Unavailable: status.HTTP_503_SERVICE_UNAVAILABLE,
     TimedOut: status.HTTP_504_GATEWAY_TIMEOUT,
+    Invalid: status.HTTP_422_UNPROCESSABLE_CONTENT,
 }
 
 
 async def service_error_response(request: Request, error: ServiceError) -> Response:
     """A service's refusal as its status and ``{"detail": ...}``: FastAPI's own answer to an
-    HTTPException of that status and detail. An error with no status here is a 500 (re-raised)."""
+    HTTPException of that status and detail (:class:`Invalid`: FastAPI's 422, its list of errors).
+    An error with no status here is a 500 (re-raised)."""
+    if isinstance(error, Invalid):
+        return validation_error_response(RequestValidationError(error.errors))
     for kind in type(error).__mro__:
         if kind in SERVICE_ERROR_STATUS:
             return await http_exception_handler(request, HTTPException(SERVICE_ERROR_STATUS[kind], detail=error.detail))

@@ -1,6 +1,7 @@
 """Services raise domain errors (app/errors.py), not HTTP; the HTTP layer (app/main.py) maps them.
 
-- Only the HTTP layer (routers, app/deps.py, app/main.py) imports FastAPI's HTTPException:
+- Only the HTTP layer (routers, app/deps.py, app/main.py, app/ops/errors.py) imports FastAPI's HTTPException
+  or RequestValidationError:
   read from the source with ``ast``.
 - Every :class:`app.errors.ServiceError` subclass has its status, and its response is the one an
   ``HTTPException`` of that status and detail gave (status, headers, body), on a bare app.
@@ -19,16 +20,20 @@ from pathlib import Path
 import httpx
 import pytest
 from fastapi import FastAPI, HTTPException
+from fastapi.exceptions import RequestValidationError
 
 import app.errors
-from app.errors import NotFound, ServiceError
+from app.errors import Invalid, NotFound, ServiceError
 from app.main import SERVICE_ERROR_STATUS, service_error_response
+from app.ops.errors import install_error_handlers
 from conftest import run
 
 REPO = Path(__file__).resolve().parent.parent
 #: The HTTP layer: these may raise HTTPException (auth's 401/403, a WebSocket path's 426...).
-HTTP_LAYER = {"app/deps.py", "app/main.py"}
+HTTP_LAYER = {"app/deps.py", "app/main.py", "app/ops/errors.py"}
 TAKE_SECONDS = 1
+#: FastAPI's errors that only the HTTP layer raises (a service raises app.errors' Invalid for a 422).
+HTTP_ERRORS = {"HTTPException", "RequestValidationError"}
 
 
 def _is_http_layer(relative: str) -> bool:
@@ -37,9 +42,9 @@ def _is_http_layer(relative: str) -> bool:
 
 def _uses_http_exception(path: Path) -> bool:
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.ImportFrom) and any(alias.name == "HTTPException" for alias in node.names):
+        if isinstance(node, ast.ImportFrom) and any(alias.name in HTTP_ERRORS for alias in node.names):
             return True
-        if isinstance(node, ast.Attribute) and node.attr == "HTTPException":  # fastapi.HTTPException
+        if isinstance(node, ast.Attribute) and node.attr in HTTP_ERRORS:  # fastapi.HTTPException
             return True
     return False
 
@@ -54,7 +59,7 @@ def test_every_service_error_has_a_status():
     kinds = {value for value in vars(app.errors).values()
              if isinstance(value, type) and issubclass(value, ServiceError) and value is not ServiceError}
     assert kinds == set(SERVICE_ERROR_STATUS)
-    assert sorted(SERVICE_ERROR_STATUS.values()) == [404, 409, 503, 504]
+    assert sorted(SERVICE_ERROR_STATUS.values()) == [404, 409, 422, 503, 504]
 
 
 class _NoSuchWidget(NotFound):
@@ -68,6 +73,10 @@ class _Unmapped(ServiceError):
 KINDS = {kind.__name__: kind for kind in (*SERVICE_ERROR_STATUS, _NoSuchWidget, _Unmapped)}
 
 
+INVALID = [{"type": "value_error", "loc": ("query", "sensor"), "msg": "no sensor 'elbow' on this device",
+            "input": "elbow"}]
+
+
 def _said(name: str) -> str:
     return f"what {name} says, 'quoted' and ünïcode"
 
@@ -78,9 +87,17 @@ def bare():
     served = FastAPI()
     served.add_exception_handler(ServiceError, service_error_response)
 
+    install_error_handlers(served)  # the app's own 422 (what a RequestValidationError answers)
+
     @served.get("/service/{name}")
     def service(name: str):
+        if KINDS[name] is Invalid:
+            raise Invalid(INVALID)
         raise KINDS[name](_said(name))
+
+    @served.get("/validation")
+    def validation():
+        raise RequestValidationError(INVALID)
 
     @served.get("/http/{name}")
     def http(name: str):
@@ -94,7 +111,15 @@ def bare():
     return lambda path: run(get(path))
 
 
-@pytest.mark.parametrize("kind", list(SERVICE_ERROR_STATUS), ids=lambda kind: kind.__name__)
+def test_invalid_answers_fastapis_422_with_its_list_of_errors(bare):
+    raised, before = bare("/service/Invalid"), bare("/validation")
+    assert raised.status_code == before.status_code == 422
+    assert raised.json() == {"detail": [{**INVALID[0], "loc": list(INVALID[0]["loc"])}]}
+    assert raised.content == before.content
+
+
+@pytest.mark.parametrize("kind", [kind for kind in SERVICE_ERROR_STATUS if kind is not Invalid],
+                         ids=lambda kind: kind.__name__)
 def test_a_service_error_answers_what_its_httpexception_did(bare, kind):
     raised, before = bare(f"/service/{kind.__name__}"), bare(f"/http/{kind.__name__}")
     assert raised.status_code == before.status_code == SERVICE_ERROR_STATUS[kind]

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Iterable
 
-from fastapi.exceptions import RequestValidationError
 from sqlalchemy import case, cast, column, exists, func, select, text
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
@@ -35,7 +34,7 @@ from app.alerts.schemas import Alert as AlertRead
 from app.alerts.schemas import AlertCounts, AlertsPage, SeverityCounts
 from app.database import utc_now
 from app.devices.models import Device
-from app.errors import NotFound
+from app.errors import Invalid, NotFound
 from engine.alerting import (SEVERITY_RANK, Condition, OpenAlert, advance, plan_changes, sensors_key,
                              strongest_conditions)
 
@@ -315,9 +314,9 @@ def _sensor_implicated(session: Session, sensor: str):
     return exists(select(1).select_from(entries).where(column("value") == sensor))
 
 
-def _invalid_query(name: str, message: str, value: str) -> RequestValidationError:
+def _invalid_query(name: str, message: str, value: str) -> Invalid:
     """A 422 in FastAPI's own shape (a list of errors), as the OpenAPI description promises."""
-    return RequestValidationError([{"type": "value_error", "loc": ("query", name), "msg": message,
+    return Invalid([{"type": "value_error", "loc": ("query", name), "msg": message,
                                     "input": value}])
 
 

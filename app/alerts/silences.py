@@ -26,7 +26,6 @@ import threading
 from collections.abc import Iterable
 from datetime import datetime, timedelta
 
-from fastapi.exceptions import RequestValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -37,7 +36,7 @@ from app.alerts.service import MAX_ID, AlertTransition
 from app.alerts.webhooks import FiringAlerts, notified
 from app.database import utc_now
 from app.devices.models import Device
-from app.errors import NotFound
+from app.errors import Invalid, NotFound
 
 log = logging.getLogger("hordewatch.alerts.silences")
 
@@ -183,8 +182,8 @@ def _read(silence: Silence, now: datetime) -> SilenceRead:
                        created_at=silence.created_at, state=silence_state(silence, now))
 
 
-def _invalid(loc: tuple, message: str, value) -> RequestValidationError:
-    return RequestValidationError([{"type": "value_error", "loc": ("body", *loc), "msg": message,
+def _invalid(loc: tuple, message: str, value) -> Invalid:
+    return Invalid([{"type": "value_error", "loc": ("body", *loc), "msg": message,
                                     "input": value}])
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from fastapi.exceptions import RequestValidationError
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -20,7 +19,7 @@ from app.config import Settings
 from app.devices.models import Device
 from app.devices.schemas import DeviceCreate, DeviceCreated, DeviceRead, DeviceStatus
 from app.devices.specs import BUILTIN_SENSOR_SPECS
-from app.errors import Conflict, NotFound
+from app.errors import Conflict, Invalid, NotFound
 from app.security import new_token, token_sha256, tokens_equal
 from engine.profile import EngineProfile, ProfileError, state_bytes
 
@@ -103,9 +102,9 @@ def device_profile(default: EngineProfile, overrides: dict[str, Any], n_sensors:
     return profile
 
 
-def _refused_engine(error: ProfileError, value: Any) -> RequestValidationError:
+def _refused_engine(error: ProfileError, value: Any) -> Invalid:
     """A 422 in FastAPI's own shape (a list of errors) at ``body.engine.<field>``."""
-    return RequestValidationError([{"type": "value_error", "loc": ("body", "engine", error.field),
+    return Invalid([{"type": "value_error", "loc": ("body", "engine", error.field),
                                     "msg": f"engine.{error.field}: {error.reason}", "input": value}])
 
 
