@@ -22,7 +22,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path[:1] = [str(REPO)]
+if not __package__:  # run as a script (the tests import it as bench.no_data)
+    sys.path[:1] = [str(REPO)]
 
 from sqlalchemy import insert, select  # noqa: E402
 
@@ -34,11 +35,10 @@ from app.ingest.models import Reading  # noqa: E402
 from app.migrations import upgrade  # noqa: E402
 from bench.machine import speed_line  # noqa: E402
 
-sys.path.insert(1, str(REPO / "bench"))
-from ingest import fresh_database  # noqa: E402
-
 
 def one_query_per_device(session, device_ids):
+    """The lookup the watcher made before: the top of each device's log, one query per device
+    (the baseline here, and the reference of tests/test_no_data_watcher.py)."""
     found = []
     for device_id in device_ids:
         row = session.execute(select(Reading.t, Reading.received_at).where(Reading.device_id == device_id)
@@ -59,8 +59,13 @@ def best_ms(run, repeats: int) -> tuple[float, float, object]:
 
 
 def bench(url: str | None, n_devices: int, n_readings: int, repeats: int) -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_ingest", REPO / "bench" / "ingest.py")
+    ingest = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ingest)  # its fresh_database
     folder = Path(tempfile.mkdtemp(prefix="hordewatch-no-data-"))
-    database_url, drop = fresh_database(url, folder)
+    database_url, drop = ingest.fresh_database(url, folder)
     try:
         upgrade(database_url)
         engine = make_engine(Settings(database_url=database_url, data_dir=folder / "data"))

@@ -8,7 +8,7 @@ import uuid
 from datetime import datetime, timedelta, timezone
 
 import pytest
-from sqlalchemy import insert, select
+from sqlalchemy import insert
 
 from app.alerts.watcher import check_no_data, last_readings
 from app.config import Settings
@@ -16,6 +16,7 @@ from app.database import make_engine, make_session_factory
 from app.devices.models import Device
 from app.ingest.models import Reading
 from app.migrations import upgrade
+from bench.no_data import one_query_per_device
 
 T0 = datetime(2026, 3, 1, 12, 0, tzinfo=timezone.utc)
 
@@ -37,17 +38,6 @@ def new_devices(db, n: int) -> list[int]:
         return [device.id for device in devices]
 
 
-def one_by_one(session, device_ids):
-    """The lookup the watcher made before: the top of each device's log, one query per device."""
-    found = []
-    for device_id in device_ids:
-        row = session.execute(select(Reading.t, Reading.received_at).where(Reading.device_id == device_id)
-                              .order_by(Reading.seq.desc()).limit(1)).first()
-        if row is not None:
-            found.append((device_id, *row))
-    return found
-
-
 def test_the_fleet_query_finds_each_devices_newest_reading_by_seq(db):
     device_ids = new_devices(db, 6)
     # seqs out of insertion order and with gaps, t not monotone in seq across devices, received_at
@@ -62,7 +52,7 @@ def test_the_fleet_query_finds_each_devices_newest_reading_by_seq(db):
         session.commit()
     with db() as session:
         found = [row for row in last_readings(session) if row[0] in device_ids]
-        assert found == one_by_one(session, device_ids)
+        assert found == one_query_per_device(session, device_ids)
     tops = {device_id: max(r["seq"] for r in rows if r["device_id"] == device_id) for device_id in device_ids[:-1]}
     assert [(device_id, t) for device_id, t, _ in found] == [(d, 0.5 * tops[d] + k) for k, d in enumerate(device_ids[:-1])]
     assert device_ids[-1] not in {row[0] for row in found}
