@@ -113,10 +113,20 @@ def _detector_defaults() -> dict[str, Any]:
 DETECTOR_DEFAULTS = _detector_defaults()
 
 
-def _finite(default: float, *, description: str, **bounds: float) -> Any:
+def _finite(default: float, *, description: str | None = None, **bounds: float) -> Any:
     """A float setting's ``Field`` that refuses inf and NaN besides what its ``bounds`` (ge, gt, le) refuse:
-    without it ``HORDEWATCH_<NAME>=inf`` passes a ``gt=0`` bound (and means "never" where one allows it)."""
+    without it ``HORDEWATCH_<NAME>=inf`` passes a ``gt=0`` bound (and means "never" where one allows it).
+    Every float setting is one, but for those where inf is documented and tested to work
+    (tests/test_settings_bounds.py's allow-list)."""
     return Field(default, **bounds, allow_inf_nan=False, description=description)
+
+
+#: The upper bound of the waits and intervals with no tighter one: a day. Far below what their uses
+#: take (threading.TIMEOUT_MAX, about 9.2e9 s, for Event.wait, Queue.get, Thread.join, select and socket
+#: timeouts; timedelta's ~8.6e13 s), so that no accepted value can overflow where it is used.
+MAX_WAIT_SECONDS = 86400.0
+#: The narrowest step-size histogram bin (log10 units) the settings accept.
+MIN_BIN_LOG10 = 1e-6
 
 
 class Settings(EngineSettings):
@@ -158,7 +168,7 @@ class Settings(EngineSettings):
 
     # --- cadences ----------------------------------------------------------------------
     checkpoint_every_steps: int = Field(1000, ge=1)
-    checkpoint_every_seconds: float = Field(300.0, gt=0)
+    checkpoint_every_seconds: float = _finite(300.0, gt=0)
     checkpoints_kept: int = Field(2, ge=1, description="Newest restorable checkpoints kept per device (with "
                                   "every checkpoint their delta chains need).")
     # bench/checkpoints.py: see the README's "Checkpoints" paragraph for the measured trade-off.
@@ -170,13 +180,16 @@ class Settings(EngineSettings):
     # 0.05 log10 per bin: healthy step sizes sit within about one decade around the initial
     # 1/n_active, and a 0.2-wide bin (the first default) put nearly all of them in one bin.
     histogram_bins: int = Field(120, ge=1)
-    histogram_log10_min: float = Field(-6.0, description="Lower edge of the first bin (log10 step size).")
-    histogram_log10_max: float = Field(0.0, description="Upper edge of the last bin (log10 step size).")
+    histogram_log10_min: float = _finite(-6.0, ge=-324, le=309, description="Lower edge of the first bin (log10 "
+                                         "step size). -324 to 309 (a float64's log10).")
+    histogram_log10_max: float = _finite(0.0, ge=-324, le=309, description="Upper edge of the last bin (log10 "
+                                         "step size). -324 to 309 (a float64's log10).")
     predictions_every_steps: int = Field(1, ge=1, description="Store predictions every N readings.")
     learn_chunk_readings: int = Field(256, ge=1, description="Readings a learner reads from the log at once.")
-    learn_interval_seconds: float = Field(
-        0.5, ge=0, description="Pause of a caught-up learner before it reads the log again (batches "
-        "its database writes; predictions lag by up to this much, acks not at all).")
+    learn_interval_seconds: float = _finite(
+        0.5, ge=0, le=60, description="Pause of a caught-up learner before it reads the log again (batches "
+        "its database writes; predictions lag by up to this much, acks not at all). At most 60: a checkpoint or "
+        "baseline request waits for the pause to end (and at most 120 s in all).")
     learner_slots: Annotated[int, Field(ge=0, le=1024)] | Literal["auto"] = Field(
         "auto", description="How many of a process's learners learn a chunk at once (reading it from "
         "the log, learning it, writing what it derived); the others wait their turn. Python runs one thread at a "
@@ -188,25 +201,26 @@ class Settings(EngineSettings):
         "the paper's 30,000 the compiled kernels are most of a reading and two run side by side (bench/fleet.py "
         "--paper, one worker, 60 devices: lag 13.8 s with 1, within 5 s with 2). 0: no bound.")
     derived_gather_seconds: float = _finite(
-        0.05, ge=0, description="> 0: the learners of one process commit their derived rows "
+        0.05, ge=0, le=1.0, description="> 0: the learners of one process commit their derived rows "
         "(predictions, snapshots, baselines, alerts) together: the process's derived writer gathers them for up "
         "to this long, then commits them in one transaction, each device's write still checked against its "
         "lease (6 to 8 x less CPU for the derived writes, measured; each chunk then waits up to this long). "
         "bench/fleet.py --binary, SQLite, one worker, 300 devices: learner lag 1.2 s at 0.05 against 6.2 s at 0. "
-        "0: each learner commits its own chunk's rows.")
+        "0: each learner commits its own chunk's rows. At most 1 (as log_gather_seconds).")
+    # inf allowed (documented: never a gap; tests/test_settings_bounds.py runs a pipeline with it).
     max_gap_seconds: float = Field(
         60.0, gt=0, description="The floor of the gap limit: a reading more than max(this, 10 x the device's "
         "measured sample period) seconds (device time) after the previous learned one starts a new episode: no "
         "transition is learned across the gap (engine.pipeline, invariants 6 and 7); inf: never.")
 
     # --- retention ---------------------------------------------------------------------
-    retention_seconds: float = Field(
+    retention_seconds: float = _finite(
         7 * 24 * 3600.0,
-        gt=0,
+        gt=0, le=3_153_600_000,
         description="Readings and predictions older than this and covered by the oldest kept "
-        "checkpoint are pruned.",
+        "checkpoint are pruned. At most 3.1536e9 (100 years: the cutoff is a date).",
     )
-    prune_every_seconds: float = Field(600.0, gt=0)
+    prune_every_seconds: float = _finite(600.0, gt=0)
 
     # --- fleet: learning in worker processes (issue 13) --------------------------------
     learners: Literal["in-process", "external"] = Field(
@@ -215,12 +229,13 @@ class Settings(EngineSettings):
         "database (the server then only stores and serves: its model, status and baseline-status reads come from "
         "what the workers stored; checkpoint and baseline capture/reset requests go to the worker holding the "
         "device's lease as learner_requests rows).")
-    lease_seconds: float = Field(
-        10.0, gt=0, description="A worker's lease on a device (and its heartbeat) lasts this long unless "
-        "renewed: a worker that died is replaced after at most this plus worker_poll_seconds.")
-    worker_poll_seconds: float = Field(
-        1.0, gt=0, description="How often a worker renews its leases and claims free or expired ones "
-        "(keep it well below lease_seconds).")
+    lease_seconds: float = _finite(
+        10.0, gt=0, le=MAX_WAIT_SECONDS, description="A worker's lease on a device (and its heartbeat) lasts "
+        "this long unless renewed: a worker that died is replaced after at most this plus worker_poll_seconds. "
+        "At most 86400 (a day).")
+    worker_poll_seconds: float = _finite(
+        1.0, gt=0, le=MAX_WAIT_SECONDS, description="How often a worker renews its leases and claims free or "
+        "expired ones (keep it well below lease_seconds). At most 86400.")
     local_workers: Annotated[int, Field(ge=0)] | Literal["auto"] = Field(
         0, description="On SQLite, how many `hordewatch worker` processes `hordewatch serve` starts and "
         "supervises (restarted when one dies, stopped with the server); the server then learns nothing itself. "
@@ -237,12 +252,13 @@ class Settings(EngineSettings):
         "workers, one host) a higher one lets the kernel run the server first: acknowledgements come sooner, "
         "learning lags more (bench/fleet.py --binary at 10: SQLite, 2 workers, 300 devices p99 ack 54 ms against "
         "109 ms at 0; 1 worker, learner lag 14.5 s against 4.5 s).")
-    worker_stop_seconds: float = Field(
-        4.0, gt=0, description="On SIGTERM, longest wait for a worker's final checkpoints before its leases "
-        "are released anyway.")
+    worker_stop_seconds: float = _finite(
+        4.0, gt=0, le=MAX_WAIT_SECONDS, description="On SIGTERM, longest wait for a worker's final checkpoints "
+        "before its leases are released anyway. At most 86400.")
 
-    gil_switch_interval_s: float = Field(
-        0.0005, gt=0, description="sys.setswitchinterval of the server (Python's default: 0.005).")
+    gil_switch_interval_s: float = _finite(
+        0.0005, gt=0, le=1.0, description="sys.setswitchinterval of the server (Python's default: 0.005). "
+        "At most 1.")
 
     # --- input limits ------------------------------------------------------------------
     # 4 MiB: a JSON batch of max_frames_per_message (1,000) full-precision readings of the MPL's
@@ -260,12 +276,12 @@ class Settings(EngineSettings):
         1_000_000_000, ge=1, le=2**62, description="Largest step from a device's last stored seq (or, with "
         "nothing stored, from -1) to its next frame's, and between frames of one message; a frame beyond it "
         "is refused (seq_gap_too_large), so that no frame can jump to 2**63 - 1 and block the device.")
-    ingest_idle_timeout_seconds: float = Field(
+    ingest_idle_timeout_seconds: float = _finite(
         300.0, ge=0, description="An ingest socket that sends no message for this long is closed (code 4408, "
         "a reason naming the timeout): half-open and abandoned sockets do not pile up. 0: never.")
-    ws_ping_interval_seconds: float = Field(
+    ws_ping_interval_seconds: float = _finite(
         20.0, gt=0, description="The server pings every WebSocket this often (the WebSocket layer's keepalive).")
-    ws_ping_timeout_seconds: float = Field(
+    ws_ping_timeout_seconds: float = _finite(
         20.0, gt=0, description="A WebSocket whose pong has not come this long after a ping is closed (1011).")
     max_consecutive_errors: int = Field(
         10, ge=1, description="Invalid messages in a row before the socket is closed (1008)."
@@ -283,7 +299,7 @@ class Settings(EngineSettings):
     # "rate_limited" naming the limit; a device whose readings waiting for the log writer
     # reach max_queued_readings_per_device is not read from until they are stored
     # (back-pressure through TCP), so memory stays bounded whatever the senders do.
-    rate_limit_readings_per_second: float = Field(
+    rate_limit_readings_per_second: float = _finite(
         1000.0, ge=0, description="Average readings per second a device may send (token bucket; 0: no limit).")
     rate_limit_burst_readings: int = Field(
         10_000, ge=1, description="Readings a device may send at once above its rate (bucket size).")
@@ -294,7 +310,7 @@ class Settings(EngineSettings):
     log_format: Literal["text", "json"] = Field("text", description="Log lines as text or as JSON lines.")
     metrics_public: bool = Field(
         False, description="Serve /metrics without a credential (default: a reader token is needed).")
-    shutdown_drain_seconds: float = Field(
+    shutdown_drain_seconds: float = _finite(
         10.0, ge=0, description="On SIGTERM: longest wait for ingest sockets to finish and acknowledge "
         "the message they are storing before they are closed.")
 
@@ -307,23 +323,23 @@ class Settings(EngineSettings):
         "is captured automatically at warm-up + span, and after a reset at reset + span.")
     detection_window_snapshots: int = Field(
         10, ge=1, description="Snapshots over which a GVF's relative step-size level's change is measured.")
-    detection_threshold: float = Field(
+    detection_threshold: float = _finite(
         DEFAULT_DETECTION_THRESHOLD, gt=0, description="Threshold on the absolute divergence statistic "
         "(baseline units). Default: calibrated by bench/detection.py for 1 false alarm per 8 h "
         "of healthy streaming.")
-    detection_attribution_ratio: float = Field(
+    detection_attribution_ratio: float = _finite(
         0.5, gt=0, le=1, description="A sensor is implicated if beyond the threshold and at least this "
         "fraction of the strongest statistic of the same sign.")
-    detection_critical_factor: float = Field(
+    detection_critical_factor: float = _finite(
         2.0, ge=1, description="An alert is critical when its statistic is this many thresholds.")
-    detection_tail_level: float = Field(
+    detection_tail_level: float = _finite(
         DEFAULT_TAIL["level"], description="Calibrated tail (bench/detection.py): level of the fitted excursions.")
-    detection_tail_scale: float = Field(
+    detection_tail_scale: float = _finite(
         DEFAULT_TAIL["scale"], gt=0, description="Calibrated tail: exponential scale of excursion peaks.")
-    detection_tail_excursions_per_hour: float = Field(
+    detection_tail_excursions_per_hour: float = _finite(
         DEFAULT_TAIL["excursions_per_hour"], ge=0, description="Calibrated tail: healthy excursions above "
         "the level per hour.")
-    detection_tail_snapshots_per_hour: float = Field(
+    detection_tail_snapshots_per_hour: float = _finite(
         DEFAULT_TAIL["snapshots_per_hour"], gt=0, description="Calibrated tail: snapshots per hour of "
         "the calibration streams (to turn excursions per hour into a p-value per evaluation).")
 
@@ -339,7 +355,7 @@ class Settings(EngineSettings):
     residual_window_seconds: float = _finite(
         DETECTOR_DEFAULTS["residual_window_seconds"], gt=0,
         description="The residual window, in seconds of device time.")
-    residual_min_coverage: float = Field(
+    residual_min_coverage: float = _finite(
         DETECTOR_DEFAULTS["residual_min_coverage"], gt=0, le=1, description="Fraction of the window it must span "
         "(without a gap) to be judged.")
     residual_min_samples: int = Field(
@@ -348,19 +364,19 @@ class Settings(EngineSettings):
     residual_spread_floor: float = _finite(
         DETECTOR_DEFAULTS["residual_spread_floor"], gt=0, description="Added to each TD-error "
         "standard deviation before its log (normalised TD errors are of order 0.01-0.1; a flat sensor's are 0).")
-    residual_min_relative_scale: float = Field(
+    residual_min_relative_scale: float = _finite(
         DETECTOR_DEFAULTS["residual_min_relative_scale"], ge=0, le=1, description="Each sensor's healthy scale of "
         "the windowed mean residual is at least this fraction of the median sensor's (a sensor quiet in the "
         "healthy sample is not infinitely sensitive).")
-    residual_spread_min_relative_scale: float = Field(
+    residual_spread_min_relative_scale: float = _finite(
         DETECTOR_DEFAULTS["residual_spread_min_relative_scale"], ge=0, le=1, description="The same floor for the "
         "scale of the residuals' log spread (chosen on the UR3's calibration session: the sensors whose spread "
         "scale came out below the median's were its largest healthy excursions).")
-    residual_flat_spread_ratio: float = Field(
+    residual_flat_spread_ratio: float = _finite(
         DETECTOR_DEFAULTS["residual_flat_spread_ratio"], gt=0, le=1, description="A falling residual spread "
         "raises a flat alert only once the sensor's spread is at most this fraction of its healthy level (1: any "
         "fall beyond the threshold; healthy UR3 sensors drift down to 0.64x).")
-    residual_attribution_ratio: float = Field(
+    residual_attribution_ratio: float = _finite(
         DETECTOR_DEFAULTS["residual_attribution_ratio"], gt=0, le=1, description="A sensor is implicated when its "
         "residual statistic is beyond the threshold and at least this fraction of the strongest's.")
     residual_threshold_margin: float = _finite(
@@ -399,24 +415,27 @@ class Settings(EngineSettings):
         description="The missing limit's factor on the sensor's longest healthy missing stretch.")
 
     # --- alerts ------------------------------------------------------------------------
-    alert_pending_seconds: float = Field(
+    alert_pending_seconds: float = _finite(
         60.0, ge=0, description="Device time a detector condition must hold before its alert fires.")
-    alert_resolve_seconds: float = Field(
+    alert_resolve_seconds: float = _finite(
         120.0, ge=0, description="Device time a condition must be absent before its alert resolves.")
-    no_data_seconds: float = Field(
+    no_data_seconds: float = _finite(
         60.0, gt=0, description="A device that has streamed and then sent nothing for this long (wall "
         "clock) gets a no_data alert; it resolves when readings arrive again.")
-    no_data_check_seconds: float = Field(
-        5.0, gt=0, description="How often the no-data watcher looks at every device's last reading.")
+    no_data_check_seconds: float = _finite(
+        5.0, gt=0, le=MAX_WAIT_SECONDS, description="How often the no-data watcher looks at every device's last "
+        "reading. At most 86400.")
     webhook_urls: list[str] = Field(
         default_factory=list, description='Alertmanager-style webhook receivers, as a JSON list '
         '(HORDEWATCH_WEBHOOK_URLS=\'["https://example.org/hook"]\'): posted to when an alert fires '
         'and when it resolves.')
     webhook_max_attempts: int = Field(5, ge=1, description="Deliveries tried per notification and receiver.")
-    webhook_backoff_seconds: float = Field(
-        1.0, ge=0, description="Wait before the second attempt; it doubles before each further one.")
-    webhook_timeout_seconds: float = Field(5.0, gt=0, description="Timeout of one webhook request.")
-    webhook_repeat_seconds: float = Field(
+    webhook_backoff_seconds: float = _finite(
+        1.0, ge=0, le=MAX_WAIT_SECONDS, description="Wait before the second attempt; it doubles before each "
+        "further one. The longest, this x 2**(webhook_max_attempts - 2), is at most 86400.")
+    webhook_timeout_seconds: float = _finite(5.0, gt=0, le=MAX_WAIT_SECONDS,
+                                             description="Timeout of one webhook request. At most 86400.")
+    webhook_repeat_seconds: float = _finite(
         4 * 3600.0, gt=0, description="A firing alert is notified again this long after its last "
         "notification while it fires (Alertmanager's repeat_interval), and once soon after the server "
         "starts (a notification may have been lost with the previous process).")
@@ -464,11 +483,11 @@ class Settings(EngineSettings):
         return f"http://{host}:{self.port}"
 
     # --- dashboard ---------------------------------------------------------------------
-    dashboard_push_interval_seconds: float = Field(
+    dashboard_push_interval_seconds: float = _finite(
         1.0, gt=0, description="How often the dashboard's WebSocket (/ws/dashboard) pushes changes.")
-    dashboard_silent_after_seconds: float = Field(
+    dashboard_silent_after_seconds: float = _finite(
         10.0, gt=0, description="A device that sent nothing for this long shows as silent on the dashboard.")
-    dashboard_auth_timeout_seconds: float = Field(
+    dashboard_auth_timeout_seconds: float = _finite(
         10.0, gt=0, description="Time a dashboard WebSocket has to send its token before it is closed.")
     static_dir: Path | None = Field(
         None, description="Folder of the dashboard's pages; default: the repository's static/ beside "
@@ -491,6 +510,17 @@ class Settings(EngineSettings):
             raise ValueError("worker_poll_seconds must be below lease_seconds (a worker renews at each poll)")
         if self.histogram_log10_min >= self.histogram_log10_max:
             raise ValueError("histogram_log10_min must be below histogram_log10_max")
+        if (self.histogram_log10_max - self.histogram_log10_min) / self.histogram_bins < MIN_BIN_LOG10:
+            # Narrower bins make the binning's scale (bins / width) overflow: the learner's histogram fails.
+            raise ValueError(f"the step-size histogram's bins must be at least {MIN_BIN_LOG10:g} (log10) wide: "
+                             "(histogram_log10_max - histogram_log10_min) / histogram_bins is "
+                             f"{(self.histogram_log10_max - self.histogram_log10_min) / self.histogram_bins:g}")
+        doublings = self.webhook_max_attempts - 2  # the wait before the last attempt: backoff x 2**doublings
+        if self.webhook_backoff_seconds > 0 and doublings > 0 and (
+                doublings > 64 or self.webhook_backoff_seconds * 2.0 ** doublings > MAX_WAIT_SECONDS):
+            raise ValueError(f"webhook_backoff_seconds x 2**(webhook_max_attempts - 2), the wait before the last "
+                             f"attempt, must be at most {MAX_WAIT_SECONDS:g} s (got {self.webhook_backoff_seconds:g} "
+                             f"x 2**{doublings})")
         try:
             self.engine_profile()  # the rules between settings (alpha against n_active)
         except ProfileError as error:

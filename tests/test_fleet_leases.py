@@ -423,8 +423,8 @@ def test_the_learner_slots_setting_is_bounded():
 @pytest.mark.parametrize("variable, refused, accepted", [
     # The log writer's wait for more appends (app.ingest): 0 to 1 s, finite.
     ("HORDEWATCH_LOG_GATHER_SECONDS", ["-1", "2", "inf", "nan", "abc"], ["0", "0.005", "1"]),
-    # The derived writer's group commits: 0 or more, finite (no upper bound).
-    ("HORDEWATCH_DERIVED_GATHER_SECONDS", ["-1", "inf", "nan", "abc"], ["0", "0.005", "2"]),
+    # The derived writer's group commits: 0 to 1 s, finite (each chunk waits up to this long).
+    ("HORDEWATCH_DERIVED_GATHER_SECONDS", ["-1", "2", "3600", "inf", "nan", "abc"], ["0", "0.005", "1"]),
 ], ids=["log", "derived"])
 def test_the_gather_settings_are_bounded_and_a_bad_one_is_refused_naming_its_variable(monkeypatch, variable,
                                                                                        refused, accepted):
