@@ -424,6 +424,9 @@ class FaultChain:
     def __init__(self, faults: Iterable[Fault]):
         self.faults = list(faults)
 
+    def __repr__(self) -> str:
+        return f"FaultChain({self.faults!r})"
+
     def apply(self, values: np.ndarray) -> np.ndarray:
         out = np.array(values, dtype=np.float64, copy=True)
         for fault in self.faults:

@@ -53,10 +53,7 @@ class IngestClient:
         self._pending: dict[int, _Sent] = {}  # by the last seq of the message, in send order
         self._socket: ClientConnection | None = None
         self._receiver: asyncio.Task | None = None
-        self.acked = asyncio.Condition()
-        # Callers inside wait_acked: the receiver takes the Condition's lock to wake them only
-        # while there are some (a streaming device that never waits pays nothing per ack).
-        self._waiting = 0
+        self.acked = asyncio.Condition()  # notified at every message: callers may wait on it directly
 
     async def connect(self) -> dict:
         self._socket = await connect(self.url, additional_headers=self.headers, max_size=None,
@@ -91,13 +88,9 @@ class IngestClient:
             await self.send(sent.frames)
 
     async def wait_acked(self, seq: int, timeout: float) -> None:
-        self._waiting += 1
-        try:
-            async with self.acked:
-                await asyncio.wait_for(self.acked.wait_for(
-                    lambda: (-1 if self.acked_seq is None else self.acked_seq) >= seq or not self.connected), timeout)
-        finally:
-            self._waiting -= 1
+        async with self.acked:
+            await asyncio.wait_for(self.acked.wait_for(
+                lambda: (-1 if self.acked_seq is None else self.acked_seq) >= seq or not self.connected), timeout)
 
     async def _receive(self) -> None:
         try:
@@ -112,9 +105,8 @@ class IngestClient:
                     self.acked_seq = message["seq"]
                 elif message.get("type") == "error":
                     self.stats.errors.append(message)
-                if self._waiting:
-                    async with self.acked:
-                        self.acked.notify_all()
+                async with self.acked:
+                    self.acked.notify_all()
         except ConnectionClosed:
             pass
         finally:
