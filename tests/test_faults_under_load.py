@@ -173,6 +173,7 @@ def postgres_only_url():
         connection.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
+@pytest.mark.serial  # stops the shared PostgreSQL server: alone, after the other tests
 def test_postgres_restart_while_streaming_refuses_without_ack_then_continues(postgres_only_url, tmp_path, mpl_session):
     server = ServerProcess(postgres_only_url, tmp_path / "data")
     server.start()
