@@ -179,7 +179,8 @@ class Settings(EngineSettings):
     histogram_every_steps: int = Field(100, ge=1, description="Step-size histogram cadence K.")
     # 0.05 log10 per bin: healthy step sizes sit within about one decade around the initial
     # 1/n_active, and a 0.2-wide bin (the first default) put nearly all of them in one bin.
-    histogram_bins: int = Field(120, ge=1)
+    histogram_bins: int = Field(120, ge=1, le=1000, description="Bins of the step-size histograms, 1 to 1000 "
+                                "(each snapshot stores GVFs x (bins + 2) counts: 1000 bins of 108 GVFs are 0.4 MB).")
     histogram_log10_min: float = _finite(-6.0, ge=-324, le=309, description="Lower edge of the first bin (log10 "
                                          "step size). -324 to 309 (a float64's log10).")
     histogram_log10_max: float = _finite(0.0, ge=-324, le=309, description="Upper edge of the last bin (log10 "

@@ -302,7 +302,7 @@ def test_the_histogram_bounds_accepted_at_their_extremes_bin_step_sizes():
 
     step_sizes = np.array([[0.0, 5e-324, 1e-300, 1e-6, 0.01, 1.0, 1e300, 1.7e308]])
     for low, high, bins in ((-324.0, 309.0, 120), (-324.0, 309.0, 1), (0.0, 120 * MIN_BIN_LOG10, 120),
-                            (-6.0, 0.0, 120)):
+                            (-6.0, 0.0, 120), (-6.0, 0.0, 1000)):
         settings = Settings(_env_file=None, histogram_log10_min=low, histogram_log10_max=high, histogram_bins=bins)
         histogram_bins = HistogramBins(settings.histogram_log10_min, settings.histogram_log10_max,
                                        settings.histogram_bins)
@@ -319,6 +319,9 @@ def test_the_histogram_bounds_accepted_at_their_extremes_bin_step_sizes():
     (0.0, 5e-324, 120, "the step-size histogram's bins must be at least 1e-06 (log10) wide"),
     (0.0, 1e-5, 120, "the step-size histogram's bins must be at least 1e-06 (log10) wide"),
     (0.0, 0.0, 120, "histogram_log10_min must be below histogram_log10_max"),
+    # any number of bins was accepted: a billion made every snapshot allocate GVFs x 1e9 counts
+    (-6.0, 0.0, 1001, "HORDEWATCH_HISTOGRAM_BINS: Input should be less than or equal to 1000"),
+    (-6.0, 0.0, 0, "HORDEWATCH_HISTOGRAM_BINS: Input should be greater than or equal to 1"),
 ])
 def test_a_histogram_range_that_cannot_bin_is_refused(low, high, bins, problem):
     with pytest.raises(ValidationError) as error:
