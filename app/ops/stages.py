@@ -70,12 +70,6 @@ class StageTotals:
         self._cpu = dict.fromkeys(STAGES, 0.0)
         self._readings = dict.fromkeys(STAGES, 0)
 
-    def add(self, stage: str, seconds: float, cpu_seconds: float = 0.0, readings: int = 0) -> None:
-        with self._lock:
-            self._seconds[stage] += seconds
-            self._cpu[stage] += cpu_seconds
-            self._readings[stage] += readings
-
     def since(self, stage: str, started: tuple[float, float | None, int],
               readings: int = 0) -> tuple[float, float | None, int]:
         """Add the time from ``started`` (a :func:`clock`, or what an earlier ``since`` returned)
@@ -84,7 +78,7 @@ class StageTotals:
         wall = time.perf_counter()
         started_wall, started_cpu, every = started
         cpu = None if started_cpu is None else time.thread_time()
-        with self._lock:  # (add's body: a call less per stage on the message path)
+        with self._lock:
             self._seconds[stage] += wall - started_wall
             if cpu is not None:
                 self._cpu[stage] += (cpu - started_cpu) * every
