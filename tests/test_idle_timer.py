@@ -37,3 +37,15 @@ def test_the_idle_timer_counts_only_waits_and_fires_after_one_whole_wait():
     events = asyncio.run(scenario())
     assert events[0] == ("not fired", False)
     assert events[1][0] == "fired after" and SECONDS * 0.9 <= events[1][1] <= SECONDS * 5
+
+
+def test_an_idle_timeout_of_0_never_fires():
+    async def scenario():
+        loop = asyncio.get_running_loop()
+        idle = _IdleTimer(loop, 0, asyncio.current_task())
+        idle.waiting_since = loop.time()
+        await asyncio.sleep(SECONDS * 2)  # a cancel here would raise out of the test
+        idle.cancel()
+        return idle.fired
+
+    assert asyncio.run(scenario()) is False

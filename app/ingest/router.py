@@ -96,6 +96,9 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
     await websocket.accept()
     state.connections.add(websocket)
     metrics.connections.inc()
+    # Before the try: its finally cancels the timer even if the hello cannot be sent.
+    idle_timeout = settings.ingest_idle_timeout_seconds
+    idle = _IdleTimer(asyncio.get_running_loop(), idle_timeout, asyncio.current_task())
 
     async def tell_to_slow_down(queued: int, limit: int) -> None:
         await websocket.send_json({"type": "slow_down", "queued_readings": queued, "limit": limit,
@@ -112,24 +115,19 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
             "max_seq_gap": settings.max_seq_gap, "idle_timeout_seconds": settings.ingest_idle_timeout_seconds,
         })
         consecutive_errors = 0
-        idle_timeout = settings.ingest_idle_timeout_seconds
-        if idle_timeout:
-            idle = _IdleTimer(asyncio.get_running_loop(), idle_timeout, asyncio.current_task())
         while True:
             try:
-                if idle_timeout:
-                    idle.waiting_since = idle.loop.time()
+                idle.waiting_since = idle.loop.time()
                 message = await websocket.receive()
             except asyncio.CancelledError:
-                if not (idle_timeout and idle.fired):
+                if not idle.fired:
                     raise
                 asyncio.current_task().uncancel()
                 await websocket.close(IDLE_TIMEOUT, f"idle: no message for {idle_timeout:g} s "
                                                     f"(ingest_idle_timeout_seconds); reconnect to send again")
                 break
             finally:
-                if idle_timeout:
-                    idle.waiting_since = None
+                idle.waiting_since = None
             if message["type"] == "websocket.disconnect":
                 break
             if hub.draining:  # not started: the device resends it after reconnecting
@@ -184,8 +182,7 @@ async def ingest(websocket: WebSocket, device_id: int) -> None:
         # RuntimeError: the socket was closed under us (device deleted, server stopping).
         pass
     finally:
-        if idle_timeout:
-            idle.cancel()
+        idle.cancel()
         hub.busy.discard(websocket)
         hub.closing.discard(websocket)
         state.connections.discard(websocket)
@@ -196,7 +193,7 @@ class _IdleTimer:
     """Cancels the socket's task once it has waited ``seconds`` for a message (the handler then
     closes with IDLE_TIMEOUT), timing only the waits, as ``asyncio.timeout`` around each receive
     did; but one timer per socket, re-armed lazily, instead of a timer made and cancelled per
-    message (10-14 us of CPU per message on uvloop here).
+    message (10-14 us of CPU per message on uvloop here). ``seconds`` 0: never fires (no timer).
 
     Invariant: ``waiting_since`` is the loop time the current receive began, None while a
     message is being handled; the timer fires only during a wait, after ``seconds`` of it.
@@ -206,7 +203,7 @@ class _IdleTimer:
         self.loop, self.seconds, self.task = loop, seconds, task
         self.waiting_since: float | None = None
         self.fired = False
-        self._handle = loop.call_later(seconds, self._check)
+        self._handle = loop.call_later(seconds, self._check) if seconds else None
 
     def _check(self) -> None:
         now = self.loop.time()
@@ -219,7 +216,8 @@ class _IdleTimer:
         self._handle = self.loop.call_at(due, self._check)
 
     def cancel(self) -> None:
-        self._handle.cancel()
+        if self._handle is not None:
+            self._handle.cancel()
 
 
 def _authenticate(runtime: Runtime, device_id: int, token: str | None):
