@@ -7,15 +7,15 @@ what it stored, told by ``ReadingLogWriter.on_committed``.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import queue
 import threading
-import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from sqlalchemy import Engine, bindparam, func, insert, select
+from sqlalchemy import Engine, TextClause, bindparam, func, insert, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -24,6 +24,7 @@ from app.devices.models import Device
 from app.ingest.models import VALUES_DTYPE, Reading, values_or_null
 from app.ingest.protocol import ErrorCode, FrameError, Frames
 from app.ingest.schemas import ReadingsPage
+from app.ops.batches import gather
 from app.ops.limits import TokenBucket
 from app.ops.metrics import IngestMetrics
 from app.ops.stages import TOTALS as STAGES
@@ -33,6 +34,10 @@ log = logging.getLogger("hordewatch.ingest")
 
 SERVICE_RESTART = 1012
 SHUTDOWN_REASON = "server shutting down; reconnect and resend what was not acknowledged"
+
+
+def _rows_of(pending: "_PendingAppend") -> int:
+    return len(pending.rows)
 
 
 @dataclass
@@ -106,23 +111,11 @@ class ReadingLogWriter:
             first = self._queue.get()
             if first is None:
                 break
-            batch, n_rows = [first], len(first.rows)
             # A commit's CPU is mostly per commit, not per row (SQLite, this machine: 165 us for one
             # row, 20 us a row at ten): while appends keep coming (the last commit took more than one)
             # wait a moment for more; a lone device's append is committed at once.
-            gather = self.gather_seconds if self._last_batch_appends > 1 else 0.0
-            deadline = time.monotonic() + gather
-            while n_rows < self.max_batch_rows:
-                try:
-                    wait = deadline - time.monotonic()
-                    pending = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if pending is None:
-                    stopping = True
-                    break
-                batch.append(pending)
-                n_rows += len(pending.rows)
+            seconds = self.gather_seconds if self._last_batch_appends > 1 else 0.0
+            batch, stopping = gather(self._queue, first, seconds, self.max_batch_rows, size=_rows_of)
             self._last_batch_appends = len(batch)
             self._commit(batch)
 
@@ -481,6 +474,47 @@ def log_after(engine: Engine, device_id: int, after: int, limit: int) -> list:
     in seq order, read in a transaction of their own (none is left open on a kept snapshot)."""
     with engine.connect() as connection:
         return connection.execute(_LOG_AFTER, {"device_id": device_id, "after": after, "limit": limit}).all()
+
+
+#: The most devices :func:`logs_after` reads in one statement (SQLite allows 500 terms in a compound select).
+LOGS_AFTER_MOST = 200
+
+
+@functools.lru_cache(maxsize=LOGS_AFTER_MOST)
+def _logs_after_statement(n: int) -> TextClause:
+    """:data:`_LOG_AFTER` ``n`` times in one statement: branch ``i`` (a column of its rows) binds
+    ``d{i}``, ``a{i}`` and ``l{i}``. Each branch is the one-device query, index range and limit
+    alike, so each gives exactly what :func:`log_after` gives. Text, not a select of ``n``
+    subqueries: SQLAlchemy walks a select to find its cached compilation at every execution,
+    which for a union of 50 cost more than the 50 queries it replaced."""
+    branch = ('SELECT * FROM (SELECT {i} AS branch, seq, t, "values" FROM readings WHERE device_id = :d{i} '
+              'AND seq > :a{i} ORDER BY seq LIMIT :l{i}) AS q{i}')
+    return text(" UNION ALL ".join(branch.format(i=i) for i in range(n)))
+
+
+def logs_after(engine: Engine, wanted: list[tuple[int, int, int]]) -> list[list]:
+    """:func:`log_after` for many ``(device_id, after, limit)`` at once, in one statement per
+    :data:`LOGS_AFTER_MOST`: for each, its rows of (seq, t, values) in seq order, the same rows
+    as ``log_after`` would give (a group read costs one round trip and one statement's overhead
+    instead of one per device: :mod:`app.learning.reader`)."""
+    chunks: list[list] = [[] for _ in wanted]
+    with engine.connect() as connection:
+        for first in range(0, len(wanted), LOGS_AFTER_MOST):
+            part = wanted[first:first + LOGS_AFTER_MOST]
+            parameters = {}
+            for i, (device_id, after, limit) in enumerate(part):
+                parameters[f"d{i}"], parameters[f"a{i}"], parameters[f"l{i}"] = device_id, after, limit
+            for branch, seq, t, values in connection.execute(_logs_after_statement(len(part)), parameters):
+                chunks[first + branch].append((seq, t, values))
+    for chunk in chunks:
+        # A compound select's rows come branch by branch and each in seq order in practice; SQL
+        # promises no order without an outer ORDER BY, so make sure (a no-op sort when they do).
+        chunk.sort(key=_seq_of)
+    return chunks
+
+
+def _seq_of(row: tuple) -> int:
+    return row[0]
 
 
 def _top_of_log(session: Session, device_id: int) -> int | None:

@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import logging
-import queue
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -35,6 +33,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.database import discard_connection, write_gate
 from app.fleet.service import Fence, LeaseLost, check_fences
 from app.monitoring.service import store_derived
+from app.ops.batches import BatchThread
 from app.ops.stages import TOTALS as STAGES
 from app.ops.stages import clock
 
@@ -51,20 +50,14 @@ class _Write:
     done: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
 
 
-class DerivedWriter:
+class DerivedWriter(BatchThread):
     """A thread that commits learners' derived writes in shared transactions."""
 
     def __init__(self, session_factory: sessionmaker[Session], gather_seconds: float, max_batch: int = 1000):
+        super().__init__("derived-writer", gather_seconds, max_batch)
         self.session_factory = session_factory
-        self.gather_seconds = gather_seconds
-        self.max_batch = max_batch
-        self._queue: queue.SimpleQueue[_Write | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, name="derived-writer", daemon=True)
-        self._started = False
-        self._stopped = False
         self._busy = False  # True while a shared transaction is open
         self._connection = None  # the writer thread's own (see _session)
-        self._lock = threading.Lock()
         self.commits = 0
         self.writes = 0
 
@@ -74,51 +67,18 @@ class DerivedWriter:
         then ``body``, after ``fence``, with the other learners' writes; returns what ``body``
         returned, or raises what the fence, the body or the commit raised."""
         write = _Write(fence, body, readings, list(predictions), list(snapshots))
-        with self._lock:
-            if self._stopped:  # a learner still running after its pool stopped: a transaction of its own
-                value, error = self._alone(write)
-                if error is not None:
-                    raise error
-                return value
-            if not self._started:
-                self._started = True
-                self._thread.start()
-            # Under the lock: every write queued is queued before stop()'s None, so the thread
-            # commits it before it ends (one put after the None would wait for ever).
-            self._queue.put(write)
+        if not self._queue_item(write):  # a learner still running after its pool stopped: a transaction of its own
+            value, error = self._alone(write)
+            if error is not None:
+                raise error
+            return value
         return write.done.result()
 
     def stop(self) -> None:
-        with self._lock:
-            self._stopped = True
-            if not self._started:
-                return
-        self._queue.put(None)
-        self._thread.join()
+        super().stop()
         if self._connection is not None:
             self._connection.close()
             self._connection = None
-
-    # ------------------------------------------------------------------ the thread
-    def _run(self) -> None:
-        stopping = False
-        while not stopping:
-            first = self._queue.get()
-            if first is None:
-                break
-            batch = [first]
-            deadline = time.monotonic() + self.gather_seconds
-            while len(batch) < self.max_batch:
-                wait = deadline - time.monotonic()
-                try:
-                    write = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if write is None:
-                    stopping = True
-                    break
-                batch.append(write)
-            self._commit(batch)
 
     def wait_quiet(self, timeout: float = 1.0) -> None:
         """Called by a learner before its next chunk: wait while a shared transaction is open.
@@ -137,7 +97,7 @@ class DerivedWriter:
                 return
             time.sleep(0.002)
 
-    def _commit(self, batch: list[_Write]) -> None:
+    def _do(self, batch: list[_Write]) -> None:
         started = clock()
         self._busy = True
         try:

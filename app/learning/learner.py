@@ -22,12 +22,14 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
    learner stops ("fenced"), writing nothing more: another worker has the device and
    continues from the last committed checkpoint. Without a fence (the server's own learners)
    nothing is checked.
-7. At most ``learner_slots`` learners of one process are in a chunk at once (reading the log,
-   learning, writing what was derived, a due checkpoint): the pool's semaphore. It orders
-   nothing (each learner's readings are still learned in seq order, by its own thread) and so
-   changes no model; it keeps a hundred threads from all asking for the interpreter at once,
-   which made every chunk wait 25 to 30 x its CPU time and a learner holding SQLite's write
-   lock wait with it. A learner waiting for a group commit gives its slot up meanwhile.
+7. At most ``learner_slots`` learners of one process are in a chunk at once (learning it,
+   writing what was derived, a due checkpoint): the pool's semaphore. It orders nothing (each
+   learner's readings are still learned in seq order, by its own thread) and so changes no
+   model; it keeps a hundred threads from all asking for the interpreter at once, which made
+   every chunk wait 25 to 30 x its CPU time and a learner holding SQLite's write lock wait with
+   it. A learner reads its chunk before it takes a slot (with the other learners' reads, through
+   the pool's :class:`app.learning.reader.LogReader`: the same rows as a read of its own), and
+   gives its slot up while it waits for a group commit.
 8. A request (:meth:`DeviceLearner.request`) is either run by the learner's thread or failed at
    once, never left waiting for its caller's timeout: ``request`` puts it on the queue under
    ``_requests_lock``, and the thread's last act (stopped, fenced or failed alike) takes the same
@@ -68,6 +70,7 @@ from app.ingest.service import log_after
 from app.learning import checkpoints
 from app.learning.checkpoints import ChainPosition, CheckpointInfo
 from app.learning.derived import DerivedWriter
+from app.learning.reader import LogReader
 from app.monitoring import service as monitoring
 from app.monitoring.detection import monitor_for
 from app.monitoring.histograms import HistogramBins
@@ -112,8 +115,10 @@ class DeviceLearner:
                  settings: Settings, session_factory: sessionmaker[Session],
                  on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None,
                  fence: Callable[[Session], None] | None = None, derived_writer: DerivedWriter | None = None,
-                 chunk_slots: threading.Semaphore | None = None):
+                 chunk_slots: threading.Semaphore | None = None, log_reader: LogReader | None = None):
         self.device_id = device_id
+        # Reads each chunk with the other learners' reads (None: a query of its own).
+        self.log_reader = log_reader
         # Commits the derived rows of each chunk with other learners' (None: in a transaction of its own).
         self.derived_writer = derived_writer
         # Shared by the pool's learners: held for a chunk (invariant 7); None: no bound.
@@ -234,8 +239,9 @@ class DeviceLearner:
                 stop_seen = self._stopping.is_set()
                 self._new_readings.clear()
                 try:
+                    rows = self._next_rows()
                     with self._chunk_slot():
-                        learned_any = self._learn_chunk()
+                        learned_any = self._learn_chunk(rows)
                     self._serve_requests()
                 except DBAPIError as error:
                     self._recover_from(error)
@@ -373,15 +379,25 @@ class DeviceLearner:
             self.learned_seq = learned_seq
         self.state = "replaying"
 
-    def _learn_chunk(self) -> str | None:
-        """Learn the next chunk of the log: None if there was nothing, "full" if the chunk was full."""
-        monitor, pipeline = self.monitor, self.monitor.pipeline
+    def _next_rows(self) -> list:
+        """The next chunk of the log after ``learned_seq``: rows of (seq, t, values), in seq order.
+        Read before a chunk slot is taken (invariant 7)."""
         after = -1 if self.learned_seq is None else self.learned_seq
         if self.derived_writer is not None:
             self.derived_writer.wait_quiet()  # not while the process's derived writes hold the write lock
-        reading_started = clock()
-        rows = log_after(self.session_factory.kw["bind"], self.device_id, after, self.settings.learn_chunk_readings)
-        learn_started = STAGES.since("read_log", reading_started, len(rows))
+        limit = self.settings.learn_chunk_readings
+        if self.log_reader is not None:
+            return self.log_reader.read(self.device_id, after, limit)  # its thread counts the stage
+        started = clock()
+        rows = log_after(self.session_factory.kw["bind"], self.device_id, after, limit)
+        STAGES.since("read_log", started, len(rows))
+        return rows
+
+    def _learn_chunk(self, rows: list) -> str | None:
+        """Learn ``rows``, the next chunk of the log (:meth:`_next_rows`): None if there were none,
+        "full" if the chunk was full."""
+        monitor, pipeline = self.monitor, self.monitor.pipeline
+        learn_started = clock()
         if not rows:
             if self.state == "replaying":
                 self.state = "learning"

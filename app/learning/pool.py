@@ -14,6 +14,7 @@ from app.config import Settings
 from app.learning.derived import DerivedWriter
 from app.ingest.models import VALUES_DTYPE
 from app.learning.learner import DeviceLearner
+from app.learning.reader import LogReader
 from engine.coding import SelectiveKanervaCoder
 from engine.horde import Horde
 from engine.pipeline import HordePipeline
@@ -79,6 +80,8 @@ class LearnerPool:
         self._lock = threading.Lock()
         # Every learner of this pool commits its derived rows through this one writer (group commits).
         self.derived_writer = DerivedWriter(session_factory, settings.derived_gather_seconds)
+        # Every learner of this pool reads its chunks of the log through this one reader (group reads).
+        self.log_reader = LogReader(session_factory.kw["bind"], settings.log_read_gather_seconds)
         # At most learner_slots_for(settings) of these learners in a chunk at once (DeviceLearner, invariant 7).
         slots = learner_slots_for(settings)
         self.chunk_slots = threading.Semaphore(slots) if slots > 0 else None
@@ -90,7 +93,7 @@ class LearnerPool:
             learner = DeviceLearner(device_id, sensors, profile, self.settings, self.session_factory,
                                     self.on_alert_transitions, fence=fence,
                                     derived_writer=self.derived_writer if self.settings.derived_gather_seconds > 0 else None,
-                                    chunk_slots=self.chunk_slots)
+                                    chunk_slots=self.chunk_slots, log_reader=self.log_reader)
             self._learners[device_id] = learner
         learner.start()
         return learner
@@ -151,3 +154,4 @@ class LearnerPool:
         for learner in learners:
             learner.stop()
         self.derived_writer.stop()  # after the learners: their last chunks' rows go through it
+        self.log_reader.stop()
