@@ -435,7 +435,9 @@ class Settings(EngineSettings):
         default_factory=list, description='Alertmanager-style webhook receivers, as a JSON list '
         '(HORDEWATCH_WEBHOOK_URLS=\'["https://example.org/hook"]\'): posted to when an alert fires '
         'and when it resolves.')
-    webhook_max_attempts: int = Field(5, ge=1, description="Deliveries tried per notification and receiver.")
+    webhook_max_attempts: int = Field(5, ge=1, le=100, description="Deliveries tried per notification and "
+                                      "receiver, 1 to 100 (with no backoff, a million were accepted: a dead receiver "
+                                      "was asked a million times in a row, a delivery thread held all the while).")
     webhook_backoff_seconds: float = _finite(
         1.0, ge=0, le=MAX_WAIT_SECONDS, description="Wait before the second attempt; it doubles before each "
         "further one. The longest, this x 2**(webhook_max_attempts - 2), is at most 86400.")

@@ -248,22 +248,32 @@ def test_the_longest_webhook_backoff_is_bounded_with_the_attempts():
 
     for accepted in ({"webhook_backoff_seconds": MAX_WAIT_SECONDS, "webhook_max_attempts": 2},
                      {"webhook_backoff_seconds": 1.0, "webhook_max_attempts": 18},  # 2**16 s
-                     {"webhook_backoff_seconds": 0.0, "webhook_max_attempts": 1_000_000},  # no waits at all
+                     {"webhook_backoff_seconds": 0.0, "webhook_max_attempts": 100},  # no waits at all
                      {"webhook_backoff_seconds": MAX_WAIT_SECONDS, "webhook_max_attempts": 1}):
         settings = Settings(_env_file=None, **accepted)
         assert longest(settings) <= MAX_WAIT_SECONDS
         _thread_timeout(longest(settings))
     # 40 attempts at 1 s: the wait before the 36th, 2**34 s, is beyond TIMEOUT_MAX: the delivery failed on
-    # its OverflowError; a billion attempts: 2**999999998, no float at all.
+    # its OverflowError; 100 attempts at 2 s: 2**98 s.
     for refused in ({"webhook_backoff_seconds": 1.0, "webhook_max_attempts": 19},
                     {"webhook_backoff_seconds": 1.0, "webhook_max_attempts": 40},
-                    {"webhook_backoff_seconds": 2.0, "webhook_max_attempts": 1_000_000_000},
+                    {"webhook_backoff_seconds": 2.0, "webhook_max_attempts": 100},
                     {"webhook_backoff_seconds": MAX_WAIT_SECONDS, "webhook_max_attempts": 3}):
         with pytest.raises(ValidationError) as error:
             Settings(_env_file=None, **refused)
         (line,) = describe_settings_error(error.value).splitlines()
         assert line.startswith("webhook_backoff_seconds x 2**(webhook_max_attempts - 2), the wait before the "
                                "last attempt, must be at most 86400 s"), line
+
+
+def test_webhook_attempts_are_bounded_even_without_a_backoff():
+    # With no backoff any number was accepted: a million attempts in a row against a dead receiver.
+    assert Settings(_env_file=None, webhook_backoff_seconds=0.0, webhook_max_attempts=100).webhook_max_attempts == 100
+    for attempts in (101, 1_000_000):
+        with pytest.raises(ValidationError) as error:
+            Settings(_env_file=None, webhook_backoff_seconds=0.0, webhook_max_attempts=attempts)
+        (line,) = describe_settings_error(error.value).splitlines()
+        assert line.startswith("HORDEWATCH_WEBHOOK_MAX_ATTEMPTS: Input should be less than or equal to 100"), line
 
 
 #: The settings timed on the event loop (loop.call_later / call_at, asyncio.sleep, asyncio.wait_for) or
