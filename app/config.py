@@ -192,8 +192,8 @@ class Settings(EngineSettings):
         "its database writes; predictions lag by up to this much, acks not at all). At most 60: a checkpoint or "
         "baseline request waits for the pause to end (and at most 120 s in all).")
     learner_slots: Annotated[int, Field(ge=0, le=1024)] | Literal["auto"] = Field(
-        "auto", description="How many of a process's learners learn a chunk at once (learning it, "
-        "writing what it derived; it was read before, with the other learners' reads); the others wait their turn. Python runs one thread at a "
+        "auto", description="How many of a process's learners learn a chunk at once (reading it from "
+        "the log, with the reads of the learners waiting; learning it, writing what it derived); the others wait their turn. Python runs one thread at a "
         "time: a hundred learner threads all at once made each chunk take 25 to 30 x its CPU time and starved "
         "the database's write lock (bench/fleet.py, 100 devices, one worker, SQLite: p99 ack 531 ms at 0 against "
         "35 ms at 2). 'auto' (the default): 1 for an engine profile of fewer than 10,000 prototypes, 2 from there "
@@ -208,11 +208,6 @@ class Settings(EngineSettings):
         "lease (6 to 8 x less CPU for the derived writes, measured; each chunk then waits up to this long). "
         "bench/fleet.py --binary, SQLite, one worker, 300 devices: learner lag 1.2 s at 0.05 against 6.2 s at 0. "
         "0: each learner commits its own chunk's rows. At most 1 (as log_gather_seconds).")
-    log_read_gather_seconds: float = _finite(
-        0.01, ge=0, le=1.0, description="The learners of one process read their next chunks of the log "
-        "together: the process's log reader gathers the reads asked for within this long and makes them one "
-        "statement (each learner still gets exactly its own rows). 0: only the reads waiting at once are "
-        "gathered. At most 1 (as derived_gather_seconds).")
     # inf allowed (documented: never a gap; tests/test_settings_bounds.py runs a pipeline with it).
     max_gap_seconds: float = Field(
         60.0, gt=0, description="The floor of the gap limit: a reading more than max(this, 10 x the device's "

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import random
 import threading
+import time
 import uuid
 
 import numpy as np
@@ -81,16 +82,52 @@ def test_more_devices_than_one_statement_holds(engine):
     assert [as_tuples(chunk) for chunk in chunks] == [as_tuples(log_after(engine, *w)) for w in wanted]
 
 
-def test_learners_reading_at_once_are_read_together_and_each_gets_its_own_rows(engine):
-    seqs = devices_with_logs(engine, 40, seed=4)
-    reader = LogReader(engine, gather_seconds=0.05)
+def test_one_take_reads_for_every_learner_waiting_and_theirs_find_their_rows(engine):
+    seqs = devices_with_logs(engine, 8, seed=4)
+    reader = LogReader(engine)
+    wants = [reader.want(device_id, stored[len(stored) // 2] if stored else -1, 16) for device_id, stored in seqs.items()]
+    forgotten = reader.want(wants[0].device_id, -1, 16)
+    reader.forget(forgotten)  # its learner stopped before its turn: read for nobody
+    for want in wants:  # the learners' turns, one after the other, each with the slot
+        assert as_tuples(reader.take(want)) == as_tuples(log_after(engine, want.device_id, want.after, want.limit))
+    assert (reader.groups, reader.reads) == (1, len(wants))
+    assert forgotten.rows is None
+
+
+def test_rows_read_for_a_waiting_learner_are_a_prefix_of_its_chunk_when_more_came_meanwhile(engine):
+    seqs = devices_with_logs(engine, 2, seed=6)
+    first, second = seqs
+    top = max(seqs[second], default=-1)
+    reader = LogReader(engine)
+    mine, waiting = reader.want(first, -1, 256), reader.want(second, top, 256)
+    reader.take(mine)  # reads for the waiting learner too: nothing after its top yet
+    with make_session_factory(engine)() as session:
+        session.execute(insert(Reading.__table__), [{"device_id": second, "seq": top + 1 + k, "t": float(k),
+                                                     "values": b""} for k in range(3)])
+        session.commit()
+    assert reader.take(waiting) == []  # what the log held at the group read
+    again = reader.want(second, top, 256)
+    assert [seq for seq, _, _ in reader.take(again)] == [top + 1, top + 2, top + 3]  # the next read has them
+
+
+def test_learners_taking_turns_in_one_slot_are_read_in_groups_each_getting_its_own_rows(engine):
+    seqs = devices_with_logs(engine, 40, seed=7)
+    reader = LogReader(engine)
+    slot = threading.Semaphore(1)
     results, errors = {}, []
     start = threading.Barrier(len(seqs))
 
     def learner(device_id: int, after: int) -> None:
         try:
             start.wait()
-            results[device_id] = as_tuples(reader.read(device_id, after, 16))
+            for _ in range(3):  # three chunks each, as a learner does
+                want = reader.want(device_id, after, 4)
+                with slot:
+                    rows = as_tuples(reader.take(want))
+                    time.sleep(0.002)  # learning the chunk: the others queue for the slot meanwhile
+                results.setdefault(device_id, []).extend(rows)
+                time.sleep(0.01)  # its derived writes and learn interval, out of the slot
+                after = rows[-1][0] if rows else after
         except Exception as error:  # pragma: no cover - reported below
             errors.append(error)
 
@@ -99,26 +136,24 @@ def test_learners_reading_at_once_are_read_together_and_each_gets_its_own_rows(e
     for thread in threads:
         thread.start()
     for thread in threads:
-        thread.join(30)
-    reader.stop()
+        thread.join(60)
     assert not errors
-    assert results == {device_id: as_tuples(log_after(engine, device_id, after, 16)) for device_id, after in afters.items()}
-    assert reader.reads == len(seqs)
-    assert reader.groups < len(seqs) / 4  # gathered: not one statement per learner
-    # Stopped: a learner still running reads on its own, the same rows.
-    device_id, after = next(iter(afters.items()))
-    assert as_tuples(reader.read(device_id, after, 16)) == results[device_id]
+    assert results == {device_id: as_tuples(log_after(engine, device_id, after, 12)) for device_id, after in afters.items()}
+    assert reader.reads == 3 * len(seqs)
+    assert reader.groups < reader.reads / 4  # gathered: not one statement per learner
 
 
-def test_a_failed_group_read_fails_each_of_its_reads_and_the_reader_goes_on(engine, tmp_path):
+def test_a_failed_group_read_fails_each_of_its_reads_and_the_next_read_works(engine, tmp_path):
     seqs = devices_with_logs(engine, 2, seed=5)
     device_id = next(device for device, stored in seqs.items() if stored)
     # A database with no readings table: the statement fails in the database, as a lost one would.
     broken = create_engine(f"sqlite:///{tmp_path / 'empty.sqlite'}")
-    reader = LogReader(broken, gather_seconds=0.0)
-    with pytest.raises(DBAPIError):
-        reader.read(device_id, -1, 8)
-    reader.engine = engine  # the database answers again: the same thread serves the next read
-    assert as_tuples(reader.read(device_id, -1, 8)) == as_tuples(log_after(engine, device_id, -1, 8))
-    reader.stop()
+    reader = LogReader(broken)
+    mine, waiting = reader.want(device_id, -1, 8), reader.want(device_id, 0, 8)
+    for want in (mine, waiting):  # the waiting learner's take raises the same: its read failed too
+        with pytest.raises(DBAPIError):
+            reader.take(want)
+    assert reader.groups == 0
+    reader.engine = engine  # the database answers again
+    assert as_tuples(reader.take(reader.want(device_id, -1, 8))) == as_tuples(log_after(engine, device_id, -1, 8))
     broken.dispose()

@@ -27,9 +27,10 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
    learner's readings are still learned in seq order, by its own thread) and so changes no
    model; it keeps a hundred threads from all asking for the interpreter at once, which made
    every chunk wait 25 to 30 x its CPU time and a learner holding SQLite's write lock wait with
-   it. A learner reads its chunk before it takes a slot (with the other learners' reads, through
-   the pool's :class:`app.learning.reader.LogReader`: the same rows as a read of its own), and
-   gives its slot up while it waits for a group commit.
+   it. A learner reads its chunk in its slot, through the pool's :class:`app.learning.reader.LogReader`:
+   one statement for it and every learner waiting for a slot meanwhile, which then find their
+   rows read (each the rows a read of its own gave at that moment). It gives its slot up while it
+   waits for a group commit.
 8. A request (:meth:`DeviceLearner.request`) is either run by the learner's thread or failed at
    once, never left waiting for its caller's timeout: ``request`` puts it on the queue under
    ``_requests_lock``, and the thread's last act (stopped, fenced or failed alike) takes the same
@@ -117,7 +118,7 @@ class DeviceLearner:
                  fence: Callable[[Session], None] | None = None, derived_writer: DerivedWriter | None = None,
                  chunk_slots: threading.Semaphore | None = None, log_reader: LogReader | None = None):
         self.device_id = device_id
-        # Reads each chunk with the other learners' reads (None: a query of its own).
+        # Reads each chunk with the reads of the learners waiting for a slot (None: a query of its own).
         self.log_reader = log_reader
         # Commits the derived rows of each chunk with other learners' (None: in a transaction of its own).
         self.derived_writer = derived_writer
@@ -239,9 +240,7 @@ class DeviceLearner:
                 stop_seen = self._stopping.is_set()
                 self._new_readings.clear()
                 try:
-                    rows = self._next_rows()
-                    with self._chunk_slot():
-                        learned_any = self._learn_chunk(rows)
+                    learned_any = self._read_and_learn_chunk()
                     self._serve_requests()
                 except DBAPIError as error:
                     self._recover_from(error)
@@ -379,23 +378,28 @@ class DeviceLearner:
             self.learned_seq = learned_seq
         self.state = "replaying"
 
-    def _next_rows(self) -> list:
-        """The next chunk of the log after ``learned_seq``: rows of (seq, t, values), in seq order.
-        Read before a chunk slot is taken (invariant 7)."""
+    def _read_and_learn_chunk(self) -> str | None:
+        """Read the next chunk of the log after ``learned_seq`` and learn it, in a chunk slot
+        (invariant 7): see :meth:`_learn_chunk`."""
         after = -1 if self.learned_seq is None else self.learned_seq
         if self.derived_writer is not None:
             self.derived_writer.wait_quiet()  # not while the process's derived writes hold the write lock
         limit = self.settings.learn_chunk_readings
-        if self.log_reader is not None:
-            return self.log_reader.read(self.device_id, after, limit)  # its thread counts the stage
-        started = clock()
-        rows = log_after(self.session_factory.kw["bind"], self.device_id, after, limit)
-        STAGES.since("read_log", started, len(rows))
-        return rows
+        if self.log_reader is None:
+            with self._chunk_slot():
+                started = clock()
+                rows = log_after(self.session_factory.kw["bind"], self.device_id, after, limit)
+                STAGES.since("read_log", started, len(rows))
+                return self._learn_chunk(rows)
+        want = self.log_reader.want(self.device_id, after, limit)  # before the wait: read with the others'
+        try:
+            with self._chunk_slot():
+                return self._learn_chunk(self.log_reader.take(want))
+        finally:
+            self.log_reader.forget(want)
 
     def _learn_chunk(self, rows: list) -> str | None:
-        """Learn ``rows``, the next chunk of the log (:meth:`_next_rows`): None if there were none,
-        "full" if the chunk was full."""
+        """Learn ``rows``, the next chunk of the log: None if there were none, "full" if the chunk was full."""
         monitor, pipeline = self.monitor, self.monitor.pipeline
         learn_started = clock()
         if not rows:

@@ -81,7 +81,7 @@ class LearnerPool:
         # Every learner of this pool commits its derived rows through this one writer (group commits).
         self.derived_writer = DerivedWriter(session_factory, settings.derived_gather_seconds)
         # Every learner of this pool reads its chunks of the log through this one reader (group reads).
-        self.log_reader = LogReader(session_factory.kw["bind"], settings.log_read_gather_seconds)
+        self.log_reader = LogReader(session_factory.kw["bind"])
         # At most learner_slots_for(settings) of these learners in a chunk at once (DeviceLearner, invariant 7).
         slots = learner_slots_for(settings)
         self.chunk_slots = threading.Semaphore(slots) if slots > 0 else None
@@ -154,4 +154,3 @@ class LearnerPool:
         for learner in learners:
             learner.stop()
         self.derived_writer.stop()  # after the learners: their last chunks' rows go through it
-        self.log_reader.stop()
