@@ -1,9 +1,9 @@
 """Gathering a thread's queued work into batches: the group commits and the group log read.
 
-The server's log writer (:class:`app.ingest.service.ReadingLogWriter`), a process's derived writer
-(:class:`app.learning.derived.DerivedWriter`) and its log reader (:class:`app.learning.reader.LogReader`)
-each take the first item waiting, then what else comes for a moment, and do the batch at once:
-one commit or one statement's fixed cost is then shared by every item in it.
+The server's log writer (:class:`app.ingest.service.ReadingLogWriter`) and a process's derived
+writer (:class:`app.learning.derived.DerivedWriter`) each take the first item waiting, then what
+else comes for a moment, and do the batch at once: one commit's fixed cost is then shared by
+every item in it.
 """
 
 from __future__ import annotations
