@@ -68,6 +68,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     _ensure_admin_token(settings)
     _migrate(settings)
     from app.fleet.supervisor import LocalWorkers, local_worker_count, worker_environment
+    from app.ops.collector import freeze_startup_objects
     from app.ops.shutdown import GracefulServer
 
     workers = None
@@ -80,6 +81,11 @@ def cmd_serve(args: argparse.Namespace) -> None:
         workers.start()
     try:
         config = _uvicorn_config(settings)
+        if settings.learners == "in-process":
+            from app.learning.pool import warm_up_engine
+
+            warm_up_engine()  # before the freeze, so that the compiled engine is frozen too (again at start: 3 ms)
+        freeze_startup_objects()
         # The workers stop after the app (its log writer has stored all it acknowledged), inside
         # the server's shutdown: uvicorn re-raises a SIGTERM once run() returns.
         GracefulServer(config, config.app, settings.shutdown_drain_seconds,

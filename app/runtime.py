@@ -6,6 +6,7 @@ they need (a session factory, the settings, the learner pool, the ingest hub).
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 
@@ -84,7 +85,8 @@ class Runtime:
             # `hordewatch worker` processes learn, holding leases (app.fleet); this server only
             # stores and serves, and its learner pool stays empty.
             self.no_data_watcher.start()
-            log.info("started without learners (HORDEWATCH_LEARNERS=external): workers learn")
+            log.info("started without learners (HORDEWATCH_LEARNERS=external): workers learn; %d start-up "
+                     "objects frozen out of the collector's walks", gc.get_freeze_count())
             return
         warm_up_engine()
         with self.session_factory() as session:
@@ -92,7 +94,8 @@ class Runtime:
         for device in devices:
             self.start_learner(device)
         self.no_data_watcher.start()
-        log.info("started: %d device learners", len(devices))
+        log.info("started: %d device learners; %d start-up objects frozen out of the collector's walks",
+                 len(devices), gc.get_freeze_count())
 
     @property
     def external_learners(self) -> bool:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,7 +19,7 @@ def test_serve_with_an_admin_token_creates_its_data_folder(tmp_path):
     port = free_port()
     env = {key: value for key, value in os.environ.items() if not key.startswith("HORDEWATCH_")}
     env.update({"HORDEWATCH_ADMIN_TOKEN": "a-token", "HORDEWATCH_DATA_DIR": str(data_dir),
-                "HORDEWATCH_LOG_LEVEL": "warning", "PYTHONPATH": str(REPO)})
+                "HORDEWATCH_LOG_LEVEL": "info", "PYTHONPATH": str(REPO)})
     server = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], cwd=tmp_path,
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -35,6 +36,9 @@ def test_serve_with_an_admin_token_creates_its_data_folder(tmp_path):
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
+    # Start-up's objects are out of every full collection's walk (app.ops.collector): over 100,000.
+    frozen = re.search(r"; (\d+) start-up objects frozen", server.stdout.read())
+    assert frozen is not None and int(frozen.group(1)) > 100_000
 
 
 def test_a_resend_cut_short_keeps_every_unacknowledged_message(tmp_path, mpl_session):

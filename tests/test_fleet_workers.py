@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -390,6 +391,18 @@ def test_a_worker_takes_the_niceness_it_is_given_on_every_thread(server, fleet, 
     finally:
         worker.stop()
     assert Settings().worker_niceness == 0  # by default a worker keeps the niceness it was started with
+
+
+def test_a_worker_freezes_its_start_up_objects(server, fleet, tmp_path):
+    """A worker freezes what start-up left alive (app.ops.collector): its start line says how many
+    objects every full collection no longer walks (over 200,000 here). The server's: test_cli_serve.py."""
+    worker = WorkerProcess(server.database_url, tmp_path, "frozen").start()
+    try:
+        wait_until(lambda: worker.pid in fleet.worker_ids(), START_S, "the worker to heartbeat")
+        wait_until(lambda: "start-up objects frozen" in worker.log(), 30, "the worker's start line")
+    finally:
+        worker.stop()
+    assert int(re.search(r"\((\d+) start-up objects frozen", worker.log()).group(1)) > 100_000
 
 
 def test_a_worker_stops_cleanly_however_many_sigterms_arrive_and_on_whichever_thread(server, fleet, tmp_path):

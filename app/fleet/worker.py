@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import faulthandler
+import gc
 import logging
 import os
 import select as fd_select  # sqlalchemy.select is "select" here
@@ -59,6 +60,7 @@ from app.fleet.supervisor import DUMP_STACKS_SIGNAL
 from app.learning import service as learning
 from app.learning.learner import DeviceLearner
 from app.learning.pool import LearnerPool, warm_up_engine
+from app.ops.collector import freeze_startup_objects
 
 log = logging.getLogger("hordewatch.worker")
 
@@ -254,7 +256,8 @@ class FleetWorker:
         if self.engine.dialect.name == "postgresql":
             self._listener = threading.Thread(target=self._listen, name="worker-listen", daemon=True)
             self._listener.start()
-        log.info("worker %s started", self.worker_id)
+        log.info("worker %s started (%d start-up objects frozen out of the collector's walks)", self.worker_id,
+                 gc.get_freeze_count())
         # Heartbeat first and claim one poll later: workers started together then see each
         # other before claiming, instead of the first taking every device and handing most back.
         try:
@@ -357,6 +360,8 @@ def run_worker(settings: Settings) -> None:
     # ``kill -USR1 <pid>`` writes every thread's stack to stderr, even with the interpreter stuck
     # (a C-level handler): what a worker that does not stop was doing (the supervisor asks for it).
     faulthandler.register(DUMP_STACKS_SIGNAL, all_threads=True)
+    warm_up_engine()  # before the freeze, so that the compiled engine is frozen too (again in run: 3 ms)
+    freeze_startup_objects()
     worker = FleetWorker(settings)
     # The handler takes no lock (see FleetWorker.__init__); the wakeup fd ends the loop's select
     # even when the kernel gives the signal to another thread than the one that runs the handler.
