@@ -9,8 +9,6 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
-import queue
-import threading
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -24,7 +22,7 @@ from app.devices.models import Device
 from app.ingest.models import VALUES_DTYPE, Reading, values_or_null
 from app.ingest.protocol import ErrorCode, FrameError, Frames
 from app.ingest.schemas import ReadingsPage
-from app.ops.batches import gather
+from app.ops.batches import BatchThread
 from app.ops.limits import TokenBucket
 from app.ops.metrics import IngestMetrics
 from app.ops.stages import TOTALS as STAGES
@@ -34,6 +32,10 @@ log = logging.getLogger("hordewatch.ingest")
 
 SERVICE_RESTART = 1012
 SHUTDOWN_REASON = "server shutting down; reconnect and resend what was not acknowledged"
+
+
+class LogWriterStopped(RuntimeError):
+    """An append came after the readings log writer stopped: nothing was stored."""
 
 
 def _rows_of(pending: "_PendingAppend") -> int:
@@ -70,31 +72,24 @@ def _resolve(settled: list[tuple[_PendingAppend, BaseException | None]]) -> None
 _READINGS_INSERT = insert(Reading.__table__)
 
 
-class ReadingLogWriter:
+class ReadingLogWriter(BatchThread):
     """One thread that appends readings to the log in group commits.
 
     Every append waiting when a commit starts goes into that one transaction, so many
-    devices share one fsync; each append's future resolves only after the commit.
+    devices share one fsync; each append's future resolves only after the commit. An append
+    after :meth:`stop` is refused (:class:`LogWriterStopped`), never left waiting.
     """
 
     def __init__(self, session_factory: sessionmaker[Session], max_batch_rows: int,
                  on_committed: Callable[[set[int]], None], gather_seconds: float = 0.0):
+        super().__init__("readings-log-writer", gather_seconds, max_batch_rows)
         self.session_factory = session_factory
-        self.max_batch_rows = max_batch_rows
-        # Under load, wait up to this long for more appends before committing (see _run).
-        self.gather_seconds = gather_seconds
         self._last_batch_appends = 0
         self.on_committed = on_committed
-        self._queue: queue.SimpleQueue[_PendingAppend | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, name="readings-log-writer", daemon=True)
         self._connection = None  # the writer thread's own, opened at its first commit
 
-    def start(self) -> None:
-        self._thread.start()
-
     def stop(self) -> None:
-        self._queue.put(None)
-        self._thread.join()
+        super().stop()
         if self._connection is not None:
             self._connection.close()
             self._connection = None
@@ -102,22 +97,21 @@ class ReadingLogWriter:
     async def append(self, device_id: int, rows: list[dict]) -> None:
         loop = asyncio.get_running_loop()
         pending = _PendingAppend(device_id, rows, loop, loop.create_future())
-        self._queue.put(pending)
+        if not self._queue_item(pending):
+            raise LogWriterStopped("the readings log writer has stopped (the server is shutting down)")
         await pending.done
 
-    def _run(self) -> None:
-        stopping = False
-        while not stopping:
-            first = self._queue.get()
-            if first is None:
-                break
-            # A commit's CPU is mostly per commit, not per row (SQLite, this machine: 165 us for one
-            # row, 20 us a row at ten): while appends keep coming (the last commit took more than one)
-            # wait a moment for more; a lone device's append is committed at once.
-            seconds = self.gather_seconds if self._last_batch_appends > 1 else 0.0
-            batch, stopping = gather(self._queue, first, seconds, self.max_batch_rows, size=_rows_of)
-            self._last_batch_appends = len(batch)
-            self._commit(batch)
+    def _gather_seconds(self) -> float:
+        # A commit's CPU is mostly per commit, not per row (SQLite, this machine: 165 us for one
+        # row, 20 us a row at ten): while appends keep coming (the last commit took more than one)
+        # wait a moment for more; a lone device's append is committed at once.
+        return self.gather_seconds if self._last_batch_appends > 1 else 0.0
+
+    _size = staticmethod(_rows_of)
+
+    def _do(self, batch: list[_PendingAppend]) -> None:
+        self._last_batch_appends = len(batch)
+        self._commit(batch)
 
     def _commit(self, batch: list[_PendingAppend]) -> None:
         try:

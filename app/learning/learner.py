@@ -27,8 +27,8 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
    learner's readings are still learned in seq order, by its own thread) and so changes no
    model; it keeps a hundred threads from all asking for the interpreter at once, which made
    every chunk wait 25 to 30 x its CPU time and a learner holding SQLite's write lock wait with
-   it. A learner reads its chunk in its slot, through the pool's :class:`app.learning.reader.LogReader`:
-   one statement for it and every learner waiting for a slot meanwhile, which then find their
+   it. A learner reads its chunk in its slot, through the pool's :class:`app.learning.reader.LogReader`
+   (one of its own if built alone): one statement for it and every learner waiting for a slot meanwhile, which then find their
    rows read (each the rows a read of its own gave at that moment). It gives its slot up while it
    waits for a group commit.
 8. A request (:meth:`DeviceLearner.request`) is either run by the learner's thread or failed at
@@ -67,7 +67,6 @@ from app.config import Settings
 from app.database import utc_now
 from app.fleet.service import LeaseLost
 from app.ingest.models import VALUES_DTYPE, Reading
-from app.ingest.service import log_after
 from app.learning import checkpoints
 from app.learning.checkpoints import ChainPosition, CheckpointInfo
 from app.learning.derived import DerivedWriter
@@ -118,8 +117,9 @@ class DeviceLearner:
                  fence: Callable[[Session], None] | None = None, derived_writer: DerivedWriter | None = None,
                  chunk_slots: threading.Semaphore | None = None, log_reader: LogReader | None = None):
         self.device_id = device_id
-        # Reads each chunk with the reads of the learners waiting for a slot (None: a query of its own).
-        self.log_reader = log_reader
+        # Reads each chunk with the reads of the learners waiting for a slot (the pool's); a learner
+        # built alone has a reader of its own, whose group is always just its own read.
+        self.log_reader = log_reader if log_reader is not None else LogReader(session_factory.kw["bind"])
         # Commits the derived rows of each chunk with other learners' (None: in a transaction of its own).
         self.derived_writer = derived_writer
         # Shared by the pool's learners: held for a chunk (invariant 7); None: no bound.
@@ -385,12 +385,6 @@ class DeviceLearner:
         if self.derived_writer is not None:
             self.derived_writer.wait_quiet()  # not while the process's derived writes hold the write lock
         limit = self.settings.learn_chunk_readings
-        if self.log_reader is None:
-            with self._chunk_slot():
-                started = clock()
-                rows = log_after(self.session_factory.kw["bind"], self.device_id, after, limit)
-                STAGES.since("read_log", started, len(rows))
-                return self._learn_chunk(rows)
         want = self.log_reader.want(self.device_id, after, limit)  # before the wait: read with the others'
         try:
             with self._chunk_slot():

@@ -25,6 +25,7 @@ before). Here the learners waiting for a slot are woken one at a time, by the sl
 from __future__ import annotations
 
 import concurrent.futures
+import itertools
 import threading
 from dataclasses import dataclass, field
 
@@ -84,7 +85,7 @@ class LogReader:
             if want.rows is None:
                 self._waiting.pop(want, None)
                 group = [want]
-                for other in list(self._waiting)[:self.most - 1]:
+                for other in list(itertools.islice(self._waiting, self.most - 1)):  # not a copy of them all
                     del self._waiting[other]
                     group.append(other)
                 for member in group:

@@ -16,12 +16,8 @@ from typing import Callable, TypeVar
 Item = TypeVar("Item")
 
 
-def _one(_item) -> int:
-    return 1
-
-
 def gather(source: queue.SimpleQueue, first: Item, seconds: float, most: int,
-           size: Callable[[Item], int] = _one) -> tuple[list[Item], bool]:
+           size: Callable[[Item], int] = lambda _item: 1) -> tuple[list[Item], bool]:
     """``first`` and the items ``source`` gives within ``seconds`` of now (0: only those waiting
     already), until their ``size`` adds up to ``most``; and whether the stop mark (``None``)
     was taken meanwhile (it ends the batch; what was gathered before it is still returned)."""
@@ -42,11 +38,13 @@ def gather(source: queue.SimpleQueue, first: Item, seconds: float, most: int,
 
 class BatchThread:
     """A daemon thread that does what other threads queue for it in batches (:func:`gather`):
-    started by the first item, stopped after every item queued before :meth:`stop` is done.
+    started by :meth:`start` or the first item, stopped after every item queued before :meth:`stop`
+    is done.
 
     Subclasses say what a batch is: :meth:`_do` (each item's caller waits on a future of its own
-    there). :meth:`_queue_item` returns False once the thread is stopped: the caller then does
-    its item alone, on its own thread.
+    there), and may say how long to gather the next one (:meth:`_gather_seconds`) and what an item
+    counts for against ``most`` (:meth:`_size`). :meth:`_queue_item` returns False once the thread
+    is stopped: the caller then does its item alone on its own thread, or refuses it.
     """
 
     def __init__(self, name: str, gather_seconds: float, most: int):
@@ -58,13 +56,21 @@ class BatchThread:
         self._started = False
         self._stopped = False
 
+    def start(self) -> None:
+        """Start the thread now rather than at the first item (idempotent; not after :meth:`stop`)."""
+        with self._lock:
+            self._start_locked()
+
+    def _start_locked(self) -> None:
+        if not self._started and not self._stopped:
+            self._started = True
+            self._thread.start()
+
     def _queue_item(self, item) -> bool:
         with self._lock:
             if self._stopped:
                 return False
-            if not self._started:
-                self._started = True
-                self._thread.start()
+            self._start_locked()
             # Under the lock: every item queued is queued before stop()'s None, so the thread does
             # it before it ends (one put after the None would wait for ever).
             self._queue.put(item)
@@ -84,8 +90,17 @@ class BatchThread:
             first = self._queue.get()
             if first is None:
                 break
-            batch, stopping = gather(self._queue, first, self.gather_seconds, self.most)
+            batch, stopping = gather(self._queue, first, self._gather_seconds(), self.most, self._size)
             self._do(batch)
+
+    def _gather_seconds(self) -> float:
+        """How long the next batch may wait for more items after its first."""
+        return self.gather_seconds
+
+    @staticmethod
+    def _size(item) -> int:
+        """What ``item`` counts for against ``most``."""
+        return 1
 
     def _do(self, batch: list) -> None:  # pragma: no cover - every subclass has its own
         raise NotImplementedError

@@ -1,0 +1,105 @@
+"""The readings log writer (app.ingest.service.ReadingLogWriter, an app.ops.batches.BatchThread) on
+SQLite and Postgres: appends from many tasks go in group commits, stop() commits everything queued
+before it, and an append after stop() is refused at once instead of waiting for ever."""
+
+from __future__ import annotations
+
+import asyncio
+import uuid
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from app.config import Settings
+from app.database import make_engine, make_session_factory, utc_now
+from app.devices.models import Device
+from app.ingest.models import VALUES_DTYPE, Reading
+from app.ingest.service import LogWriterStopped, ReadingLogWriter
+from app.migrations import upgrade
+
+
+@pytest.fixture(scope="module")
+def sessions(database_url, tmp_path_factory):
+    upgrade(database_url)
+    engine = make_engine(Settings(database_url=database_url, data_dir=tmp_path_factory.mktemp("data")))
+    yield make_session_factory(engine)
+    engine.dispose()
+
+
+def new_device(sessions) -> int:
+    with sessions() as session:
+        device = Device(name=f"arm-{uuid.uuid4().hex[:8]}", sensor_spec_name="custom", sensors=[],
+                        engine_profile={}, ingest_token_sha256=uuid.uuid4().hex)
+        session.add(device)
+        session.commit()
+        return device.id
+
+
+def rows(device_id: int, seqs) -> list[dict]:
+    return [{"device_id": device_id, "seq": seq, "t": 0.25 * seq, "received_at": utc_now(),
+             "values": np.array([seq, np.nan], dtype=VALUES_DTYPE).tobytes()} for seq in seqs]
+
+
+def stored(sessions, device_id: int) -> list[int]:
+    with sessions() as session:
+        return list(session.scalars(select(Reading.seq).where(Reading.device_id == device_id).order_by(Reading.seq)))
+
+
+def test_appends_of_many_tasks_are_committed_together_and_each_is_told(sessions):
+    device_ids = [new_device(sessions) for _ in range(4)]
+    committed: list[set[int]] = []
+    writer = ReadingLogWriter(sessions, max_batch_rows=1000, on_committed=committed.append, gather_seconds=0.05)
+    writer.start()
+
+    async def stream():
+        for first in range(0, 40, 4):  # each device appends four readings at a time, all at once
+            await asyncio.gather(*[writer.append(device_id, rows(device_id, range(first, first + 4)))
+                                   for device_id in device_ids])
+
+    try:
+        asyncio.run(stream())
+    finally:
+        writer.stop()
+    for device_id in device_ids:
+        assert stored(sessions, device_id) == list(range(40))
+    assert set().union(*committed) == set(device_ids)
+    assert len(committed) < 40  # forty appends, fewer commits: they were grouped
+
+
+def test_stop_commits_what_was_queued_and_a_later_append_is_refused_at_once(sessions):
+    device_id = new_device(sessions)
+    writer = ReadingLogWriter(sessions, max_batch_rows=1000, on_committed=lambda _ids: None)
+
+    async def run():
+        queued = [asyncio.ensure_future(writer.append(device_id, rows(device_id, [seq]))) for seq in range(5)]
+        await asyncio.sleep(0)  # each append is queued (the first starts the thread)
+        await asyncio.to_thread(writer.stop)
+        await asyncio.gather(*queued)
+        with pytest.raises(LogWriterStopped, match="has stopped"):
+            await asyncio.wait_for(writer.append(device_id, rows(device_id, [5])), timeout=5)
+
+    asyncio.run(run())
+    assert stored(sessions, device_id) == [0, 1, 2, 3, 4]
+
+
+def test_a_bad_append_fails_alone(sessions):
+    device_id = new_device(sessions)
+    writer = ReadingLogWriter(sessions, max_batch_rows=1000, on_committed=lambda _ids: None, gather_seconds=0.05)
+    writer.start()
+
+    async def run():
+        await writer.append(device_id, rows(device_id, [0]))
+        return await asyncio.gather(writer.append(device_id, rows(device_id, [1, 2])),
+                                    writer.append(device_id, rows(device_id, [0])),  # stored already
+                                    writer.append(device_id, rows(device_id, [3])), return_exceptions=True)
+
+    try:
+        results = asyncio.run(run())
+    finally:
+        writer.stop()
+    assert results[0] is None and results[2] is None
+    assert isinstance(results[1], Exception)
+    assert stored(sessions, device_id) == [0, 1, 2, 3]
+    with sessions() as session:
+        assert session.scalar(select(func.count()).select_from(Reading).where(Reading.device_id == device_id)) == 4
