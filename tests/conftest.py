@@ -184,6 +184,32 @@ def server_env() -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
+def migrated_engine(database_url, tmp_path_factory):
+    """The module's database at the head revision, through the server's own engine set-up (WAL and
+    busy timeout on SQLite, a pool on Postgres)."""
+    from app.config import Settings
+    from app.database import make_engine
+    from app.migrations import upgrade
+
+    upgrade(database_url)
+    engine = make_engine(Settings(database_url=database_url, data_dir=tmp_path_factory.mktemp("data")))
+    yield engine
+    engine.dispose()
+
+
+def add_bare_device(session_factory) -> int:
+    """A device row without sensors or profile (what tests of the database alone need): its id."""
+    from app.devices.models import Device
+
+    with session_factory() as session:
+        device = Device(name=f"arm-{uuid.uuid4().hex[:8]}", sensor_spec_name="custom", sensors=[],
+                        engine_profile={}, ingest_token_sha256=uuid.uuid4().hex)
+        session.add(device)
+        session.commit()
+        return device.id
+
+
+@pytest.fixture(scope="module")
 def server(database_url, server_env, tmp_path_factory):
     process = ServerProcess(database_url, tmp_path_factory.mktemp("data"), server_env)
     process.start()

@@ -15,11 +15,10 @@ from sqlalchemy.exc import IntegrityError
 from app.alerts.models import Alert
 from app.alerts.service import Condition, clear_no_data, observe_conditions, raise_no_data
 from app.alerts.watcher import check_no_data
-from app.config import Settings
-from app.database import make_engine, make_session_factory
+from app.database import make_session_factory
 from app.devices.models import Device
 from app.ingest.models import Reading
-from app.migrations import upgrade
+from conftest import add_bare_device
 
 T0 = datetime(2026, 3, 1, 12, 0, tzinfo=timezone.utc)
 DETECTOR_KINDS = {"rising", "falling"}
@@ -35,12 +34,8 @@ def rising(*sensors: str, severity: str = "warning", statistic: float = 3.0) -> 
 
 
 @pytest.fixture(scope="module")
-def engine(database_url, tmp_path_factory):
-    upgrade(database_url)
-    # The server's own engine setup (WAL and busy timeout on SQLite, a pool on Postgres).
-    engine = make_engine(Settings(database_url=database_url, data_dir=tmp_path_factory.mktemp("data")))
-    yield engine
-    engine.dispose()
+def engine(migrated_engine):
+    return migrated_engine
 
 
 @pytest.fixture(scope="module")
@@ -50,12 +45,7 @@ def db(engine):
 
 @pytest.fixture
 def device_id(db) -> int:
-    with db() as session:
-        device = Device(name=f"arm-{uuid.uuid4().hex[:8]}", sensor_spec_name="custom", sensors=[],
-                        engine_profile={}, ingest_token_sha256=uuid.uuid4().hex)
-        session.add(device)
-        session.commit()
-        return device.id
+    return add_bare_device(db)
 
 
 def observe(db, device_id, conditions, t, kinds=DETECTOR_KINDS, now=None):

@@ -14,21 +14,16 @@ import pytest
 from sqlalchemy import create_engine, insert
 from sqlalchemy.exc import DBAPIError
 
-from app.config import Settings
-from app.database import make_engine, make_session_factory
+from app.database import make_session_factory
 from app.devices.models import Device
 from app.ingest.models import VALUES_DTYPE, Reading
 from app.ingest.service import LOGS_AFTER_MOST, log_after, logs_after
 from app.learning.reader import LogReader
-from app.migrations import upgrade
 
 
 @pytest.fixture(scope="module")
-def engine(database_url, tmp_path_factory):
-    upgrade(database_url)
-    engine = make_engine(Settings(database_url=database_url, data_dir=tmp_path_factory.mktemp("data")))
-    yield engine
-    engine.dispose()
+def engine(migrated_engine):
+    return migrated_engine
 
 
 def devices_with_logs(engine, n: int, seed: int) -> dict[int, list[int]]:

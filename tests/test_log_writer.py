@@ -5,35 +5,20 @@ before it, and an append after stop() is refused at once instead of waiting for 
 from __future__ import annotations
 
 import asyncio
-import uuid
 
 import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from app.config import Settings
-from app.database import make_engine, make_session_factory, utc_now
-from app.devices.models import Device
+from app.database import make_session_factory, utc_now
 from app.ingest.models import VALUES_DTYPE, Reading
 from app.ingest.service import LogWriterStopped, ReadingLogWriter
-from app.migrations import upgrade
+from conftest import add_bare_device
 
 
 @pytest.fixture(scope="module")
-def sessions(database_url, tmp_path_factory):
-    upgrade(database_url)
-    engine = make_engine(Settings(database_url=database_url, data_dir=tmp_path_factory.mktemp("data")))
-    yield make_session_factory(engine)
-    engine.dispose()
-
-
-def new_device(sessions) -> int:
-    with sessions() as session:
-        device = Device(name=f"arm-{uuid.uuid4().hex[:8]}", sensor_spec_name="custom", sensors=[],
-                        engine_profile={}, ingest_token_sha256=uuid.uuid4().hex)
-        session.add(device)
-        session.commit()
-        return device.id
+def sessions(migrated_engine):
+    return make_session_factory(migrated_engine)
 
 
 def rows(device_id: int, seqs) -> list[dict]:
@@ -47,7 +32,7 @@ def stored(sessions, device_id: int) -> list[int]:
 
 
 def test_appends_of_many_tasks_are_committed_together_and_each_is_told(sessions):
-    device_ids = [new_device(sessions) for _ in range(4)]
+    device_ids = [add_bare_device(sessions) for _ in range(4)]
     committed: list[set[int]] = []
     writer = ReadingLogWriter(sessions, max_batch_rows=1000, on_committed=committed.append, gather_seconds=0.05)
     writer.start()
@@ -68,7 +53,7 @@ def test_appends_of_many_tasks_are_committed_together_and_each_is_told(sessions)
 
 
 def test_stop_commits_what_was_queued_and_a_later_append_is_refused_at_once(sessions):
-    device_id = new_device(sessions)
+    device_id = add_bare_device(sessions)
     writer = ReadingLogWriter(sessions, max_batch_rows=1000, on_committed=lambda _ids: None)
 
     async def run():
@@ -84,7 +69,7 @@ def test_stop_commits_what_was_queued_and_a_later_append_is_refused_at_once(sess
 
 
 def test_a_bad_append_fails_alone(sessions):
-    device_id = new_device(sessions)
+    device_id = add_bare_device(sessions)
     writer = ReadingLogWriter(sessions, max_batch_rows=1000, on_committed=lambda _ids: None, gather_seconds=0.05)
     writer.start()
 

@@ -11,22 +11,17 @@ import pytest
 from sqlalchemy import insert
 
 from app.alerts.watcher import check_no_data, last_readings
-from app.config import Settings
-from app.database import make_engine, make_session_factory
+from app.database import make_session_factory
 from app.devices.models import Device
 from app.ingest.models import Reading
-from app.migrations import upgrade
 from bench.no_data import one_query_per_device
 
 T0 = datetime(2026, 3, 1, 12, 0, tzinfo=timezone.utc)
 
 
 @pytest.fixture(scope="module")
-def db(database_url, tmp_path_factory):
-    upgrade(database_url)
-    engine = make_engine(Settings(database_url=database_url, data_dir=tmp_path_factory.mktemp("data")))
-    yield make_session_factory(engine)
-    engine.dispose()
+def db(migrated_engine):
+    return make_session_factory(migrated_engine)
 
 
 def new_devices(db, n: int) -> list[int]:
