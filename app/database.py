@@ -69,6 +69,15 @@ def make_engine(settings: Settings) -> Engine:
             cursor.execute("PRAGMA foreign_keys=ON")
             cursor.close()
 
+        # A group commit's rows go in INSERT ... VALUES (...), (...) statements (SQLAlchemy's
+        # "insertmanyvalues", up to 1,000 rows each, bind processing as before) instead of the DBAPI's
+        # executemany: sqlite3 gives the interpreter up and takes it back for every row of an
+        # executemany, and beside a thread that computes (a learner; the server's event loop) each
+        # take waits its turn while the transaction holds the database's one write lock. Measured
+        # (bench/group_commit.py, 100 rows, interleaved with executemany in one process): beside a
+        # learning thread 0.74-0.78x the wall time (median), 0.82-0.85x (p90); alone 0.9x.
+        # Set before any statement is compiled (the compiled form caches it).
+        engine.dialect.use_insertmanyvalues_wo_returning = True
         return engine
     # One connection per learner thread at most, plus the log writer and the requests.
     return create_engine(url, pool_size=10, max_overflow=40, pool_pre_ping=True)

@@ -416,5 +416,8 @@ def test_restart_past_a_broken_chain_replays_and_starts_a_new_chain(server, mpl_
     stream_frames(server, device["id"], token, frames[360:])
     model = server.wait_learned(device["id"], frames[-1].seq)
     assert model["state_sha256"] == reference_run(device, frames).digest()
-    after = [row for row in stored_checkpoints(server.database_url, device["id"]) if row[0] > before[-1][0]]
-    assert after and after[0][2] == "full", after  # after a fallback the next checkpoint starts a chain
+    # The learner's next checkpoint comes after the chunk that made it due, so after the model shows
+    # the readings learned (a loaded machine once looked before it was written).
+    rows = wait_for_checkpoints(server, device["id"], lambda rows: rows[-1][0] > before[-1][0])
+    after = [row for row in rows if row[0] > before[-1][0]]
+    assert after[0][2] == "full", after  # after a fallback the next checkpoint starts a chain

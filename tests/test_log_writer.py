@@ -8,7 +8,7 @@ import asyncio
 
 import numpy as np
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import event, func, insert, select
 
 from app.database import make_session_factory, utc_now
 from app.ingest.models import VALUES_DTYPE, Reading
@@ -88,3 +88,27 @@ def test_a_bad_append_fails_alone(sessions):
     assert stored(sessions, device_id) == [0, 1, 2, 3]
     with sessions() as session:
         assert session.scalar(select(func.count()).select_from(Reading).where(Reading.device_id == device_id)) == 4
+
+
+def test_on_sqlite_a_group_commit_is_one_multi_row_statement(migrated_engine, sessions):
+    """SQLite: many rows in one INSERT ... VALUES (...), (...) (app.database.make_engine), not an
+    executemany that gives the interpreter up and takes it back per row under the write lock.
+    Postgres keeps psycopg's executemany."""
+    device_id = add_bare_device(sessions)
+    statements = []
+
+    def seen(_connection, _cursor, statement, parameters, _context, executemany):
+        if statement.startswith("INSERT INTO readings"):
+            statements.append((statement.count("(?, ?, ?, ?, ?)") + statement.count("%(") // 5, executemany))
+
+    event.listen(migrated_engine, "before_cursor_execute", seen)
+    try:
+        with migrated_engine.begin() as connection:
+            connection.execute(insert(Reading.__table__), rows(device_id, range(7)))
+    finally:
+        event.remove(migrated_engine, "before_cursor_execute", seen)
+    assert stored(sessions, device_id) == list(range(7))
+    if migrated_engine.dialect.name == "sqlite":
+        assert [count for count, _ in statements] == [7]  # one statement, every row in it
+    else:
+        assert statements == [(statements[0][0], True)] and len(statements) == 1  # one executemany
