@@ -13,7 +13,7 @@ processes' writers (the acknowledgements) wait for.
 
 Prints the wall milliseconds of a commit (median, p90, max over ``--commits``) alone and beside a
 thread learning ``--devices`` monitors round-robin (``HordeMonitor.learn``, the default engine),
-each way, and the ratios (multi-VALUES / executemany).
+each way, and the ratios (multi-VALUES / executemany); and the committing thread's CPU per row alone.
 """
 
 from __future__ import annotations
@@ -53,14 +53,16 @@ class Committer:
     def __init__(self, engine, device_id: int, first_seq: int, rows: int):
         self.engine, self.device_id, self.seq, self.rows = engine, device_id, first_seq, rows
         self.values = np.zeros(len(MPL_SENSORS)).tobytes()
+        self.cpu_seconds = 0.0  # this thread's CPU in the commits, rows built before
 
     def commit_ms(self) -> float:
         rows = [{"device_id": self.device_id, "seq": self.seq + i, "t": 0.25 * (self.seq + i), "values": self.values}
                 for i in range(self.rows)]
         self.seq += self.rows
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), time.thread_time()
         with self.engine.begin() as connection:
             connection.execute(INSERT, rows)
+        self.cpu_seconds += time.thread_time() - cpu
         return (time.perf_counter() - started) * 1e3
 
 
@@ -104,6 +106,8 @@ def main() -> None:
         committers = {"executemany": Committer(baseline, device_id, 0, args.rows),
                       "multi-VALUES": Committer(multi, device_id, span, args.rows)}
         alone = measure(committers, args.commits)
+        cpu_per_row = {name: 1e6 * committer.cpu_seconds / (args.commits * args.rows)
+                       for name, committer in committers.items()}
 
         sensors = [{"name": spec.name, "low": spec.low, "high": spec.high} for spec in MPL_SENSORS]
         stream = MPLSession(duration_s=600.0, seed=11).generate()
@@ -132,6 +136,8 @@ def main() -> None:
             line = "   ".join(f"{name} {m:.2f} / {p:.2f} / {x:.1f}" for name, (m, p, x) in cells.items())
             base, new = cells["executemany"], cells["multi-VALUES"]
             print(f"  {condition}: {line}   ratio median {new[0] / base[0]:.2f}x, p90 {new[1] / base[1]:.2f}x")
+        print(f"  CPU per row alone: executemany {cpu_per_row['executemany']:.1f} us, multi-VALUES "
+              f"{cpu_per_row['multi-VALUES']:.1f} us ({cpu_per_row['multi-VALUES'] / cpu_per_row['executemany']:.2f}x)")
         multi.dispose()
         baseline.dispose()
     finally:
