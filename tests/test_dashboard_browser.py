@@ -275,8 +275,11 @@ def test_dashboard_in_a_browser(server, browser):
         # --- the fault: the elbow's four sensors break, from the next streamed frame on
         fault_seq = streamer.inject(lambda start: Broken.relative_to_range("elbow", start=start, seed=11))
         with server.http() as http:
-            assert http.get("/api/alerts", params={"device_id": device_id}).json()["total"] == 0, \
-                "an alert opened before the fault (a false alarm): see server_env"
+            before_fault = http.get("/api/alerts", params={"device_id": device_id}).json()
+            # The alerts themselves in the message: a false alarm here was seen once under a full -n 2 run
+            # (3 alerts), never alone; which detector and sensor it was is what to look at.
+            assert before_fault["total"] == 0, \
+                f"an alert opened before the fault (a false alarm): see server_env; {before_fault}"
 
         # --- wait for the alert to show on the device page, pushed by the live feed (no reload)
         # The elbow's alert (the detector may name other sensors too: this test is about the page).
