@@ -75,7 +75,7 @@ def make_engine(settings: Settings) -> Engine:
         # executemany, and beside a thread that computes (a learner; the server's event loop) each
         # take waits its turn while the transaction holds the database's one write lock. Measured
         # (bench/group_commit.py, 100 rows, interleaved with executemany in one process): beside a
-        # learning thread 0.74-0.78x the wall time (median), 0.82-0.85x (p90); alone 0.9x.
+        # learning thread 0.65-0.78x the wall time (median), 0.66-0.85x (p90); alone 0.9x.
         # Set before any statement is compiled (the compiled form caches it).
         engine.dialect.use_insertmanyvalues_wo_returning = True
         return engine

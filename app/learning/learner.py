@@ -28,9 +28,9 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
    model; it keeps a hundred threads from all asking for the interpreter at once, which made
    every chunk wait 25 to 30 x its CPU time and a learner holding SQLite's write lock wait with
    it. A learner reads its chunk in its slot, through the pool's :class:`app.learning.reader.LogReader`
-   (one of its own if built alone): one statement for it and every learner waiting for a slot meanwhile, which then find their
-   rows read (each the rows a read of its own gave at that moment). It gives its slot up while it
-   waits for a group commit.
+   (one of its own if built alone): one statement for it and every learner waiting for a slot
+   meanwhile, which then find their rows read (each the rows a read of its own gave at that
+   moment). It gives its slot up while it waits for a group commit.
 8. A request (:meth:`DeviceLearner.request`) is either run by the learner's thread or failed at
    once, never left waiting for its caller's timeout: ``request`` puts it on the queue under
    ``_requests_lock``, and the thread's last act (stopped, fenced or failed alike) takes the same
