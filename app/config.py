@@ -292,8 +292,8 @@ class Settings(EngineSettings):
     )
     log_gather_seconds: float = _finite(
         0.005, ge=0, le=1.0,
-        description="While readings keep arriving (the last group commit of the log held more than one "
-        "message), the log writer waits up to this long for more before it commits: a commit's CPU is mostly "
+        description="While messages arrive faster than one per this long (the rate over the last group "
+        "commit), the log writer waits up to this long for more before it commits: a commit's CPU is mostly "
         "per commit (SQLite here: 165 us for one row, 20 us a row at ten). A lone device's reading is "
         "committed at once. 0: never wait.")
     # Per-device limits (helper C, hardening). A device over its rate gets an error frame

@@ -112,3 +112,43 @@ def test_on_sqlite_a_group_commit_is_one_multi_row_statement(migrated_engine, se
         assert [count for count, _ in statements] == [7]  # one statement, every row in it
     else:
         assert statements == [(statements[0][0], True)] and len(statements) == 1  # one executemany
+
+
+def test_a_steady_stream_of_one_reading_messages_shares_commits_and_a_lone_device_waits_for_none(sessions):
+    """Many devices' messages arrive one at a time, spread out (100 a second here): each commit finds
+    about one waiting, so a writer that waited for more only after a commit of several never waited
+    and committed every message alone. It waits while messages come faster than one per gather time,
+    and not for a lone device's."""
+    device_ids = [add_bare_device(sessions) for _ in range(20)]
+    gather = 0.05
+    writer = ReadingLogWriter(sessions, max_batch_rows=1000, on_committed=lambda _ids: None, gather_seconds=gather)
+    writer.start()
+
+    async def spread(n_messages: int, every: float, first_seq: int) -> list[float]:
+        waits, started = [], asyncio.get_running_loop().time()
+
+        async def one(k: int) -> None:
+            await asyncio.sleep(max(0.0, started + k * every - asyncio.get_running_loop().time()))
+            device_id = device_ids[k % len(device_ids)]
+            sent = asyncio.get_running_loop().time()
+            await writer.append(device_id, rows(device_id, [first_seq + k]))
+            waits.append(asyncio.get_running_loop().time() - sent)
+
+        await asyncio.gather(*(one(k) for k in range(n_messages)))
+        return waits
+
+    try:
+        asyncio.run(spread(200, 0.01, 0))  # 100 messages a second: five per gather time
+        assert writer.appends == 200
+        assert writer.appends / writer.commits >= 2, (writer.commits, writer.appends)
+        commits_before = writer.commits
+        lone = asyncio.run(spread(5, 0.6, 1000))  # one message every 0.6 s: fewer than one per gather time
+        assert writer.commits - commits_before == 5
+        # Committed at once, not after a gather's wait; the rate is that of the last commit, so the
+        # second message may still wait once (the first one's commit came just after the stream's).
+        assert max(lone[2:]) < gather, lone
+    finally:
+        writer.stop()
+    for index, device_id in enumerate(device_ids):
+        assert stored(sessions, device_id) == [k for k in range(200) if k % 20 == index] + \
+            [1000 + k for k in range(5) if k % 20 == index]

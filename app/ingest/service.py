@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -84,7 +85,10 @@ class ReadingLogWriter(BatchThread):
                  on_committed: Callable[[set[int]], None], gather_seconds: float = 0.0):
         super().__init__("readings-log-writer", gather_seconds, max_batch_rows)
         self.session_factory = session_factory
-        self._last_batch_appends = 0
+        self._last_batch_started: float | None = None
+        self.appends_per_second = 0.0  # over the last batch: its appends / the time since the one before
+        self.commits = 0
+        self.appends = 0
         self.on_committed = on_committed
         self._connection = None  # the writer thread's own, opened at its first commit
 
@@ -103,14 +107,22 @@ class ReadingLogWriter(BatchThread):
 
     def _gather_seconds(self) -> float:
         # A commit's CPU is mostly per commit, not per row (SQLite, this machine: 165 us for one
-        # row, 20 us a row at ten): while appends keep coming (the last commit took more than one)
-        # wait a moment for more; a lone device's append is committed at once.
-        return self.gather_seconds if self._last_batch_appends > 1 else 0.0
+        # row, 20 us a row at ten). Wait for more only while appends arrive faster than one per
+        # gather time: a lone device's append is committed at once. Not "while the last commit
+        # held more than one": many devices' messages arrive one at a time, about a millisecond
+        # apart at 250 devices, so each commit found one waiting and the log writer committed
+        # every reading alone (its CPU per reading was that of a one-row commit, 170 us).
+        return self.gather_seconds if self.appends_per_second * self.gather_seconds >= 1.0 else 0.0
 
     _size = staticmethod(_rows_of)
 
     def _do(self, batch: list[_PendingAppend]) -> None:
-        self._last_batch_appends = len(batch)
+        started = time.monotonic()
+        if self._last_batch_started is not None:
+            self.appends_per_second = len(batch) / max(started - self._last_batch_started, 1e-6)
+        self._last_batch_started = started
+        self.commits += 1
+        self.appends += len(batch)
         self._commit(batch)
 
     def _commit(self, batch: list[_PendingAppend]) -> None:
