@@ -443,3 +443,33 @@ def test_the_gather_settings_are_bounded_and_a_bad_one_is_refused_naming_its_var
     for value in accepted:
         monkeypatch.setenv(variable, value)
         assert getattr(Settings(_env_file=None), field) == float(value)
+
+
+def test_a_chunk_slot_is_given_up_for_the_group_commit_and_taken_again_only_when_asked():
+    """app.learning.learner.ChunkSlot: one acquisition per chunk, none after the group commit
+    unless a checkpoint is due (learner invariant 7)."""
+    import threading
+
+    from app.learning.learner import ChunkSlot
+
+    semaphore = threading.Semaphore(1)
+    with ChunkSlot(semaphore) as slot:
+        assert slot.held and not semaphore.acquire(blocking=False)  # taken on entry
+        slot.give_up()
+        assert not slot.held and semaphore.acquire(blocking=False)  # free for another learner
+        semaphore.release()
+        slot.give_up()  # twice: still released once
+        assert semaphore.acquire(blocking=False)
+        semaphore.release()
+    assert semaphore.acquire(blocking=False)  # exit after a give-up releases nothing more
+    semaphore.release()
+    with ChunkSlot(semaphore) as slot:
+        slot.give_up()
+        slot.take()  # a checkpoint due: taken again
+        assert slot.held and not semaphore.acquire(blocking=False)
+    assert semaphore.acquire(blocking=False)  # and released on exit
+    semaphore.release()
+    with ChunkSlot(None) as slot:  # no bound: nothing to take
+        slot.take()
+        slot.give_up()
+        assert not slot.held

@@ -30,7 +30,8 @@ Ordering, which is what makes a restart bit-identical to a run that never stoppe
    it. A learner reads its chunk in its slot, through the pool's :class:`app.learning.reader.LogReader`
    (one of its own if built alone): one statement for it and every learner waiting for a slot
    meanwhile, which then find their rows read (each the rows a read of its own gave at that
-   moment). It gives its slot up while it waits for a group commit.
+   moment). It gives its slot up while it waits for a group commit, and takes one again only for a
+   checkpoint due by steps (:class:`ChunkSlot`).
 8. A request (:meth:`DeviceLearner.request`) is either run by the learner's thread or failed at
    once, never left waiting for its caller's timeout: ``request`` puts it on the queue under
    ``_requests_lock``, and the thread's last act (stopped, fenced or failed alike) takes the same
@@ -49,7 +50,6 @@ every checkpoint.
 from __future__ import annotations
 
 import concurrent.futures
-import contextlib
 import logging
 import queue
 import threading
@@ -102,6 +102,36 @@ class ModelSnapshot:
     max_gap_s: float | None = None
     sample_period_s: float | None = None
     gap_limit_s: float | None = None
+
+
+class ChunkSlot:
+    """A learner's hold on one of its pool's chunk slots (invariant 7) for one chunk: taken on entry,
+    given up (:meth:`give_up`) while the chunk's derived rows wait for their group commit, and taken
+    again (:meth:`take`) only for a checkpoint due by steps; released on exit if held. Taking it back
+    after every group commit, to leave it at once, made each learner queue twice per chunk behind
+    every other learner waiting (a semaphore acquisition and a thread wake-up more per chunk).
+    ``slots`` None: no bound, nothing is taken."""
+
+    def __init__(self, slots: threading.Semaphore | None):
+        self.slots = slots
+        self.held = False
+
+    def __enter__(self) -> "ChunkSlot":
+        self.take()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.give_up()
+
+    def take(self) -> None:
+        if self.slots is not None and not self.held:
+            self.slots.acquire()
+            self.held = True
+
+    def give_up(self) -> None:
+        if self.held:
+            self.slots.release()
+            self.held = False
 
 
 class DeviceLearner:
@@ -317,25 +347,6 @@ class DeviceLearner:
         time.sleep(1.0)
         self._restore_when_database_answers()
 
-    def _chunk_slot(self):
-        """One of the pool's chunk slots (invariant 7), held while the ``with`` block runs."""
-        return self.chunk_slots if self.chunk_slots is not None else contextlib.nullcontext()
-
-    @contextlib.contextmanager
-    def _slot_given_up(self):
-        """Give this learner's chunk slot up while the block waits, and take one again after.
-
-        Only called inside ``_learn_chunk``, which runs inside ``_chunk_slot``: the slot is held here.
-        """
-        if self.chunk_slots is None:
-            yield
-            return
-        self.chunk_slots.release()
-        try:
-            yield
-        finally:
-            self.chunk_slots.acquire()
-
     def _check_fence(self, session: Session) -> None:
         if self.fence is not None:
             self.fence(session)
@@ -387,13 +398,16 @@ class DeviceLearner:
         limit = self.settings.learn_chunk_readings
         want = self.log_reader.want(self.device_id, after, limit)  # before the wait: read with the others'
         try:
-            with self._chunk_slot():
-                return self._learn_chunk(self.log_reader.take(want))
+            with ChunkSlot(self.chunk_slots) as slot:
+                return self._learn_chunk(self.log_reader.take(want), slot)
         finally:
             self.log_reader.forget(want)
 
-    def _learn_chunk(self, rows: list) -> str | None:
-        """Learn ``rows``, the next chunk of the log: None if there were none, "full" if the chunk was full."""
+    def _learn_chunk(self, rows: list, slot: ChunkSlot | None = None) -> str | None:
+        """Learn ``rows``, the next chunk of the log: None if there were none, "full" if the chunk was full.
+
+        ``slot``: this chunk's hold on a chunk slot (invariant 7), given up for the group commit."""
+        slot = slot if slot is not None else ChunkSlot(None)
         monitor, pipeline = self.monitor, self.monitor.pipeline
         learn_started = clock()
         if not rows:
@@ -452,9 +466,9 @@ class DeviceLearner:
                 # Committed with the other learners' derived writes (app.learning.derived), fenced per device.
                 # Not in a chunk slot meanwhile: the group commit waits up to the gather time for the
                 # other learners' chunks, which need the slots to come.
-                with self._slot_given_up():
-                    transitions = self.derived_writer.submit(self.fence, write_judged if judged else None,
-                                                             len(rows), predictions, snapshots)
+                slot.give_up()
+                transitions = self.derived_writer.submit(self.fence, write_judged if judged else None,
+                                                         len(rows), predictions, snapshots)
             else:
                 writing = clock()
                 with self.session_factory() as session:
@@ -465,7 +479,9 @@ class DeviceLearner:
                 STAGES.since("derived", writing, len(rows))
         if transitions and self.on_alert_transitions is not None:
             self.on_alert_transitions(transitions)
-        self._checkpoint_if_due(by_time=False)
+        if self._checkpoint_due(by_time=False):
+            slot.take()  # a checkpoint due by steps is written in a slot, as the chunk was learned
+            self._write_checkpoint()
         return "full" if len(rows) == self.settings.learn_chunk_readings else "partial"
 
     # ------------------------------------------------------------------ baseline requests
@@ -520,15 +536,16 @@ class DeviceLearner:
         self._write_checkpoint()
 
     # ------------------------------------------------------------ checkpoints, pruning
-    def _checkpoint_if_due(self, by_time: bool) -> None:
+    def _checkpoint_due(self, by_time: bool) -> bool:
         progressed = self.steps - self._last_checkpoint_steps
         if progressed <= 0:
-            return
+            return False
         due_by_steps = progressed >= self.settings.checkpoint_every_steps
-        due_by_time = by_time and (
-            time.monotonic() - self._last_checkpoint_time >= self.settings.checkpoint_every_seconds
-        )
-        if due_by_steps or due_by_time:
+        return due_by_steps or (by_time and (
+            time.monotonic() - self._last_checkpoint_time >= self.settings.checkpoint_every_seconds))
+
+    def _checkpoint_if_due(self, by_time: bool) -> None:
+        if self._checkpoint_due(by_time):
             self._write_checkpoint()
 
     def _serve_requests(self) -> None:
