@@ -109,9 +109,9 @@ class ReadingLogWriter(BatchThread):
         # A commit's CPU is mostly per commit, not per row (SQLite, this machine: 165 us for one
         # row, 20 us a row at ten). Wait for more only while appends arrive faster than one per
         # gather time: a lone device's append is committed at once. Not "while the last commit
-        # held more than one": many devices' messages arrive one at a time, about a millisecond
-        # apart at 250 devices, so each commit found one waiting and the log writer committed
-        # every reading alone (its CPU per reading was that of a one-row commit, 170 us).
+        # held more than one": many devices' messages arrive one at a time, 5 ms apart at 50
+        # devices, so each commit found one waiting and every reading was committed alone
+        # (bench/log_gather.py: 1.01 messages per commit under that rule, 1.47 under this one).
         return self.gather_seconds if self.appends_per_second * self.gather_seconds >= 1.0 else 0.0
 
     _size = staticmethod(_rows_of)

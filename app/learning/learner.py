@@ -403,11 +403,10 @@ class DeviceLearner:
         finally:
             self.log_reader.forget(want)
 
-    def _learn_chunk(self, rows: list, slot: ChunkSlot | None = None) -> str | None:
+    def _learn_chunk(self, rows: list, slot: ChunkSlot) -> str | None:
         """Learn ``rows``, the next chunk of the log: None if there were none, "full" if the chunk was full.
 
         ``slot``: this chunk's hold on a chunk slot (invariant 7), given up for the group commit."""
-        slot = slot if slot is not None else ChunkSlot(None)
         monitor, pipeline = self.monitor, self.monitor.pipeline
         learn_started = clock()
         if not rows:
