@@ -125,3 +125,38 @@ def test_after_stop_a_write_commits_on_its_own(sessions):
     with pytest.raises(LeaseLost):
         writer.submit(Fence(device, "w1", epochs[device] + 7), None, 1, rows(device, [6]), [])
     assert predictions_of(sessions, device) == [5]
+
+
+def test_while_the_quiet_is_held_no_shared_transaction_opens_and_learners_wait_for_its_end(sessions):
+    """The worker's lease poll holds the quiet around its write transaction (SQLite): the derived
+    writer opens none meanwhile, and a learner's wait_quiet returns only once it is let go."""
+    (device,) = add_devices(sessions, 1)
+    epochs = claim_all(sessions, "w1", 1)
+    writer = DerivedWriter(sessions, gather_seconds=0.0)
+    writer.start()
+    let_go = threading.Event()
+    waited, submitted = [], []
+    try:
+        with writer.quiet():
+            learner = threading.Thread(target=lambda: (writer.wait_quiet(timeout=60), waited.append(let_go.is_set())))
+            submitter = threading.Thread(target=lambda: submitted.append(
+                writer.submit(Fence(device, "w1", epochs[device]), None, 1, rows(device, [3]), [])))
+            learner.start()
+            submitter.start()
+            submitter.join(0.5)
+            assert learner.is_alive() and submitter.is_alive()  # both held
+            assert predictions_of(sessions, device) == []  # nothing committed while the quiet is held
+            let_go.set()
+        learner.join(30)
+        submitter.join(30)
+        assert waited == [True] and submitted == [None]
+        assert predictions_of(sessions, device) == [3]
+        writer.wait_quiet(timeout=60)  # nothing held: at once
+        with writer.quiet():  # held past a learner's timeout: it goes on anyway
+            timed_out = threading.Thread(target=writer.wait_quiet, kwargs={"timeout": 0.05})
+            timed_out.start()
+            timed_out.join(30)
+            assert not timed_out.is_alive()
+    finally:
+        let_go.set()
+        writer.stop()

@@ -33,6 +33,7 @@ the server's log writer notifies only its own process's learners.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import faulthandler
 import gc
 import logging
@@ -52,7 +53,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.alerts.silences import SilenceFilter
 from app.alerts.webhooks import WebhookNotifier
 from app.config import Settings
-from app.database import make_engine, make_session_factory
+from app.database import make_engine, make_session_factory, write_gate
 from app.devices.models import Device
 from app.errors import ServiceError
 from app.fleet import service
@@ -91,6 +92,7 @@ class FleetWorker:
                 dbapi_connection.commit()
 
         self.session_factory: sessionmaker[Session] = make_session_factory(self.engine)
+        self.write_gate = write_gate(self.engine)  # SQLite's, around the lease poll's write transaction
         # Alert notifications of this worker's learners; the repeats of firing alerts are the
         # server's (it reads them from the database), so none here.
         self.notifier = WebhookNotifier.from_settings(settings)
@@ -120,7 +122,14 @@ class FleetWorker:
     def step(self) -> None:
         """Renew, drop what was lost, then claim up to (or hand back down to) the fair share."""
         settings = self.settings
-        with self.session_factory() as session:
+        # On SQLite the one write transaction of the poll holds the database's write lock, which the
+        # server's log writer needs for every acknowledgement: it goes through the write gate (queued in
+        # the kernel beside the log writer and the derived writer, not in SQLite's busy sleeps), with
+        # this process's learners held before their next chunk meanwhile (the derived writer's quiet)
+        # so that its statements are not kept waiting for the interpreter. Measured: 100 to 190 ms of
+        # wall time for 20 to 30 ms of CPU each second, ungated, at 400 devices; at times 0.8 to 1.8 s.
+        quiet = self.pool.derived_writer.quiet() if self.engine.dialect.name == "sqlite" else contextlib.nullcontext()
+        with quiet, self.write_gate, self.session_factory() as session:
             now = service.database_now(session)
             service.ensure_leases(session)
             lost = service.renew(session, self.worker_id, self.held, now, settings.lease_seconds)

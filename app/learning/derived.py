@@ -22,8 +22,9 @@ is its own.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import logging
-import time
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -56,7 +57,9 @@ class DerivedWriter(BatchThread):
     def __init__(self, session_factory: sessionmaker[Session], gather_seconds: float, max_batch: int = 1000):
         super().__init__("derived-writer", gather_seconds, max_batch)
         self.session_factory = session_factory
-        self._busy = False  # True while a shared transaction is open
+        # Held while a shared transaction is open (and by anyone else in this process who holds the
+        # database's write lock and wants the learners quiet meanwhile: quiet()).
+        self._quiet = threading.Lock()
         self._connection = None  # the writer thread's own (see _session)
         self.commits = 0
         self.writes = 0
@@ -87,19 +90,27 @@ class DerivedWriter(BatchThread):
         log writer of the server needs for every acknowledgement); each of its statements gives
         the GIL up and must win it back from every learner thread that is computing, so with a
         hundred of them it held the lock for most of each second. Learners that start no chunk
-        meanwhile leave the GIL to it (one in the middle of a chunk finishes it)."""
-        deadline = None
-        while self._busy:  # a plain flag and short sleeps: an Event's lock, taken by a hundred
-            # waiters at each set(), was contended enough to be half the writer's time
-            if deadline is None:
-                deadline = time.monotonic() + timeout
-            elif time.monotonic() >= deadline:
-                return
-            time.sleep(0.002)
+        meanwhile leave the GIL to it (one in the middle of a chunk finishes it).
+
+        The waiters block on a lock, which the writer releases at the end of its transaction: each
+        takes it and lets it go at once, so they go on one by one, after the commit, and ask for
+        nothing while they wait. A flag polled in 2 ms sleeps (before) woke each waiting learner 500
+        times a second to ask for the GIL while the writer held the write lock; an Event woke them all
+        at once at every set(). Measured together with the lease poll's quiet and gate and the worker's
+        switch interval (see README, stop 22): SQLite, one worker, 400 devices."""
+        if self._quiet.acquire(timeout=timeout):
+            self._quiet.release()
+
+    @contextlib.contextmanager
+    def quiet(self):
+        """Hold the learners before their next chunk (:meth:`wait_quiet`) while the caller holds the
+        write lock: the worker's lease transaction (:meth:`app.fleet.worker.FleetWorker.step`)."""
+        with self._quiet:
+            yield
 
     def _do(self, batch: list[_Write]) -> None:
         started = clock()
-        self._busy = True
+        self._quiet.acquire()
         try:
             results = self._together(batch)
         except Exception as error:
@@ -112,7 +123,7 @@ class DerivedWriter(BatchThread):
                          type(error).__name__, error)
                 results = [self._alone(write) for write in batch]
         finally:
-            self._busy = False
+            self._quiet.release()
         self.commits += 1
         self.writes += len(batch)
         STAGES.since("derived", started, sum(write.readings for write in batch))
