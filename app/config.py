@@ -260,6 +260,11 @@ class Settings(EngineSettings):
     gil_switch_interval_s: float = _finite(
         0.0005, gt=0, le=1.0, description="sys.setswitchinterval of the server (Python's default: 0.005). "
         "At most 1.")
+    worker_gil_switch_interval_s: float = _finite(
+        0.005, gt=0, le=1.0, description="sys.setswitchinterval of a worker (hordewatch worker, and the local "
+        "workers of serve). Every thread waiting for the interpreter wakes once per interval: with a worker's "
+        "hundreds of learner threads, the server's 0.0005 starved the thread holding the interpreter (a "
+        "collection, a write transaction) for seconds. At most 1.")
 
     # --- input limits ------------------------------------------------------------------
     # 4 MiB: a JSON batch of max_frames_per_message (1,000) full-precision readings of the MPL's

@@ -204,6 +204,7 @@ WAITS = {
     "webhook_timeout_seconds": [_socket_timeout, lambda s: _thread_timeout(s + 1.0)],
     # sys.setswitchinterval: takes whole microseconds (inf became 0 there, not an error)
     "gil_switch_interval_s": [],
+    "worker_gil_switch_interval_s": [],
 }
 
 
@@ -230,8 +231,9 @@ def test_the_largest_accepted_wait_is_one_its_use_takes(name):
         Settings(**companions, **{name: math.nextafter(largest, math.inf)})
 
 
-def test_the_largest_switch_interval_is_the_interpreters():
-    largest = upper_bound("gil_switch_interval_s")
+@pytest.mark.parametrize("name", ["gil_switch_interval_s", "worker_gil_switch_interval_s"])
+def test_the_largest_switch_interval_is_the_interpreters(name):
+    largest = upper_bound(name)
     before = sys.getswitchinterval()
     try:
         sys.setswitchinterval(largest)

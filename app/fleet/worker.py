@@ -256,10 +256,13 @@ class FleetWorker:
 
     # ------------------------------------------------------------------ the process
     def run(self) -> None:
-        # As in the server (app.runtime): many learner threads run numpy in short GIL-releasing
-        # calls; a short switch interval gives the GIL back sooner to the thread that holds the
-        # database's write lock (the derived writer), so that the lock is held for less time.
-        sys.setswitchinterval(self.settings.gil_switch_interval_s)
+        # Not the server's short switch interval: every thread waiting for the GIL wakes once per
+        # interval to ask for it, and a worker has a learner thread per device. At 0.5 ms, after any
+        # pause (a collection, a write transaction) the learners whose waits had ended meanwhile (50
+        # to 120 threads runnable at once, measured) woke 2,000 times a second each, and the thread
+        # holding the GIL got a core so seldom that a gen-2 collection of 150 ms of CPU took 1.4 to
+        # 1.6 s, with the derived writer's write gate held through it and the server's acks behind it.
+        sys.setswitchinterval(self.settings.worker_gil_switch_interval_s)
         warm_up_engine()
         self.notifier.start()
         if self.engine.dialect.name == "postgresql":
