@@ -3,7 +3,8 @@
 
 For each W (default 1 and 2) and each D it prints the acknowledged readings/s, ack latency
 p50/p99, frames never acknowledged, the learner lag at the end of the window (the largest
-over devices of readings stored but not yet learned, in seconds of readings) and the CPU use
+over devices of readings stored but not yet learned, in seconds of readings; the median over
+devices beside it) and the CPU use
 of the server, of the workers and of this process's simulated devices (the clients), and the
 load average (1 min) at the end of the window; "ok" means p99 ack <= 100 ms, nothing lost and a lag of at
 most 5 s (issue 13's bar). The last line per W is the most devices that were ok.
@@ -71,15 +72,17 @@ class Worker:
                 self.process.wait()
 
 
-def learner_lag(engine, device_ids: list[int]) -> int:
-    """The largest count over devices of readings stored but without a prediction yet."""
+def learner_lag(engine, device_ids: list[int]) -> tuple[int, float]:
+    """The largest and the median count over devices of readings stored but without a prediction yet
+    (the bar is the largest; the median beside it shows how evenly the learners keep up)."""
     with engine.connect() as connection:
         stored = dict(connection.execute(select(Reading.device_id, func.max(Reading.seq))
                                          .where(Reading.device_id.in_(device_ids)).group_by(Reading.device_id)).all())
         learned = dict(connection.execute(select(Prediction.device_id, func.max(Prediction.seq))
                                           .where(Prediction.device_id.in_(device_ids))
                                           .group_by(Prediction.device_id)).all())
-    return max((top - learned.get(device_id, -1) for device_id, top in stored.items()), default=0)
+    lags = [top - learned.get(device_id, -1) for device_id, top in stored.items()] or [0]
+    return max(lags), statistics.median(lags)
 
 
 def all_leased(engine, n: int, n_workers: int = 1) -> bool:
@@ -126,7 +129,7 @@ async def run_level(server, workers, engine, devices, seconds: float, rate_hz: f
     own = os.times()
     clients_cpu = (own.user + own.system - own_before.user - own_before.system) / wall
     cpu = [(ingest.cpu_seconds(pid) - before) / wall for pid, before in zip(pids, cpu_before)]
-    lag = await asyncio.to_thread(learner_lag, engine, [d.device_id for d in devices])
+    lag, median_lag = await asyncio.to_thread(learner_lag, engine, [d.device_id for d in devices])
     _, acked_total = await ingest.settled_acks(devices)
     latencies = [s for d, first in zip(devices, first_ack) for s in d.client.stats.ack_latencies_s[first:]]
     acked = len(latencies)  # one frame per message: the window's acknowledged frames
@@ -135,14 +138,14 @@ async def run_level(server, workers, engine, devices, seconds: float, rate_hz: f
             "p50": statistics.median(latencies) if latencies else float("nan"),
             "p99": float(np.percentile(latencies, 99)) if latencies else float("nan"),
             "lost": sum(sent) - acked_total, "errors": sum(len(d.client.stats.errors) for d in devices),
-            "lag_s": lag / rate_hz, "cpu_server": cpu[0], "cpu_workers": sum(cpu[1:]), "cpu_clients": clients_cpu,
+            "lag_s": lag / rate_hz, "median_lag_s": median_lag / rate_hz, "cpu_server": cpu[0], "cpu_workers": sum(cpu[1:]), "cpu_clients": clients_cpu,
             "load": os.getloadavg()[0]}
 
 
 def result_line(level: int, rate: float, result: dict, verdict: str) -> str:
     return (f"{level:>4} {level * rate:>9.0f} {result['sustained']:>8.1f} {result['p50'] * 1e3:>7.1f} "
             f"{result['p99'] * 1e3:>7.1f} {result['lost']:>5.0f} {result['errors']:>6.0f} {result['lag_s']:>6.1f} "
-            f"{result['cpu_server']:>7.0%} {result['cpu_workers']:>7.0%} {result['cpu_clients']:>7.0%} "
+            f"{result['median_lag_s']:>6.1f} {result['cpu_server']:>7.0%} {result['cpu_workers']:>7.0%} {result['cpu_clients']:>7.0%} "
             f"{result['load']:>5.1f}  {verdict}")
 
 
@@ -168,7 +171,7 @@ async def bench_workers(args, n_workers: int, stream) -> int:
           f"{args.warmup_seconds:.0f} s warm-up + {args.seconds:.0f} s per level at {args.rate:g} Hz; "
           f"cores {os.cpu_count()}", flush=True)
     print(f"{'D':>4} {'offered/s':>9} {'acked/s':>8} {'p50 ms':>7} {'p99 ms':>7} {'lost':>5} {'errors':>6} "
-          f"{'lag s':>6} {'cpu srv':>7} {'cpu wrk':>7} {'cpu cli':>7} {'load':>5}  verdict", flush=True)
+          f"{'lag s':>6} {'med s':>6} {'cpu srv':>7} {'cpu wrk':>7} {'cpu cli':>7} {'load':>5}  verdict", flush=True)
     try:
         for level in args.devices:
             while len(devices) < level:
