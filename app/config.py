@@ -143,7 +143,8 @@ class Settings(EngineSettings):
     database_url: str | None = Field(
         None,
         description="SQLAlchemy URL; default: sqlite:///<data_dir>/hordewatch.db. "
-        "Postgres: postgresql+psycopg://user@host/db.",
+        "Postgres: postgresql+psycopg://user@host/db (postgresql:// gets the psycopg driver). "
+        "An in-memory SQLite or another database is refused.",
     )
     sqlite_synchronous: Literal["OFF", "NORMAL", "FULL", "EXTRA"] = Field(
         "FULL",
@@ -472,6 +473,15 @@ class Settings(EngineSettings):
                 raise ValueError(f"webhook URL {url!r} is not an http:// or https:// URL")
         return urls
 
+    @field_validator("database_url")
+    @classmethod
+    def _check_database_url(cls, url: str | None) -> str | None:
+        # Refused here, not when the engine is made: an in-memory SQLite failed make_engine with a
+        # TypeError (and no worker process could share it), an uninstalled driver with a traceback.
+        if url is None or not url.strip():
+            return None
+        return database_url_problem_or_url(url)
+
     @field_validator("external_url")
     @classmethod
     def _check_external_url(cls, url: str | None) -> str | None:
@@ -556,6 +566,44 @@ class Settings(EngineSettings):
         # too large gets an error frame naming the problem; only a far larger one is cut by
         # the WebSocket layer itself (close 1009).
         return 4 * self.max_message_bytes
+
+
+#: The one Postgres driver the service installs (a URL without a driver is given it).
+POSTGRES_DRIVER = "postgresql+psycopg"
+
+
+def database_url_problem_or_url(url: str) -> str:
+    """``url`` as the service uses it (``postgresql://`` or ``postgres://`` get :data:`POSTGRES_DRIVER`),
+    or a :class:`PydanticCustomError` naming HORDEWATCH_DATABASE_URL and what is wrong (the password hidden)."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    variable = ENV_PREFIX + "DATABASE_URL"
+    expected = f"sqlite:///path/to/file.db or {POSTGRES_DRIVER}://user@host:5432/db"
+    try:
+        parsed = make_url(url)
+    except (ArgumentError, ValueError):
+        raise PydanticCustomError("database_url", "{variable}: not a database URL (expected {expected})",
+                                  {"variable": variable, "expected": expected}) from None
+    shown = repr(url if parsed.password is None else parsed.render_as_string(hide_password=True))
+
+    def refuse(problem: str):
+        raise PydanticCustomError("database_url", "{variable}: {problem} (got {shown})",
+                                  {"variable": variable, "problem": problem, "shown": shown})
+
+    backend, driver = parsed.get_backend_name(), parsed.drivername.partition("+")[2]
+    if backend == "sqlite":
+        if not parsed.database or parsed.database == ":memory:" or parsed.query.get("mode") == "memory":
+            refuse("an in-memory SQLite database cannot be shared by the server and its workers, nor survive a "
+                   "restart; give a file: sqlite:///path/to/file.db")
+        return url
+    if backend in ("postgresql", "postgres"):
+        if parsed.drivername == POSTGRES_DRIVER:
+            return url
+        if not driver:
+            return parsed.set(drivername=POSTGRES_DRIVER).render_as_string(hide_password=False)
+        refuse(f"the Postgres driver {driver!r} is not installed; use {POSTGRES_DRIVER}://")
+    refuse(f"hordewatch runs on SQLite or Postgres, not {backend!r} (expected {expected})")
 
 
 def describe_settings_error(error: ValidationError) -> str:

@@ -340,3 +340,46 @@ def test_a_histogram_range_that_cannot_bin_is_refused(low, high, bins, problem):
         Settings(_env_file=None, histogram_log10_min=low, histogram_log10_max=high, histogram_bins=bins)
     (line,) = describe_settings_error(error.value).splitlines()
     assert line.startswith(problem), line
+
+
+@pytest.mark.parametrize("url, problem", [
+    # make_engine failed on its pool arguments (TypeError), and no worker process could share it anyway
+    ("sqlite://", "in-memory SQLite"),
+    ("sqlite:///:memory:", "in-memory SQLite"),
+    ("mysql://hordewatch@db/hordewatch", "SQLite or Postgres"),
+    ("postgresql+psycopg2://postgres@127.0.0.1/test", "postgresql+psycopg"),  # not installed: a traceback at start
+    ("postgresql+asyncpg://postgres@127.0.0.1/test", "postgresql+psycopg"),
+    ("not a url", "not a database URL"),
+], ids=["sqlite-memory", "sqlite-memory-path", "mysql", "psycopg2", "asyncpg", "garbage"])
+def test_a_database_url_the_service_cannot_run_on_is_refused_naming_its_variable_and_the_problem(monkeypatch, url,
+                                                                                                   problem):
+    monkeypatch.setenv("HORDEWATCH_DATABASE_URL", url)
+    with pytest.raises(ValidationError, match="database_url") as error:
+        Settings(_env_file=None)
+    (line,) = describe_settings_error(error.value).splitlines()
+    assert line.startswith("HORDEWATCH_DATABASE_URL: ") and problem in line, line
+    assert url == "not a url" or line.endswith(f"(got {url!r})"), line  # what was given (no password here)
+
+
+def test_a_postgres_url_without_a_driver_gets_the_installed_one_and_sqlite_file_urls_are_kept(tmp_path):
+    from app.database import make_engine
+
+    for plain in ("postgresql://postgres@127.0.0.1:5432/test", "postgres://postgres@127.0.0.1:5432/test"):
+        settings = Settings(_env_file=None, database_url=plain)
+        assert settings.resolved_database_url == "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+    for kept in (f"sqlite:///{tmp_path / 'a.db'}", "postgresql+psycopg://u:p%40ss@db:5432/hordewatch?sslmode=require"):
+        assert Settings(_env_file=None, database_url=kept).resolved_database_url == kept
+    engine = make_engine(Settings(_env_file=None, database_url="postgresql://postgres@127.0.0.1:5432/test"))
+    assert engine.dialect.driver == "psycopg"  # built without importing psycopg2 (not installed)
+    engine.dispose()
+
+
+def test_a_refused_database_url_never_shows_its_password():
+    with pytest.raises(ValidationError) as error:
+        Settings(_env_file=None, database_url="mysql://hordewatch:s3cret-pw@db/hordewatch")
+    (line,) = describe_settings_error(error.value).splitlines()
+    assert "s3cret-pw" not in line and "hordewatch:***@db" in line, line
+    with pytest.raises(ValidationError) as error:
+        Settings(_env_file=None, database_url="postgresql//hordewatch:s3cret-pw@db/hordewatch")  # no scheme
+    (line,) = describe_settings_error(error.value).splitlines()
+    assert "s3cret-pw" not in line and line.startswith("HORDEWATCH_DATABASE_URL: not a database URL"), line
