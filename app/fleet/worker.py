@@ -53,7 +53,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.alerts.silences import SilenceFilter
 from app.alerts.webhooks import WebhookNotifier
 from app.config import Settings
-from app.database import make_engine, make_session_factory, write_gate
+from app.database import SqliteWriteGate, make_engine, make_session_factory, write_gate
 from app.devices.models import Device
 from app.errors import ServiceError
 from app.fleet import service
@@ -93,6 +93,8 @@ class FleetWorker:
 
         self.session_factory: sessionmaker[Session] = make_session_factory(self.engine)
         self.write_gate = write_gate(self.engine)  # SQLite's, around the lease poll's write transaction
+        # The learners are held quiet through that transaction exactly when it queues at a real gate.
+        self._quiet_for_lease_poll = isinstance(self.write_gate, SqliteWriteGate)
         # Alert notifications of this worker's learners; the repeats of firing alerts are the
         # server's (it reads them from the database), so none here.
         self.notifier = WebhookNotifier.from_settings(settings)
@@ -128,7 +130,7 @@ class FleetWorker:
         # this process's learners held before their next chunk meanwhile (the derived writer's quiet)
         # so that its statements are not kept waiting for the interpreter. Measured: 100 to 190 ms of
         # wall time for 20 to 30 ms of CPU each second, ungated, at 400 devices; at times 0.8 to 1.8 s.
-        quiet = self.pool.derived_writer.quiet() if self.engine.dialect.name == "sqlite" else contextlib.nullcontext()
+        quiet = self.pool.derived_writer.quiet() if self._quiet_for_lease_poll else contextlib.nullcontext()
         with quiet, self.write_gate, self.session_factory() as session:
             now = service.database_now(session)
             service.ensure_leases(session)
