@@ -197,8 +197,10 @@ class Settings(EngineSettings):
         "the log, with the reads of the learners waiting; learning it, writing what it derived); the others wait their turn. Python runs one thread at a "
         "time: a hundred learner threads all at once made each chunk take 25 to 30 x its CPU time and starved "
         "the database's write lock (bench/fleet.py, 100 devices, one worker, SQLite: p99 ack 531 ms at 0 against "
-        "35 ms at 2). 'auto' (the default): 1 for an engine profile of fewer than 10,000 prototypes, 2 from there "
-        "(learner_slots_for). Measured on this machine's two vCPUs: at the default 4,000 two learners at once cost "
+        "35 ms at 2). 'auto' (the default): 2 for an engine profile of 10,000 prototypes or more, 2 in a "
+        "`hordewatch worker` on Postgres, else 1 (learner_slots_for; Postgres, one worker, 400 devices: learner lag 1.2 "
+        "to 2.2 s with two against 5.5 to 13.2 s with one, the worker's CPU 82 to 87 % of a core against 68 to 71). "
+        "Measured on this machine's two vCPUs: at the default 4,000 two learners at once cost "
         "2.1 x the CPU per reading of one and learn 0.68 x as many readings per second (bench/reading.py); at "
         "the paper's 30,000 the compiled kernels are most of a reading and two run side by side (bench/fleet.py "
         "--paper, one worker, 60 devices: lag 13.8 s with 1, within 5 s with 2). 0: no bound.")
@@ -248,12 +250,14 @@ class Settings(EngineSettings):
         "baseline request waits for the worker holding the device's lease to take it before it is withdrawn "
         "(503; it never runs later). 30 s covers a dead worker's takeover (lease plus poll) and the new "
         "learner's restore on a loaded machine; at most 120, the wait for a taken request's answer.")
-    worker_niceness: int = Field(
-        0, ge=0, le=19, description="The CPU niceness a `hordewatch worker` process takes at start (at least "
-        "this; 0 (the default): the one it was started with). Where workers share cores with a server (local "
-        "workers, one host) a higher one lets the kernel run the server first: acknowledgements come sooner, "
-        "learning lags more (bench/fleet.py --binary at 10: SQLite, 2 workers, 300 devices p99 ack 54 ms against "
-        "109 ms at 0; 1 worker, learner lag 14.5 s against 4.5 s).")
+    worker_niceness: Annotated[int, Field(ge=0, le=19)] | Literal["auto"] = Field(
+        "auto", description="The CPU niceness a `hordewatch worker` process takes at start (at least this; 0: the "
+        "one it was started with). 'auto' (the default): 10 for each of two or more local workers of one `hordewatch "
+        "serve` (they share the server's cores: the kernel then runs the server first), else 0 (a worker of its own "
+        "cannot know what shares its host: set it where workers run beside a server). bench/fleet.py --binary, "
+        "Postgres, 400 devices, interleaved pairs: 2 workers at 10 4 of 4 windows ok (p99 ack 24 to 46 ms) against "
+        "1 of 4 at 0 (29 to 1,005 ms); SQLite 2 of 4 (p99 82 to 176) against 1 of 4 (94 to 224); but 1 worker at 10 "
+        "lags 16 s against 5 to 7 s at 0 (its one chunk slot loses the cores to the server and Postgres).")
     worker_stop_seconds: float = _finite(
         4.0, gt=0, le=MAX_WAIT_SECONDS, description="On SIGTERM, longest wait for a worker's final checkpoints "
         "before its leases are released anyway. At most 86400.")

@@ -418,6 +418,29 @@ def test_the_learner_slots_setting_is_bounded():
     assert learner_slots_for(Settings(engine_prototypes=30_000)) == 2
     assert learner_slots_for(Settings(engine_prototypes=30_000, learner_slots=1)) == 1
     assert learner_slots_for(Settings(learner_slots=3)) == 3
+    # a worker process on Postgres: two at any engine size; on SQLite, and the server's own learners: as above
+    assert learner_slots_for(Settings(), worker_database="postgresql") == 2
+    assert learner_slots_for(Settings(), worker_database="sqlite") == 1
+    assert learner_slots_for(Settings(learner_slots=1), worker_database="postgresql") == 1
+
+
+def test_a_worker_takes_the_learner_slots_of_its_database(db):
+    """FleetWorker builds its pool with learner_slots_for(settings, its dialect): what 'auto' means
+    depends on the database the worker is on (2 on Postgres, 1 on SQLite at the default engine)."""
+    from app.fleet.worker import FleetWorker
+
+    settings, _ = db
+    settings = settings.model_copy(update={"learner_slots": "auto", "engine_prototypes": 4000})
+    worker = FleetWorker(settings)
+    try:
+        expected = 2 if worker.engine.dialect.name == "postgresql" else 1
+        assert worker.pool.slots == expected
+        assert worker.pool.chunk_slots.acquire(blocking=False)
+        assert worker.pool.chunk_slots.acquire(blocking=False) == (expected == 2)
+    finally:
+        worker.notifier.stop(timeout=1.0)
+        worker._answers.shutdown()
+        worker.engine.dispose()
 
 
 @pytest.mark.parametrize("variable, refused, accepted", [

@@ -60,7 +60,7 @@ from app.fleet import service
 from app.fleet.supervisor import DUMP_STACKS_SIGNAL
 from app.learning import service as learning
 from app.learning.learner import DeviceLearner
-from app.learning.pool import LearnerPool, warm_up_engine
+from app.learning.pool import LearnerPool, learner_slots_for, warm_up_engine
 from app.ops.collector import freeze_startup_objects
 
 log = logging.getLogger("hordewatch.worker")
@@ -100,7 +100,8 @@ class FleetWorker:
         self.notifier = WebhookNotifier.from_settings(settings)
         self.notifier.firing_alerts = None
         self.silence_filter = SilenceFilter(self.session_factory, self.notifier)
-        self.pool = LearnerPool(settings, self.session_factory, on_alert_transitions=self.silence_filter.notify)
+        self.pool = LearnerPool(settings, self.session_factory, on_alert_transitions=self.silence_filter.notify,
+                                slots=learner_slots_for(settings, worker_database=self.engine.dialect.name))
         self.held: dict[int, int] = {}  # device_id -> epoch
         self.stopping = threading.Event()
         # Wake-ups of the lease loop (a stop, a NOTIFY, a signal) are bytes on a pipe it selects on,
@@ -370,7 +371,9 @@ def run_worker(settings: Settings) -> None:
     so that the process is gone soon after its leases are.
     """
     # Before any thread starts: on Linux a niceness is per thread, and threads inherit it.
-    lower_priority(settings.worker_niceness)
+    # 'auto' here is a worker of its own, which cannot know what shares its host: it keeps its niceness
+    # (serve's local workers are given a number: app.fleet.supervisor.local_worker_niceness).
+    lower_priority(0 if settings.worker_niceness == "auto" else settings.worker_niceness)
     # ``kill -USR1 <pid>`` writes every thread's stack to stderr, even with the interpreter stuck
     # (a C-level handler): what a worker that does not stop was doing (the supervisor asks for it).
     faulthandler.register(DUMP_STACKS_SIGNAL, all_threads=True)

@@ -55,24 +55,37 @@ def warm_up_engine() -> None:
 
 #: From this many prototypes on, ``HORDEWATCH_LEARNER_SLOTS=auto`` lets two learners learn at once.
 AUTO_TWO_SLOTS_FROM_PROTOTYPES = 10_000
+#: The databases on which 'auto' gives a worker process (``hordewatch worker``) two slots at any engine size.
+AUTO_TWO_SLOTS_FOR_WORKERS_ON = ("postgresql",)
 
 
-def learner_slots_for(settings: Settings) -> int:
-    """The chunk slots of a process's learners: the setting, or for 'auto' 1 below
-    :data:`AUTO_TWO_SLOTS_FROM_PROTOTYPES` prototypes of the service's engine profile and 2 from
-    there. Between the two sizes measured (4,000: one is faster; 30,000: two are needed), a
-    small engine's reading is half Python, which two threads only take turns at; a large one's is
-    mostly compiled kernels that release the interpreter."""
+def learner_slots_for(settings: Settings, worker_database: str | None = None) -> int:
+    """The chunk slots of a process's learners: the setting, or for 'auto' 2 from
+    :data:`AUTO_TWO_SLOTS_FROM_PROTOTYPES` prototypes of the service's engine profile, 2 in a worker
+    process (``worker_database``: its database's dialect name) on a database of
+    :data:`AUTO_TWO_SLOTS_FOR_WORKERS_ON`, else 1.
+
+    Between the two engine sizes measured (4,000: one is faster; 30,000: two are needed), a small
+    engine's reading is half Python, which two threads only take turns at; a large one's is mostly
+    compiled kernels that release the interpreter. A worker on Postgres is different again: its one
+    slot's wall time, not its CPU, was the fleet's learning rate (a chunk's statements wait for
+    Postgres's answers and the server's cores; the worker used 65 to 70 % of a core), and a second
+    slot learns while the first waits (bench/fleet.py --binary, one worker, 400 devices, interleaved
+    pairs: learner lag 1.2 to 2.2 s with two, 5.5 to 13.2 s with one). The server's own learners keep
+    one: they share the interpreter with the event loop that acknowledges readings."""
     if settings.learner_slots != "auto":
         return settings.learner_slots
-    return 2 if settings.engine_profile().prototypes >= AUTO_TWO_SLOTS_FROM_PROTOTYPES else 1
+    if settings.engine_profile().prototypes >= AUTO_TWO_SLOTS_FROM_PROTOTYPES:
+        return 2
+    return 2 if worker_database in AUTO_TWO_SLOTS_FOR_WORKERS_ON else 1
 
 
 class LearnerPool:
     """The learners of all devices, by device id."""
 
     def __init__(self, settings: Settings, session_factory: sessionmaker[Session],
-                 on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None):
+                 on_alert_transitions: Callable[[list[AlertTransition]], None] | None = None,
+                 slots: int | None = None):
         self.settings = settings
         self.session_factory = session_factory
         self.on_alert_transitions = on_alert_transitions
@@ -82,8 +95,9 @@ class LearnerPool:
         self.derived_writer = DerivedWriter(session_factory, settings.derived_gather_seconds)
         # Every learner of this pool reads its chunks of the log through this one reader (group reads).
         self.log_reader = LogReader(session_factory.kw["bind"])
-        # At most learner_slots_for(settings) of these learners in a chunk at once (DeviceLearner, invariant 7).
-        slots = learner_slots_for(settings)
+        # At most ``slots`` (default learner_slots_for(settings)) of these learners in a chunk at once
+        # (DeviceLearner, invariant 7); 0: no bound.
+        self.slots = slots = learner_slots_for(settings) if slots is None else slots
         self.chunk_slots = threading.Semaphore(slots) if slots > 0 else None
 
     def start(self, device_id: int, sensors: list[dict], profile: EngineProfile | dict,
