@@ -67,7 +67,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     settings = Settings(**overrides) if overrides else get_settings()
     _ensure_admin_token(settings)
     _migrate(settings)
-    from app.fleet.supervisor import LocalWorkers, local_worker_count, worker_environment
+    from app.fleet.supervisor import LocalWorkers, local_worker_count, local_worker_niceness, worker_environment
     from app.ops.collector import freeze_startup_objects
     from app.ops.shutdown import GracefulServer
 
@@ -76,7 +76,8 @@ def cmd_serve(args: argparse.Namespace) -> None:
     if settings.resolved_database_url.startswith("sqlite") and setting != 0 and settings.learners == "in-process":
         count = local_worker_count(None if setting == "auto" else setting)
         settings = settings.model_copy(update={"learners": "external"})
-        workers = LocalWorkers(count, worker_environment(dict(os.environ), settings.resolved_database_url),
+        niceness = local_worker_niceness(settings.worker_niceness, count)
+        workers = LocalWorkers(count, worker_environment(dict(os.environ), settings.resolved_database_url, niceness),
                                settings.worker_stop_seconds)
         workers.start()
     try:

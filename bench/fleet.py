@@ -44,6 +44,7 @@ sys.path[:1] = [str(REPO), str(REPO / "tests")]
 from conftest import SMALL_ENGINE, ServerProcess  # noqa: E402  (the tests' server launcher)
 
 from app.fleet.models import Lease  # noqa: E402
+from app.fleet.supervisor import local_worker_niceness  # noqa: E402
 from app.ingest.models import Reading  # noqa: E402
 from app.monitoring.models import Prediction  # noqa: E402
 from bench.machine import speed_line  # noqa: E402
@@ -162,14 +163,17 @@ async def bench_workers(args, n_workers: int, stream) -> int:
         server.env.pop(name, None)
     server.env.update(env)
     server.start()
-    workers = [Worker({**server.env, "HORDEWATCH_LOG_LEVEL": "warning"}, folder / f"worker-{i}.log")
-               for i in range(n_workers)]
+    # The workers share this host with the server, as serve's local workers do: the niceness those get
+    # (HORDEWATCH_WORKER_NICENESS=auto: 10 from two workers on), unless --env gives one.
+    niceness = env.get("HORDEWATCH_WORKER_NICENESS", str(local_worker_niceness("auto", n_workers)))
+    workers = [Worker({**server.env, "HORDEWATCH_LOG_LEVEL": "warning", "HORDEWATCH_WORKER_NICENESS": niceness},
+                      folder / f"worker-{i}.log") for i in range(n_workers)]
     engine = create_engine(database_url)
     devices, best = [], 0
     print(f"--- {n_workers} worker(s); engine {env['HORDEWATCH_ENGINE_PROTOTYPES']} prototypes; database "
           f"{make_url(database_url).get_backend_name()}; {'binary' if args.binary else 'JSON'} frames; "
           f"{args.warmup_seconds:.0f} s warm-up + {args.seconds:.0f} s per level at {args.rate:g} Hz; "
-          f"cores {os.cpu_count()}", flush=True)
+          f"worker niceness {niceness}; cores {os.cpu_count()}", flush=True)
     print(f"{'D':>4} {'offered/s':>9} {'acked/s':>8} {'p50 ms':>7} {'p99 ms':>7} {'lost':>5} {'errors':>6} "
           f"{'lag s':>6} {'med s':>6} {'cpu srv':>7} {'cpu wrk':>7} {'cpu cli':>7} {'load':>5}  verdict", flush=True)
     try:

@@ -390,7 +390,17 @@ def test_a_worker_takes_the_niceness_it_is_given_on_every_thread(server, fleet, 
         assert set(found.values()) == {max(os.getpriority(os.PRIO_PROCESS, 0), 7)}, found
     finally:
         worker.stop()
-    assert Settings().worker_niceness == 0  # by default a worker keeps the niceness it was started with
+    # 'auto' (the default): a worker of its own keeps the niceness it was started with (serve's local
+    # workers are given one: tests/test_local_workers.py)
+    assert Settings().worker_niceness == "auto"
+    plain = WorkerProcess(server.database_url, tmp_path, "plain")
+    plain.env.pop("HORDEWATCH_WORKER_NICENESS", None)
+    plain.start()
+    try:
+        wait_until(lambda: plain.pid in fleet.worker_ids(), START_S, "the plain worker to heartbeat")
+        assert set(thread_niceness(plain.pid).values()) == {os.getpriority(os.PRIO_PROCESS, 0)}
+    finally:
+        plain.stop()
 
 
 def test_a_worker_freezes_its_start_up_objects(server, fleet, tmp_path):
@@ -443,7 +453,8 @@ def test_the_worker_niceness_setting_is_bounded():
     """0 to 19, the range of a Linux niceness a process may take without privileges."""
     import pydantic
 
-    for refused in (-1, 20):
+    for refused in (-1, 20, "high"):
         with pytest.raises(pydantic.ValidationError, match="worker_niceness"):
             Settings(worker_niceness=refused)
     assert Settings(worker_niceness=19).worker_niceness == 19
+    assert Settings(worker_niceness="auto").worker_niceness == "auto"

@@ -11,7 +11,7 @@ import time
 from sqlalchemy import create_engine, func, select
 
 from app.fleet.models import Lease, Worker
-from app.fleet.supervisor import local_worker_count
+from app.fleet.supervisor import SHARED_HOST_NICENESS, local_worker_count, local_worker_niceness, worker_environment
 from app.ingest.client import IngestClient
 from app.monitoring.models import Prediction
 from conftest import ServerProcess
@@ -56,6 +56,21 @@ def test_local_worker_count():
     assert local_worker_count(3, cpu_count=8) == 3
 
 
+def niceness(pid: int) -> int:
+    """A process's niceness (field 19 of /proc/<pid>/stat)."""
+    return int(open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[16])
+
+
+def test_local_workers_are_niced_from_two_on_unless_a_niceness_is_set():
+    """HORDEWATCH_WORKER_NICENESS=auto: two or more workers beside the server let it run first; a lone
+    worker's one chunk slot is the fleet's learning rate and keeps its priority; a number is kept."""
+    assert [local_worker_niceness("auto", count) for count in (1, 2, 8)] == [0, SHARED_HOST_NICENESS,
+                                                                           SHARED_HOST_NICENESS]
+    assert local_worker_niceness(0, 2) == 0 and local_worker_niceness(3, 1) == 3
+    env = worker_environment({"HORDEWATCH_WORKER_NICENESS": "auto", "PATH": "/bin"}, "sqlite:///x.db", 10)
+    assert env["HORDEWATCH_WORKER_NICENESS"] == "10" and env["HORDEWATCH_LEARNERS"] == "external"
+
+
 def test_serve_on_sqlite_starts_supervises_and_stops_its_local_workers(tmp_path, mpl_session):
     database_url = f"sqlite:///{tmp_path / 'hordewatch.db'}"
     server = ServerProcess(database_url, tmp_path / "data", {"HORDEWATCH_LOCAL_WORKERS": "2", **FAST_LEASES})
@@ -69,6 +84,10 @@ def test_serve_on_sqlite_starts_supervises_and_stops_its_local_workers(tmp_path,
     try:
         wait_until(lambda: len(children(server.process.pid)) == 2, 60, "two worker processes")
         first = children(server.process.pid)
+        # two workers beside the server: niced (HORDEWATCH_WORKER_NICENESS=auto), never above their start
+        nice = max(os.getpriority(os.PRIO_PROCESS, 0), SHARED_HOST_NICENESS)
+        wait_until(lambda: all(niceness(pid) == nice for pid in first), 30, f"the local workers at niceness {nice}")
+        assert niceness(server.process.pid) == os.getpriority(os.PRIO_PROCESS, 0)  # the server keeps its own
         device, token = server.create_device(sensor_spec="mpl-v3")
         frames = mpl_session.frames(0, 80)
 
@@ -111,13 +130,19 @@ def test_serve_on_sqlite_starts_supervises_and_stops_its_local_workers(tmp_path,
 
 
 def test_a_killed_server_takes_its_local_workers_with_it(tmp_path):
-    server = ServerProcess(f"sqlite:///{tmp_path / 'hordewatch.db'}", tmp_path / "data",
-                           {"HORDEWATCH_LOCAL_WORKERS": "1", **FAST_LEASES})
+    database_url = f"sqlite:///{tmp_path / 'hordewatch.db'}"
+    server = ServerProcess(database_url, tmp_path / "data", {"HORDEWATCH_LOCAL_WORKERS": "1", **FAST_LEASES})
     server.start()
+    engine = create_engine(database_url)
     try:
         wait_until(lambda: len(children(server.process.pid)) == 1, 60, "one worker process")
         (worker,) = children(server.process.pid)
+        with engine.connect() as connection:  # it takes its niceness before its first heartbeat
+            wait_until(lambda: any(worker_id.split("-")[-2] == str(worker)
+                                   for worker_id in connection.scalars(select(Worker.id))), 60, "its heartbeat")
+        assert niceness(worker) == os.getpriority(os.PRIO_PROCESS, 0)  # a lone worker is not niced ('auto')
         server.kill()
         wait_until(lambda: not alive(worker), 30, "the orphaned worker gone (SIGTERM on its parent's death)")
     finally:
         server.stop()
+        engine.dispose()

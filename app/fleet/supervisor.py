@@ -49,12 +49,31 @@ def _terminate_with_parent() -> None:
         pass
 
 
-def worker_environment(base: dict[str, str], database_url: str) -> dict[str, str]:
+def worker_environment(base: dict[str, str], database_url: str, niceness: int = 0) -> dict[str, str]:
     """The server's environment for its local workers: the same database (resolved), external
-    learners, the ``app`` package importable."""
+    learners, the niceness each takes (:func:`local_worker_niceness`), the ``app`` package importable."""
     path = base.get("PYTHONPATH")
     return {**base, "HORDEWATCH_DATABASE_URL": database_url, "HORDEWATCH_LEARNERS": "external",
+            "HORDEWATCH_WORKER_NICENESS": str(niceness),
             "PYTHONPATH": str(PACKAGE_ROOT) + (os.pathsep + path if path else "")}
+
+
+#: The niceness ``HORDEWATCH_WORKER_NICENESS=auto`` gives each of two or more local workers.
+SHARED_HOST_NICENESS = 10
+
+
+def local_worker_niceness(setting: int | str, count: int) -> int:
+    """The niceness of each of ``count`` workers on the server's host: the setting, or for 'auto'
+    :data:`SHARED_HOST_NICENESS` from two workers on and 0 for one.
+
+    Two workers and a server on two cores want more than the cores: at 0 the server's event loop waited
+    its turn behind the learners and the acknowledgements' p99 went past 100 ms; at 10 the kernel runs
+    it first and the learners take what is left (their lag stays within a second or two). A single
+    worker has one chunk slot, whose wall time is the fleet's learning rate: niced, it lags about 3 x
+    more (Postgres, 400 devices: 16 s against 5 to 7 s)."""
+    if setting != "auto":
+        return int(setting)
+    return SHARED_HOST_NICENESS if count >= 2 else 0
 
 
 def local_worker_count(setting: int | None, cpu_count: int | None = None) -> int:
