@@ -49,7 +49,7 @@ def _terminate_with_parent() -> None:
         pass
 
 
-def worker_environment(base: dict[str, str], database_url: str, niceness: int = 0) -> dict[str, str]:
+def worker_environment(base: dict[str, str], database_url: str, niceness: int) -> dict[str, str]:
     """The server's environment for its local workers: the same database (resolved), external
     learners, the niceness each takes (:func:`local_worker_niceness`), the ``app`` package importable."""
     path = base.get("PYTHONPATH")

@@ -75,9 +75,8 @@ def learner_slots_for(settings: Settings, worker_database: str | None = None) ->
     one: they share the interpreter with the event loop that acknowledges readings."""
     if settings.learner_slots != "auto":
         return settings.learner_slots
-    if settings.engine_profile().prototypes >= AUTO_TWO_SLOTS_FROM_PROTOTYPES:
-        return 2
-    return 2 if worker_database in AUTO_TWO_SLOTS_FOR_WORKERS_ON else 1
+    large_engine = settings.engine_profile().prototypes >= AUTO_TWO_SLOTS_FROM_PROTOTYPES
+    return 2 if large_engine or worker_database in AUTO_TWO_SLOTS_FOR_WORKERS_ON else 1
 
 
 class LearnerPool:
